@@ -1,0 +1,32 @@
+# The two commands of the README. Each does all its own set-up on a fresh machine.
+SHELL := /bin/bash
+ENV := source scripts/env.sh
+PYTEST_ARGS ?=
+
+.PHONY: all setup demo test experiments bench lint docs clean
+
+all: test
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	@$(ENV) && export ROS_DOMAIN_ID=$${ROS_DOMAIN_ID_DEMO:-61} && python scripts/demo.py
+
+test: setup
+	@$(ENV) && python -m pytest $(PYTEST_ARGS)
+
+experiments: setup
+	@$(ENV) && export ROS_DOMAIN_ID=62 && python -m bitnaza_posture.experiments --out results
+
+bench: setup
+	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done
+
+lint: setup
+	@$(ENV) && python -m pytest test/test_lint.py
+
+docs: setup
+	@$(ENV) && python -m bitnaza_msgs_py.gen_docs --write docs/interfaces.md
+
+clean:
+	rm -rf build install log .venv results

@@ -1,0 +1,48 @@
+"""
+Workspace-wide pytest set-up.
+
+Tests import the packages from src/ (so they run before and after ``colcon build``), and
+every test gets DDS on loopback with a ROS_DOMAIN_ID of its own (``ros_domain`` fixture).
+"""
+import itertools
+import os
+import sys
+
+import pytest
+
+TOP = os.path.dirname(os.path.abspath(__file__))
+for _pkg in ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers'):
+    _path = os.path.join(TOP, 'src', _pkg)
+    if _path not in sys.path:
+        sys.path.insert(0, _path)
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', '90')
+os.environ.setdefault('MPLBACKEND', 'Agg')
+
+# Domain ids 100..199 for tests, a different one per test (the demo uses 61, experiments 62).
+_domains = itertools.cycle(range(100, 200))
+
+
+@pytest.fixture
+def ros_domain():
+    """Give the test a ROS_DOMAIN_ID of its own and DDS on loopback; return the id."""
+    domain = next(_domains)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    yield domain
+    os.environ['ROS_DOMAIN_ID'] = '90'
+
+
+@pytest.fixture
+def ros_context(ros_domain):
+    """Yield an rclpy Context of the test's own (own domain, loopback)."""
+    from bitnaza_msgs_py.testing import ros_context as make_context
+    with make_context() as context:
+        yield context
+
+
+@pytest.fixture
+def config_dir():
+    """Return the workspace's config/ folder."""
+    return os.path.join(TOP, 'config')

@@ -1,0 +1,57 @@
+"""
+Helpers for launch-free node tests (rclpy), shared by every package's tests.
+
+``ros_context()`` gives each test its own Context; ``wait_for`` spins an executor until a
+predicate holds or a deadline passes and returns whether it held, so a test asserts after
+waiting. Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID before rclpy starts
+(``isolate_dds``): no discovery traffic leaves the machine.
+"""
+import contextlib
+import os
+import time
+from typing import Callable, Iterator, List
+
+import rclpy
+from rclpy.context import Context
+
+
+def isolate_dds(domain_id: int) -> None:
+    """Keep DDS on loopback and on a domain of the caller's own."""
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['ROS_DOMAIN_ID'] = str(int(domain_id))
+
+
+@contextlib.contextmanager
+def ros_context(domain_id: int = None) -> Iterator[Context]:
+    """Yield an initialised rclpy Context of its own, shut down afterwards."""
+    if domain_id is not None:
+        isolate_dds(domain_id)
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def wait_for(executor, predicate: Callable[[], bool], timeout_s: float,
+             step_s: float = 0.01) -> bool:
+    """Spin ``executor`` until ``predicate()`` is true or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=step_s)
+    return bool(predicate())
+
+
+def wait_for_matched(executor, endpoints: List, timeout_s: float = 5.0) -> bool:
+    """Wait until every publisher/subscription in ``endpoints`` has a peer."""
+    def matched() -> bool:
+        for ep in endpoints:
+            count = (ep.get_subscription_count() if hasattr(ep, 'get_subscription_count')
+                     else ep.get_publisher_count())
+            if count == 0:
+                return False
+        return True
+    return wait_for(executor, matched, timeout_s)

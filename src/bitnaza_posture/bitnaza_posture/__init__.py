@@ -1,0 +1,1 @@
+"""Posture planner, per-leg funnel force controllers and impedance baseline for BITNAZA."""
