@@ -1,0 +1,299 @@
+"""
+The leg-safety supervisor shared by the CAN driver and the mock hardware node.
+
+Plain Python, no ROS import. Every control cycle the owner feeds the latest inputs
+(enable/stop/recover requests, velocity commands, force-sample validity, drive faults, lost
+heartbeats, rod positions) and calls :meth:`LegSafetySupervisor.evaluate`, which returns the
+velocity each cylinder may get this cycle and whether everything must stop.
+
+Rules:
+
+* the cylinders only move after ``set_enabled(True)`` and while every force sensor is fresh
+  (a valid sample within ``force_timeout_s``) and valid;
+* a command older than ``command_timeout_s`` (once one was received), a stale or invalid
+  force, a drive fault or a lost heartbeat *trips* the supervisor: all legs get target
+  velocity 0 at once, then ``quick_stop`` after ``quick_stop_delay_s`` (at least one cycle of
+  zero target first), until enabled again;
+* drive faults and lost heartbeats are latched until :meth:`recover`; recover leaves the legs
+  disabled; enabling is refused while a fault is latched or a force sensor is not fresh;
+* :meth:`quick_stop` stops everything (quick stop at once) until enabled again;
+* soft stroke limits: a leg at or past a limit gets 0 for a velocity that would drive it
+  further; a leg whose rod position is unknown gets 0;
+* every velocity is clamped to ``[-max_velocity_m_per_s, max_velocity_m_per_s]``;
+* a leg that never received a command (since the last enable) gets 0.
+
+Legs are numbered 1..6 as in :mod:`bitnaza_msgs_py.contract`; times are seconds on one
+monotonic clock chosen by the owner.
+"""
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+LEG_COUNT = 6
+LEGS: Tuple[int, ...] = tuple(range(1, LEG_COUNT + 1))
+
+
+class SafetyInputError(ValueError):
+    """An input to the supervisor is malformed (unknown leg, non-finite value)."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """
+    Limits of the supervisor.
+
+    :param command_timeout_s: a received command older than this trips the supervisor
+    :param force_timeout_s: a force sensor without a valid sample for this long is stale
+    :param stroke_min_m: soft lower stroke limit (rod extension) [m]
+    :param stroke_max_m: soft upper stroke limit [m]
+    :param max_velocity_m_per_s: velocity clamp [m/s]
+    :param quick_stop_delay_s: time between the zero-velocity stop and the quick stop
+    """
+
+    command_timeout_s: float = 0.1
+    force_timeout_s: float = 0.05
+    stroke_min_m: float = 0.002
+    stroke_max_m: float = 0.158
+    max_velocity_m_per_s: float = 0.1
+    quick_stop_delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Reject inconsistent limits."""
+        for name in ('command_timeout_s', 'force_timeout_s', 'max_velocity_m_per_s'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise SafetyInputError(f'{name} must be finite and > 0, got {value!r}')
+        if not (math.isfinite(self.quick_stop_delay_s) and self.quick_stop_delay_s >= 0.0):
+            raise SafetyInputError(f'quick_stop_delay_s must be >= 0, '
+                                   f'got {self.quick_stop_delay_s!r}')
+        if not (math.isfinite(self.stroke_min_m) and math.isfinite(self.stroke_max_m)
+                and self.stroke_min_m < self.stroke_max_m):
+            raise SafetyInputError(f'stroke limits must be finite with min < max, got '
+                                   f'{self.stroke_min_m!r}, {self.stroke_max_m!r}')
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    """
+    What the cylinders may do this cycle.
+
+    :param velocities_m_per_s: target rod velocity of leg_1..leg_6 [m/s]
+    :param stop_all: True when no leg may move (all velocities are 0)
+    :param quick_stop: True when the drives must be put in quick stop now
+    :param reasons: why motion is stopped or limited (empty when all is well)
+    :param enabled: True while the supervisor is enabled and not tripped
+    """
+
+    velocities_m_per_s: Tuple[float, ...]
+    stop_all: bool
+    quick_stop: bool
+    reasons: List[str] = field(default_factory=list)
+    enabled: bool = False
+
+
+_ZERO = (0.0,) * LEG_COUNT
+
+
+def _check_leg(leg: int) -> int:
+    if isinstance(leg, bool) or not isinstance(leg, int) or leg not in LEGS:
+        raise SafetyInputError(f'leg must be an int in 1..{LEG_COUNT}, got {leg!r}')
+    return leg
+
+
+def _check_finite(name: str, value: float) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError) as exc:
+        raise SafetyInputError(f'{name} must be a number, got {value!r}') from exc
+    if not math.isfinite(value):
+        raise SafetyInputError(f'{name} must be finite, got {value!r}')
+    return value
+
+
+class LegSafetySupervisor:
+    """Decides every cycle whether and how fast the six cylinders may move."""
+
+    def __init__(self, config: Optional[SafetyConfig] = None) -> None:
+        """
+        Create a disabled supervisor.
+
+        :param config: the limits (defaults of :class:`SafetyConfig` if None)
+        """
+        self.config = config or SafetyConfig()
+        self._enabled = False
+        self._stop_reasons: List[str] = []      # latched trip / quick stop
+        self._stop_time_s: Optional[float] = None
+        self._stop_cycles = 0
+        self._quick_stop_now = False
+        self._faults: Dict[int, List[str]] = {leg: [] for leg in LEGS}
+        self._commands: Dict[int, Tuple[float, float]] = {}     # leg -> (velocity, time)
+        self._force_valid: Dict[int, bool] = {leg: False for leg in LEGS}
+        self._force_time_s: Dict[int, Optional[float]] = {leg: None for leg in LEGS}
+        self._rod_m: Dict[int, Optional[float]] = {leg: None for leg in LEGS}
+
+    # -- inputs --------------------------------------------------------------------------
+    def set_enabled(self, enabled: bool, now_s: float) -> Tuple[bool, str]:
+        """
+        Enable or disable motion.
+
+        Enabling clears a latched trip or quick stop, and forgets stale commands; it is
+        refused while a drive fault or lost heartbeat is latched or a force sensor is not
+        fresh and valid.
+
+        :returns: (accepted, message) for the service answer
+        """
+        now_s = _check_finite('now_s', now_s)
+        if not enabled:
+            self._enabled = False
+            return True, 'disabled'
+        problems = self._fault_reasons() + self._force_problems(now_s)
+        if problems:
+            return False, 'enable refused: ' + '; '.join(problems)
+        for leg, (_, t) in list(self._commands.items()):
+            if now_s - t > self.config.command_timeout_s:
+                del self._commands[leg]
+        self._enabled = True
+        self._clear_stop()
+        return True, 'enabled'
+
+    def quick_stop(self, now_s: float) -> None:
+        """Quick-stop every cylinder now; motion resumes only after enabling again."""
+        now_s = _check_finite('now_s', now_s)
+        self._enabled = False
+        self._latch_stop(['quick stop requested'], now_s, immediate=True)
+
+    def recover(self, now_s: float) -> None:
+        """Reset latched faults and stops; the legs stay disabled until enabled."""
+        _check_finite('now_s', now_s)
+        for leg in LEGS:
+            self._faults[leg] = []
+        self._enabled = False
+        self._clear_stop()
+
+    def command(self, leg: int, velocity_m_per_s: float, now_s: float) -> None:
+        """
+        Store the latest velocity command of ``leg``, received at ``now_s``.
+
+        :raises SafetyInputError: unknown leg or non-finite value
+        """
+        leg = _check_leg(leg)
+        velocity = _check_finite('velocity_m_per_s', velocity_m_per_s)
+        self._commands[leg] = (velocity, _check_finite('now_s', now_s))
+
+    def force_sample(self, leg: int, valid: bool, now_s: float) -> None:
+        """Record a force sample of ``leg`` (valid or not) taken at ``now_s``."""
+        leg = _check_leg(leg)
+        now_s = _check_finite('now_s', now_s)
+        self._force_valid[leg] = bool(valid)
+        if valid:
+            self._force_time_s[leg] = now_s
+
+    def drive_fault(self, leg: int, reason: str) -> None:
+        """Latch a fault of ``leg``'s drive (until :meth:`recover`)."""
+        leg = _check_leg(leg)
+        text = f'{_name(leg)}: drive fault ({reason})'
+        if text not in self._faults[leg]:
+            self._faults[leg].append(text)
+
+    def heartbeat_lost(self, leg: int) -> None:
+        """Latch the loss of ``leg``'s drive heartbeat (until :meth:`recover`)."""
+        leg = _check_leg(leg)
+        text = f'{_name(leg)}: heartbeat lost'
+        if text not in self._faults[leg]:
+            self._faults[leg].append(text)
+
+    def rod_position(self, leg: int, extension_m: float) -> None:
+        """Record the measured rod extension of ``leg`` [m]."""
+        leg = _check_leg(leg)
+        self._rod_m[leg] = _check_finite('extension_m', extension_m)
+
+    # -- state ---------------------------------------------------------------------------
+    @property
+    def enabled(self) -> bool:
+        """Return True while enabled and not tripped."""
+        return self._enabled and not self._stop_reasons
+
+    def faults(self) -> List[str]:
+        """Return the latched drive faults and lost heartbeats."""
+        return self._fault_reasons()
+
+    # -- output --------------------------------------------------------------------------
+    def evaluate(self, now_s: float) -> SafetyDecision:
+        """Return what the cylinders may do at ``now_s``."""
+        now_s = _check_finite('now_s', now_s)
+        if self._enabled and not self._stop_reasons:
+            trips = self._fault_reasons() + self._force_problems(now_s) \
+                + self._command_problems(now_s)
+            if trips:
+                self._enabled = False
+                self._latch_stop(trips, now_s, immediate=False)
+        if self._stop_reasons:
+            quick = self._quick_stop_now or (
+                self._stop_cycles >= 1
+                and now_s - self._stop_time_s >= self.config.quick_stop_delay_s)
+            self._quick_stop_now = self._quick_stop_now or quick
+            self._stop_cycles += 1
+            return SafetyDecision(_ZERO, True, quick,
+                                  list(self._stop_reasons) + self._fault_reasons())
+        if not self._enabled:
+            return SafetyDecision(_ZERO, True, False, ['not enabled'] + self._fault_reasons())
+        velocities = []
+        reasons: List[str] = []
+        limit = self.config.max_velocity_m_per_s
+        for leg in LEGS:
+            velocity = self._commands.get(leg, (0.0, now_s))[0]
+            if abs(velocity) > limit:
+                reasons.append(f'{_name(leg)}: velocity {velocity:.4f} m/s clamped')
+                velocity = math.copysign(limit, velocity)
+            rod = self._rod_m[leg]
+            if rod is None:
+                if velocity != 0.0:
+                    reasons.append(f'{_name(leg)}: rod position unknown')
+                velocity = 0.0
+            elif velocity > 0.0 and rod >= self.config.stroke_max_m:
+                reasons.append(f'{_name(leg)}: at upper soft stroke limit')
+                velocity = 0.0
+            elif velocity < 0.0 and rod <= self.config.stroke_min_m:
+                reasons.append(f'{_name(leg)}: at lower soft stroke limit')
+                velocity = 0.0
+            velocities.append(velocity)
+        return SafetyDecision(tuple(velocities), False, False, reasons, enabled=True)
+
+    # -- internals -----------------------------------------------------------------------
+    def _fault_reasons(self) -> List[str]:
+        return [text for leg in LEGS for text in self._faults[leg]]
+
+    def _force_problems(self, now_s: float) -> List[str]:
+        problems = []
+        for leg in LEGS:
+            t = self._force_time_s[leg]
+            if not self._force_valid[leg]:
+                problems.append(f'{_name(leg)}: force invalid'
+                                if t is not None else f'{_name(leg)}: no force sample')
+            elif t is None or now_s - t > self.config.force_timeout_s:
+                problems.append(f'{_name(leg)}: force stale')
+        return problems
+
+    def _command_problems(self, now_s: float) -> List[str]:
+        return [f'{_name(leg)}: command stale ({now_s - t:.3f} s old)'
+                for leg, (_, t) in sorted(self._commands.items())
+                if now_s - t > self.config.command_timeout_s]
+
+    def _latch_stop(self, reasons: List[str], now_s: float, immediate: bool) -> None:
+        if not self._stop_reasons:
+            self._stop_time_s = now_s
+            self._stop_cycles = 0
+        for reason in reasons:
+            if reason not in self._stop_reasons:
+                self._stop_reasons.append(reason)
+        self._quick_stop_now = self._quick_stop_now or immediate
+
+    def _clear_stop(self) -> None:
+        self._stop_reasons = []
+        self._stop_time_s = None
+        self._stop_cycles = 0
+        self._quick_stop_now = False
+
+
+def _name(leg: int) -> str:
+    return f'leg_{leg}'

@@ -1,0 +1,210 @@
+"""Unit tests of the leg-safety supervisor: one test (at least) per rule."""
+import math
+
+import pytest
+
+from bitnaza_drivers.leg_safety import (LEGS, LegSafetySupervisor, SafetyConfig,
+                                        SafetyInputError)
+
+CFG = SafetyConfig(command_timeout_s=0.1, force_timeout_s=0.05, stroke_min_m=0.01,
+                   stroke_max_m=0.15, max_velocity_m_per_s=0.05, quick_stop_delay_s=0.0)
+
+
+def _feed(sup: LegSafetySupervisor, now_s: float, velocity: float = 0.01,
+          rod_m: float = 0.08, skip_force=()) -> None:
+    for leg in LEGS:
+        if leg not in skip_force:
+            sup.force_sample(leg, True, now_s)
+        sup.rod_position(leg, rod_m)
+        sup.command(leg, velocity, now_s)
+
+
+def _enabled(now_s: float = 0.0) -> LegSafetySupervisor:
+    sup = LegSafetySupervisor(CFG)
+    _feed(sup, now_s)
+    ok, msg = sup.set_enabled(True, now_s)
+    assert ok, msg
+    return sup
+
+
+def test_disabled_at_start_never_moves():
+    sup = LegSafetySupervisor(CFG)
+    _feed(sup, 0.0)
+    d = sup.evaluate(0.0)
+    assert d.stop_all and not d.quick_stop and d.velocities_m_per_s == (0.0,) * 6
+    assert 'not enabled' in d.reasons
+
+
+def test_enabled_moves_with_commands():
+    sup = _enabled()
+    d = sup.evaluate(0.004)
+    assert not d.stop_all and d.enabled
+    assert d.velocities_m_per_s == (0.01,) * 6
+
+
+def test_enable_refused_without_fresh_force():
+    sup = LegSafetySupervisor(CFG)
+    ok, msg = sup.set_enabled(True, 0.0)
+    assert not ok and 'no force sample' in msg
+    _feed(sup, 0.0)
+    ok, msg = sup.set_enabled(True, 1.0)      # samples one second old
+    assert not ok and 'stale' in msg
+
+
+def test_leg_without_command_gets_zero():
+    sup = LegSafetySupervisor(CFG)
+    for leg in LEGS:
+        sup.force_sample(leg, True, 0.0)
+        sup.rod_position(leg, 0.08)
+    assert sup.set_enabled(True, 0.0)[0]
+    sup.command(2, 0.02, 0.0)
+    d = sup.evaluate(0.001)
+    assert d.velocities_m_per_s == (0.0, 0.02, 0.0, 0.0, 0.0, 0.0) and not d.stop_all
+
+
+def test_stale_command_stops_all_then_quick_stop():
+    sup = _enabled()
+    for leg in LEGS:
+        sup.force_sample(leg, True, 0.2)
+    for leg in LEGS[1:]:
+        sup.command(leg, 0.01, 0.2)
+    d = sup.evaluate(0.2)                  # leg_1's command is 0.2 s old
+    assert d.stop_all and d.velocities_m_per_s == (0.0,) * 6
+    assert not d.quick_stop, 'first a zero-velocity cycle'
+    assert any('leg_1: command stale' in r for r in d.reasons)
+    d = sup.evaluate(0.204)
+    assert d.stop_all and d.quick_stop
+    # Fresh inputs do not resume motion: the trip is latched until enabled again.
+    _feed(sup, 0.21)
+    assert sup.evaluate(0.21).stop_all
+    assert sup.set_enabled(True, 0.21)[0]
+    d = sup.evaluate(0.212)
+    assert not d.stop_all and d.velocities_m_per_s == (0.01,) * 6
+
+
+def test_quick_stop_delay():
+    sup = LegSafetySupervisor(SafetyConfig(quick_stop_delay_s=0.05))
+    _feed(sup, 0.0)
+    assert sup.set_enabled(True, 0.0)[0]
+    sup.drive_fault(3, 'EMCY 0x8250')
+    assert not sup.evaluate(0.0).quick_stop
+    assert not sup.evaluate(0.02).quick_stop
+    assert sup.evaluate(0.06).quick_stop
+
+
+def test_stale_force_stops_all():
+    sup = _enabled()
+    _feed(sup, 0.04, skip_force=(4,))
+    assert not sup.evaluate(0.04).stop_all
+    d = sup.evaluate(0.06)                 # leg_4's last sample at 0.0
+    assert d.stop_all and any('leg_4: force stale' in r for r in d.reasons)
+
+
+def test_invalid_force_stops_all():
+    sup = _enabled()
+    sup.force_sample(5, False, 0.001)
+    d = sup.evaluate(0.002)
+    assert d.stop_all and d.velocities_m_per_s == (0.0,) * 6
+    assert any('leg_5: force invalid' in r for r in d.reasons)
+
+
+def test_drive_fault_latched_until_recover():
+    sup = _enabled()
+    sup.drive_fault(2, 'EMCY 0x2310 overcurrent')
+    d = sup.evaluate(0.001)
+    assert d.stop_all and any('leg_2: drive fault' in r for r in d.reasons)
+    _feed(sup, 0.002)
+    ok, msg = sup.set_enabled(True, 0.002)
+    assert not ok and 'drive fault' in msg
+    sup.recover(0.003)
+    d = sup.evaluate(0.003)
+    assert d.stop_all and not d.quick_stop and 'not enabled' in d.reasons, \
+        'recover leaves the legs disabled'
+    assert sup.set_enabled(True, 0.003)[0]
+    assert not sup.evaluate(0.004).stop_all
+
+
+def test_heartbeat_lost_stops_all():
+    sup = _enabled()
+    sup.heartbeat_lost(6)
+    d = sup.evaluate(0.001)
+    assert d.stop_all and any('leg_6: heartbeat lost' in r for r in d.reasons)
+    assert sup.faults() == ['leg_6: heartbeat lost']
+
+
+def test_quick_stop_until_reenabled():
+    sup = _enabled()
+    sup.quick_stop(0.001)
+    d = sup.evaluate(0.001)
+    assert d.stop_all and d.quick_stop and 'quick stop requested' in d.reasons
+    _feed(sup, 0.002)
+    assert sup.evaluate(0.002).quick_stop
+    assert sup.set_enabled(True, 0.002)[0]
+    assert not sup.evaluate(0.003).stop_all
+
+
+def test_disable_stops_without_quick_stop():
+    sup = _enabled()
+    sup.set_enabled(False, 0.001)
+    d = sup.evaluate(0.001)
+    assert d.stop_all and not d.quick_stop and not d.enabled
+
+
+@pytest.mark.parametrize('rod_m, velocity, expected', [
+    (0.15, 0.01, 0.0), (0.16, 0.01, 0.0), (0.15, -0.01, -0.01),
+    (0.01, -0.01, 0.0), (0.0, -0.01, 0.0), (0.01, 0.01, 0.01), (0.08, 0.01, 0.01)])
+def test_soft_stroke_limits(rod_m, velocity, expected):
+    sup = _enabled()
+    _feed(sup, 0.001, velocity=velocity, rod_m=rod_m)
+    d = sup.evaluate(0.002)
+    assert not d.stop_all
+    assert d.velocities_m_per_s == (expected,) * 6
+
+
+def test_unknown_rod_position_refuses_motion():
+    sup = LegSafetySupervisor(CFG)
+    for leg in LEGS:
+        sup.force_sample(leg, True, 0.0)
+        sup.command(leg, 0.01, 0.0)
+    assert sup.set_enabled(True, 0.0)[0]
+    d = sup.evaluate(0.001)
+    assert d.velocities_m_per_s == (0.0,) * 6
+    assert any('rod position unknown' in r for r in d.reasons)
+
+
+def test_velocity_clamped():
+    sup = _enabled()
+    sup.command(1, 1.0, 0.001)
+    sup.command(2, -1.0, 0.001)
+    d = sup.evaluate(0.002)
+    assert d.velocities_m_per_s[:2] == (0.05, -0.05)
+    assert any('clamped' in r for r in d.reasons)
+
+
+def test_stale_commands_forgotten_at_enable():
+    sup = _enabled()
+    sup.set_enabled(False, 0.01)
+    for leg in LEGS:
+        sup.force_sample(leg, True, 1.0)
+    assert sup.set_enabled(True, 1.0)[0]
+    d = sup.evaluate(1.001)
+    assert not d.stop_all and d.velocities_m_per_s == (0.0,) * 6
+
+
+@pytest.mark.parametrize('call', [
+    lambda s: s.command(0, 0.0, 0.0), lambda s: s.command(7, 0.0, 0.0),
+    lambda s: s.command(1, math.nan, 0.0), lambda s: s.command(1, 'x', 0.0),
+    lambda s: s.rod_position(1, math.inf), lambda s: s.force_sample(True, True, 0.0),
+    lambda s: s.evaluate(math.nan)])
+def test_bad_input_raises_typed_error(call):
+    sup = _enabled()
+    with pytest.raises(SafetyInputError):
+        call(sup)
+    assert not sup.evaluate(0.001).stop_all, 'a rejected input changes nothing'
+
+
+def test_config_validation():
+    with pytest.raises(SafetyInputError):
+        SafetyConfig(stroke_min_m=0.1, stroke_max_m=0.05)
+    with pytest.raises(SafetyInputError):
+        SafetyConfig(command_timeout_s=0.0)
