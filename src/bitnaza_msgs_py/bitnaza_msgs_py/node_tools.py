@@ -1,6 +1,8 @@
 """
-Small rclpy helpers every BITNAZA node shares: parameter declaration with descriptors,
-validated live parameter changes, a diagnostics publisher and the Jazzy ``main()``.
+Small rclpy helpers that every BITNAZA node shares.
+
+Parameter declaration with descriptors, validated live parameter changes, a diagnostics
+publisher and the Jazzy ``main()``.
 
 Usage in a node::
 
