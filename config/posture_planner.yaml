@@ -1,0 +1,22 @@
+# posture_planner: body dynamics -> six desired leg forces (docs/posture_planner.md).
+posture_planner:
+  ros__parameters:
+    law: virtual_model            # virtual_model (erratum 10) | paper (eq. (6), drifts)
+    # omega_n = 4 rad/s, zeta = 0.9: K_P = omega_n^2 [1/s^2], K_D = 2 zeta omega_n [1/s]
+    gains.kp_roll: 16.0
+    gains.kd_roll: 7.2
+    gains.kp_pitch: 16.0
+    gains.kd_pitch: 7.2
+    gains.kd_heave: 2.0           # [1/s] on the leaky-integrated vertical velocity
+    heave.leak_time_s: 1.0
+    reference.roll_rad: 0.0
+    reference.pitch_rad: 0.0
+    mass_kg: 436.0
+    force_min_n: 100.0            # > 0: a wheel cannot pull
+    force_max_n: 3000.0
+    force_rate_limit_n_per_s: 2000.0   # the funnel controllers' sup|dF*/dt|
+    filter_time_constant_s: 0.0
+    imu_timeout_s: 0.25           # 5 IMU periods at 20 Hz
+    rate_hz: 100.0                # fallback rate without a /legs/force stream
+    force_stream_timeout_s: 0.1
+    diagnostics_period_s: 1.0
