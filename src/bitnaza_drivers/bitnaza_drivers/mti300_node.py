@@ -1,0 +1,377 @@
+"""
+ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), node ``mti300_driver``.
+
+Thin over :mod:`bitnaza_drivers.xbus`: one timer drains the non-blocking serial port,
+steps the configuration handshake, publishes ``imu/data`` (REP-145) and ``imu/rpy``, and
+reconnects with back-off when the cable goes; a second timer publishes ``/diagnostics``.
+Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
+machine stepped by the poll timer.
+"""
+import math
+import time
+from typing import Callable, Dict, Optional
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+import serial
+from sensor_msgs.msg import Imu
+
+from bitnaza_drivers import xbus
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.geometry import quaternion_to_rpy
+from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
+                                      ContractError)
+from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.qos import qos_for
+
+PortFactory = Callable[[str, int], object]
+_PORT_ERRORS = (serial.SerialException, OSError, ValueError)
+_IMU_TOPIC = contract.IMU_DATA.name.lstrip('/')     # relative: imu/data
+_RPY_TOPIC = contract.IMU_RPY.name.lstrip('/')      # relative: imu/rpy
+
+
+def open_serial_port(path: str, baudrate: int) -> serial.Serial:
+    """Open ``path`` 8N1 with a non-blocking read (the driver's default port factory)."""
+    return serial.Serial(path, baudrate, timeout=0, write_timeout=0.5)
+
+
+class Mti300DriverNode(Node):
+    """
+    The MTi-300 driver node.
+
+    :param port: an already open serial port (pyserial-like: read, write, in_waiting,
+        close) for the first session; None opens the ``port`` parameter
+    :param port_factory: ``factory(path, baudrate)`` returning an open port, used for every
+        (re)connection; default :func:`open_serial_port`
+    :param kwargs: forwarded to ``Node`` (context, parameter_overrides, namespace...)
+    """
+
+    def __init__(self, port=None, port_factory: Optional[PortFactory] = None, **kwargs):
+        super().__init__('mti300_driver', **kwargs)
+        self._given_port = port
+        self._factory = port_factory or open_serial_port
+        self._port = None
+        self._session = 'disconnected'        # disconnected, configuring, measuring
+        self._handshake: Optional[xbus.Handshake] = None
+        self._parser = xbus.XbusParser()
+        self._estimator: Optional[xbus.StampEstimator] = None
+        self._reconfigure = False
+        now = time.monotonic()
+        self._next_connect_s = now
+        self._backoff_s = 0.0
+        self._last_frame_s = now
+        self._sessions = 0
+        self._last_counter: Optional[int] = None
+        self._rate_window = (now, 0)
+        self.measured_rate_hz = 0.0
+        self.device_id: Optional[int] = None
+        self.firmware: Optional[str] = None
+        self.orientation_valid = False
+        self.last_error = ''
+        self.counters: Dict[str, int] = dict(
+            imu_published=0, packet_gaps=0, packets_lost=0, reconnects=0, read_timeouts=0,
+            device_errors=0, decode_errors=0, configuration_failures=0, invalid_orientation=0)
+        self.last_device_error = ''
+
+        p = self.params = ParameterSet(self, on_change=self._apply)
+        p.declare_string('port', '/dev/ttyUSB0', 'serial device of the IMU (RS422 adapter)',
+                         read_only=True)
+        p.declare_int('baudrate', 115200, 'serial baud rate (8N1), as set in the device',
+                      9600, 921600, read_only=True)
+        p.declare_int('rate_hz', 20, 'output rate [Hz], a divisor of 400 Hz', 1, 400)
+        p.declare_string('precision', 'float32', 'number format of the configured output',
+                         choices=sorted(xbus.PRECISION_NAMES))
+        p.declare_string('frame_id', contract.IMU_FRAME_ID, 'frame_id of imu/data and imu/rpy')
+        p.declare_bool('configure_device', True,
+                       'send GoToConfig, output configuration, GoToMeasurement on connect',
+                       read_only=True)
+        p.declare_bool('use_sample_time_fine', True,
+                       'de-jitter host stamps with the device SampleTimeFine')
+        p.declare_float('orientation_stddev_rad', 0.0035, 'orientation standard deviation',
+                        'rad', 0.0, 10.0)
+        p.declare_float('angular_velocity_stddev_rad_per_s', 0.002,
+                        'rate of turn standard deviation', 'rad/s', 0.0, 10.0)
+        p.declare_float('linear_acceleration_stddev_m_per_s2', 0.01,
+                        'acceleration standard deviation', 'm/s^2', 0.0, 100.0)
+        p.declare_float('read_timeout_s', 0.5,
+                        'no frame for this long while measuring = timeout and reconnect',
+                        's', 0.05, 60.0)
+        p.declare_float('configure_timeout_s', 2.0, 'time for each configuration step', 's',
+                        0.1, 30.0)
+        p.declare_float('reconnect_backoff_min_s', 0.2, 'first reconnection delay', 's',
+                        0.0, 60.0)
+        p.declare_float('reconnect_backoff_max_s', 5.0,
+                        'reconnection delay limit (the delay doubles per failure)', 's',
+                        0.0, 600.0)
+        p.declare_float('poll_period_s', 0.005, 'serial drain period', 's', 0.0005, 0.1,
+                        read_only=True)
+        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics period', 's', 0.1, 60.0,
+                        read_only=True)
+        p.add_check(lambda v: xbus.rate_error(v['rate_hz']))
+        p.add_check(lambda v: 'reconnect_backoff_min_s must not exceed reconnect_backoff_max_s'
+                    if v['reconnect_backoff_min_s'] > v['reconnect_backoff_max_s'] else None)
+        p.finish()
+
+        self._imu_pub = self.create_publisher(Imu, _IMU_TOPIC, qos_for(contract.IMU_DATA))
+        self._rpy_pub = self.create_publisher(Vector3Stamped, _RPY_TOPIC,
+                                              qos_for(contract.IMU_RPY))
+        self._diagnostics = DiagnosticsPublisher(self)
+        self._poll_timer = self.create_timer(p.values['poll_period_s'], self._poll)
+        self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
+                                             self.publish_diagnostics)
+
+    # -- parameters ------------------------------------------------------------------------
+    def _apply(self, values: Dict[str, object]) -> None:
+        old = getattr(self, '_applied', None)
+        self._applied = dict(values)
+        if self._estimator is None or old is None:
+            self._estimator = xbus.StampEstimator(values['baudrate'],
+                                                  values['use_sample_time_fine'])
+        self._estimator.use_sample_time_fine = values['use_sample_time_fine']
+        if old is not None and (old['rate_hz'], old['precision']) != (
+                values['rate_hz'], values['precision']):
+            self._reconfigure = True
+
+    def output_configuration(self) -> xbus.OutputConfiguration:
+        """Return the output configuration the driver asks the device for."""
+        v = self.params.values
+        return xbus.driver_output_configuration(v['rate_hz'],
+                                                xbus.PRECISION_NAMES[v['precision']])
+
+    # -- the session -----------------------------------------------------------------------
+    @property
+    def session(self) -> str:
+        """Return disconnected, configuring or measuring."""
+        return self._session
+
+    def _poll(self) -> None:
+        now = time.monotonic()
+        if self._port is None:
+            if now >= self._next_connect_s:
+                self._connect(now)
+            return
+        try:
+            data = self._port.read(max(1, self._port.in_waiting))
+        except _PORT_ERRORS as exc:
+            self._lost(f'read failed: {exc}', now)
+            return
+        receive_s = self.get_clock().now().nanoseconds * 1e-9
+        try:
+            if data:
+                for msg in self._parser.feed(data):
+                    self._on_message(msg, receive_s, now)
+                    if self._port is None:
+                        return
+            if self._reconfigure and self._session == 'measuring' \
+                    and self.params.values['configure_device']:
+                self._start_handshake(now)
+            if self._session == 'configuring':
+                self._send(self._handshake.poll(now), now)
+            elif now - self._last_frame_s > self.params.values['read_timeout_s']:
+                self.counters['read_timeouts'] += 1
+                self._lost(f'no data for {self.params.values["read_timeout_s"]} s', now)
+        except xbus.XbusError as exc:
+            self.counters['configuration_failures'] += 1
+            self._lost(f'configuration failed: {exc}', now)
+
+    def _connect(self, now: float) -> None:
+        v = self.params.values
+        try:
+            if self._given_port is not None:
+                port, self._given_port = self._given_port, None
+            else:
+                port = self._factory(v['port'], v['baudrate'])
+        except _PORT_ERRORS as exc:
+            self._schedule_retry(f'cannot open {v["port"]}: {exc}', now)
+            return
+        self._port = port
+        if self._sessions:
+            self.counters['reconnects'] += 1
+            self.get_logger().info(f'reconnected to {v["port"]}')
+        self._sessions += 1
+        self._parser.reset()
+        self._estimator.reset()
+        self._last_counter = None
+        self._last_frame_s = now
+        if v['configure_device']:
+            self._start_handshake(now)
+        else:
+            self._session = 'measuring'
+
+    def _start_handshake(self, now: float) -> None:
+        self._reconfigure = False
+        self._handshake = xbus.Handshake(self.output_configuration(), resend_s=0.1,
+                                         step_timeout_s=self.params.values[
+                                             'configure_timeout_s'])
+        self._session = 'configuring'
+        self._send(self._handshake.start(now), now)
+
+    def _send(self, data: bytes, now: float) -> None:
+        if not data or self._port is None:
+            return
+        try:
+            self._port.write(data)
+        except _PORT_ERRORS as exc:
+            self._lost(f'write failed: {exc}', now)
+
+    def _schedule_retry(self, reason: str, now: float) -> None:
+        v = self.params.values
+        self._backoff_s = min(v['reconnect_backoff_max_s'],
+                              max(v['reconnect_backoff_min_s'], 2.0 * self._backoff_s))
+        self._next_connect_s = now + self._backoff_s
+        self.last_error = reason
+        self.get_logger().warning(f'{reason}; retrying in {self._backoff_s:.2f} s',
+                                  throttle_duration_sec=5.0)
+
+    def _lost(self, reason: str, now: float) -> None:
+        port, self._port = self._port, None
+        self._session = 'disconnected'
+        self.orientation_valid = False
+        if port is not None:
+            try:
+                port.close()
+            except _PORT_ERRORS:
+                pass
+        self._schedule_retry(reason, now)
+
+    def _on_message(self, msg: xbus.Message, receive_s: float, now: float) -> None:
+        if msg.mid == xbus.MID_ERROR:
+            code = msg.payload[0] if msg.payload else 0
+            self.counters['device_errors'] += 1
+            self.last_device_error = f'0x{code:02X} {xbus.error_name(code)}'
+            self.get_logger().warning(f'device error {self.last_device_error}',
+                                      throttle_duration_sec=5.0)
+        if self._session == 'configuring':
+            self._send(self._handshake.handle(msg, now), now)
+            if self._handshake.done:
+                self._configured(now)
+            return
+        if msg.mid == xbus.MID_MTDATA2:
+            self._last_frame_s = now
+            self._publish(msg, receive_s)
+        elif msg.mid == xbus.MID_WAKEUP and self.params.values['configure_device']:
+            self.get_logger().warning('device restarted (WakeUp): reconfiguring')
+            self._start_handshake(now)
+
+    def _configured(self, now: float) -> None:
+        hs = self._handshake
+        self._session = 'measuring'
+        self._last_frame_s = now
+        self._backoff_s = 0.0
+        self._last_counter = None
+        if hs.device_id is not None:
+            self.device_id = hs.device_id
+        if hs.firmware is not None:
+            self.firmware = hs.firmware
+        self.get_logger().info(
+            f'MTi device 0x{self.device_id or 0:08X}, firmware {self.firmware}, '
+            f'streaming at {self.params.values["rate_hz"]} Hz')
+
+    # -- data ------------------------------------------------------------------------------
+    def _publish(self, msg: xbus.Message, receive_s: float) -> None:
+        v = self.params.values
+        try:
+            packet = xbus.decode_mtdata2(msg.payload)
+            quaternion = packet.orientation_enu()
+        except xbus.XbusError as exc:
+            self.counters['decode_errors'] += 1
+            self.get_logger().warning(f'bad MTData2: {exc}', throttle_duration_sec=5.0)
+            return
+        self._count_gap(packet.packet_counter)
+        # The last byte we read arrived at receive_s; this frame ended earlier on the wire.
+        trailing = self._parser.bytes_in - msg.end
+        end_s = receive_s - xbus.wire_time_s(trailing, v['baudrate'])
+        stamp_s = self._estimator.stamp(end_s, msg.size, packet.sample_time_fine)
+        valid = quaternion is not None and packet.orientation_valid
+        if quaternion is not None and not valid:
+            self.counters['invalid_orientation'] += 1
+        self.orientation_valid = valid
+        rates = _finite_or_none(packet.rate_of_turn_rad_per_s)
+        accel = _finite_or_none(packet.acceleration_m_per_s2)
+        try:
+            imu = build_imu(stamp_s, quaternion if valid else None, rates, accel,
+                            frame_id=v['frame_id'],
+                            orientation_stddev_rad=v['orientation_stddev_rad'],
+                            angular_velocity_stddev_rad_per_s=v[
+                                'angular_velocity_stddev_rad_per_s'],
+                            linear_acceleration_stddev_m_per_s2=v[
+                                'linear_acceleration_stddev_m_per_s2'])
+        except ContractError as exc:
+            self.counters['decode_errors'] += 1
+            self.get_logger().warning(f'cannot stamp sample: {exc}', throttle_duration_sec=5.0)
+            return
+        self._imu_pub.publish(imu)
+        self.counters['imu_published'] += 1
+        if valid:
+            roll, pitch, yaw = quaternion_to_rpy(*quaternion)
+            self._rpy_pub.publish(build_rpy(imu.header.stamp, roll, pitch, yaw, v['frame_id']))
+
+    def _count_gap(self, counter: Optional[int]) -> None:
+        if counter is None:
+            return
+        if self._last_counter is not None:
+            missing = (counter - self._last_counter - 1) & 0xFFFF
+            if missing:
+                self.counters['packet_gaps'] += 1
+                self.counters['packets_lost'] += missing
+        self._last_counter = counter
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def diagnostics_values(self) -> Dict[str, object]:
+        """Return the key/values this node publishes in /diagnostics."""
+        v = self.params.values
+        now = time.monotonic()
+        start, count = self._rate_window
+        if now > start:
+            self.measured_rate_hz = (self.counters['imu_published'] - count) / (now - start)
+        self._rate_window = (now, self.counters['imu_published'])
+        values = dict(
+            session=self._session, port=v['port'], baudrate=v['baudrate'],
+            device_id='' if self.device_id is None else f'0x{self.device_id:08X}',
+            firmware=self.firmware or '', rate_hz=v['rate_hz'],
+            measured_rate_hz=f'{self.measured_rate_hz:.1f}',
+            orientation_valid=self.orientation_valid, frames=self._parser.frames,
+            checksum_failures=self._parser.checksum_failures, resyncs=self._parser.resyncs)
+        values.update(self.counters)
+        values.update(last_device_error=self.last_device_error, last_error=self.last_error)
+        return values
+
+    def publish_diagnostics(self) -> None:
+        """Publish one DiagnosticStatus on /diagnostics."""
+        values = self.diagnostics_values()
+        if self._session == 'disconnected':
+            level, message = 'ERROR', f'disconnected: {self.last_error}'
+        elif self._session == 'configuring':
+            level, message = 'WARN', 'configuring the device'
+        elif not self.orientation_valid:
+            level, message = 'WARN', 'orientation not valid (status bit 1 clear)'
+        else:
+            level, message = 'OK', 'streaming'
+        hardware = values['device_id'] or self.params.values['port']
+        self._diagnostics.publish([build_diagnostic_status(
+            f'{self.get_name()}: MTi-300 IMU', level, message, values, hardware_id=hardware)])
+
+    def destroy_node(self) -> None:
+        """Close the port, then destroy the node."""
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except _PORT_ERRORS:
+                pass
+        super().destroy_node()
+
+
+def _finite_or_none(values):
+    if values is None or not all(math.isfinite(x) for x in values):
+        return None
+    return values
+
+
+def main(args=None) -> int:
+    """Run the mti300_driver node."""
+    return run_node(Mti300DriverNode, args=args)
+
+
+if __name__ == '__main__':
+    main()
