@@ -1,0 +1,13 @@
+# impedance_controller: the paper's impedance baseline, one node per leg
+# (ros2 run bitnaza_posture impedance_controller --ros-args -r __ns:=/leg_3 -p leg:=3
+#  --params-file config/impedance_controller.yaml); docs/impedance_controller.md.
+/**:
+  ros__parameters:
+    impedance.m: 114.0            # [N s^2/mm]: the filter maps N to the output unit
+    impedance.c: 62.5             # [N s/mm]
+    impedance.k: 109.0            # [N/mm]
+    output_unit_m: 0.001          # filter output in millimetres
+    position_gain_per_s: 10.0
+    max_velocity_m_per_s: 0.28    # k_p * U_hat / K of the funnel set
+    watchdog_timeout_s: 0.1
+    force_reference: planner      # planner (/legs/force_desired) | static (m*g/6)
