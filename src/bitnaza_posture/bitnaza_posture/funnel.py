@@ -79,7 +79,8 @@ def funnel_ratio(error_n: float, psi_n: float) -> float:
     """
     denominator = psi_n - abs(error_n)
     if denominator <= 0.0:
-        return sign(error_n) * math.inf
+        # sgn(0) * inf would be NaN.
+        return sign(error_n) * math.inf if error_n != 0.0 else 0.0
     return error_n / denominator
 
 

@@ -1,0 +1,282 @@
+"""The funnel controller core: the law, the errata, the Theorem 1 / 2 numbers (no ROS)."""
+import math
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import build_funnel_state, parse_funnel_state
+from bitnaza_posture.funnel import (event_threshold_error_n, feasibility, funnel_boundary,
+                                    funnel_ratio, FunnelController, FunnelParameters,
+                                    FunnelStep, lipschitz_psi, make_parameters, omega,
+                                    PAPER_FUNNEL_SETS, saturate, sign)
+
+P = FunnelParameters()          # [750, 7.20, 250], rho5 0.2, varrho 0.4, U-hat 2
+
+
+def _converged(params=P, t_s=10.0):
+    """Return a controller whose last event was 10 s ago (psi = xi)."""
+    ctrl = FunnelController(params)
+    ctrl.reset(0.0, 1000.0, 1000.0)
+    return ctrl, t_s
+
+
+# -- saturation, sign, boundary ----------------------------------------------------------
+def test_saturate_any_input():
+    assert saturate(math.inf, 2.0) == 2.0
+    assert saturate(-math.inf, 2.0) == -2.0
+    assert saturate(math.nan, 2.0) == 0.0
+    assert saturate(1.5, 2.0) == 1.5
+    assert saturate(-7.0, 2.0) == -2.0
+    assert sign(0.0) == 0.0 and sign(-0.0) == 0.0 and sign(math.nan) == 0.0
+    assert sign(3.0) == 1.0 and sign(-1e-12) == -1.0
+
+
+def test_funnel_ratio_zero_and_negative_denominator_saturate_toward_the_error():
+    assert funnel_ratio(250.0, 250.0) == math.inf          # zero denominator
+    assert funnel_ratio(-300.0, 250.0) == -math.inf        # negative denominator
+    assert funnel_ratio(0.0, 0.0) == 0.0
+    assert saturate(funnel_ratio(250.0, 250.0), 2.0) == 2.0
+    assert saturate(funnel_ratio(-300.0, 250.0), 2.0) == -2.0
+    assert funnel_ratio(100.0, 300.0) == pytest.approx(0.5)
+
+
+def test_funnel_boundary():
+    assert funnel_boundary(0.0, P) == 1000.0
+    assert funnel_boundary(-1.0, P) == 1000.0
+    assert funnel_boundary(1.0, P) == pytest.approx(750.0 * math.exp(-7.2) + 250.0)
+    assert funnel_boundary(math.inf, P) == 250.0
+
+
+# -- the sign (erratum 1) ----------------------------------------------------------------
+def test_positive_error_raises_the_force():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 900.0, 800.0)
+    step = ctrl.step(0.0, 900.0, 800.0)          # e = +100 N: the force must go up
+    assert step.error_n == 100.0
+    assert step.u == pytest.approx(100.0 / 900.0)
+    assert step.velocity_command_m_per_s == pytest.approx(100.0 / 900.0 * 5000.0 / 36000.0)
+    printed = FunnelController(P, law_sign=-1.0)
+    printed.reset(0.0, 900.0, 800.0)
+    assert printed.step(0.0, 900.0, 800.0).u == pytest.approx(-100.0 / 900.0)
+
+
+# -- odd symmetry (erratum 3) ------------------------------------------------------------
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(1e-4, 0.2), st.floats(0.0, 1200.0)), min_size=1,
+                max_size=40))
+def test_odd_symmetry_and_identical_event_times(ticks):
+    plus, minus = FunnelController(P), FunnelController(P)
+    plus.reset(0.0, 0.0, 0.0)
+    minus.reset(0.0, 0.0, 0.0)
+    t = 0.0
+    for dt, e in ticks:
+        t += dt
+        a = plus.step(t, e, 0.0)
+        b = minus.step(t, -e, 0.0)
+        assert b.u == -a.u
+        assert b.event == a.event and b.event_time_s == a.event_time_s
+        assert b.violation == a.violation and b.u_bar == a.u_bar
+        assert abs(a.u) <= P.u_max
+
+
+def test_negative_error_does_not_trigger_every_tick():
+    """The printed min{U_k, U-hat} is negative for e < 0 and would fire every tick."""
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 0.0, 0.0)
+    events = [ctrl.step(0.001 * i, -20.0, 0.0).event for i in range(1, 200)]
+    assert not any(events)
+    assert ctrl.step(0.2, -20.0, 0.0).u_bar == pytest.approx(0.8)
+
+
+# -- breach guard (erratum 4) ------------------------------------------------------------
+def test_breach_inside_psi0_forces_an_event_and_uses_psi0():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 0.0, 0.0)
+    psi = funnel_boundary(0.5, P)                 # 270.5 N
+    step = ctrl.step(0.5, 400.0, 0.0)             # psi(0.5) <= |e| < psi(0)
+    assert 400.0 >= psi
+    assert step.event and step.breach and not step.violation
+    assert step.funnel_n == 1000.0 and step.event_time_s == 0.5
+    assert step.u == pytest.approx(400.0 / 600.0) and step.u > 0.0
+    assert ctrl.counters.breaches == 1 and ctrl.counters.events == 1
+
+
+def test_violation_outside_psi0_applies_full_input_every_tick():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 0.0, 0.0)
+    for i, t in enumerate((0.01, 0.02, 0.03)):
+        step = ctrl.step(t, -1500.0, 0.0)
+        assert step.violation and step.breach and step.event
+        assert step.u == -P.u_max
+        assert step.u_k == -P.u_max and step.u_bar == P.u_max
+        assert step.event_time_s == t
+        assert all(math.isfinite(v) for v in step.as_record().values())
+    assert ctrl.counters.violations == 3
+    step = ctrl.step(0.04, -1000.0, 0.0)          # |e| = psi(0) exactly: still a violation
+    assert step.violation and step.u == -P.u_max
+
+
+def test_at_most_one_event_per_tick():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 0.0, 0.0)
+    first = ctrl.step(1.0, 120.0, 0.0)            # converged funnel, 120 N > threshold
+    assert first.event and not first.breach
+    again = ctrl.step(1.0, 120.0, 0.0)            # same stamp: tau = 0, U_k = U_s
+    assert not again.event
+    assert again.u_k == again.u_s
+
+
+# -- non-finite inputs (erratum 9) -------------------------------------------------------
+@pytest.mark.parametrize('bad', [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize('position', [0, 1, 2])
+def test_non_finite_input_holds_zero_output(bad, position):
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 700.0, 690.0)
+    args = [0.01, 700.0, 690.0]
+    args[position] = bad
+    step = ctrl.step(*args)
+    assert not step.input_valid
+    assert step.u == 0.0 and step.velocity_command_m_per_s == 0.0
+    assert all(math.isfinite(v) for v in step.as_record().values())
+    assert ctrl.counters.invalid_inputs == 1
+    assert ctrl.step(0.02, 700.0, 690.0).input_valid
+
+
+# -- reset (erratum 8) and parameters ----------------------------------------------------
+def test_reset_semantics():
+    ctrl = FunnelController(P)
+    assert ctrl.event_time_s is None
+    assert ctrl.reset(3.0, 712.86, 700.0) is True
+    assert ctrl.event_time_s == 3.0
+    assert ctrl.initial_error_n == pytest.approx(12.86)
+    step = ctrl.step(3.0, 712.86, 700.0)
+    assert step.funnel_n == 1000.0 and not step.event
+    ctrl.step(3.5, 800.0, 700.0)
+    assert ctrl.reset(4.0, 0.0, 1500.0) is False  # |e(0)| >= psi(0): the paper's x0 = 0 case
+    assert ctrl.event_time_s == 4.0 and ctrl.counters.resets == 2
+    assert ctrl.reset(math.nan, 0.0, 0.0) is False and ctrl.event_time_s == 4.0
+
+
+def test_step_before_reset_resets_at_the_first_sample():
+    ctrl = FunnelController(P)
+    step = ctrl.step(5.0, 750.0, 700.0)
+    assert ctrl.event_time_s == 5.0 and step.funnel_n == 1000.0 and not step.event
+
+
+def test_set_parameters_keeps_event_time_and_rejects_invalid():
+    ctrl = FunnelController(P)
+    ctrl.reset(2.0, 0.0, 0.0)
+    ctrl.step(2.1, 10.0, 0.0)
+    ctrl.set_parameters(make_parameters(750.0, 5.0, 250.0))
+    step = ctrl.step(2.3, 10.0, 0.0)
+    assert step.event_time_s == 2.0
+    assert step.funnel_n == pytest.approx(750.0 * math.exp(-5.0 * 0.3) + 250.0)
+    with pytest.raises(ValueError, match='rho5'):
+        ctrl.set_parameters(FunnelParameters(rho5=1.0))
+    assert ctrl.params.b_per_s == 5.0
+
+
+def test_validate_reasons():
+    assert FunnelParameters().validate() == []
+    reasons = FunnelParameters(a_n=0.0, b_per_s=-1.0, xi_n=math.nan, u_max=0.0, rho5=0.0,
+                               varrho=1.0).validate()
+    assert len(reasons) == 6
+    assert any('a_n' in r for r in reasons) and any('varrho' in r for r in reasons)
+
+
+# -- event threshold (erratum 7) ---------------------------------------------------------
+def _threshold_closed_form(a, xi, c=0.16):
+    """|e| where x a / ((xi - x)(a + xi - x)) = rho5 varrho U-hat (U-bar on its floor)."""
+    psi0 = a + xi
+    bq = c * (xi + psi0) + a
+    return (bq - math.sqrt(bq * bq - 4.0 * c * c * xi * psi0)) / (2.0 * c)
+
+
+def test_event_threshold_numbers():
+    assert event_threshold_error_n(P) == pytest.approx(42.41, abs=0.01)
+    assert event_threshold_error_n(P) == pytest.approx(_threshold_closed_form(750.0, 250.0))
+    p3 = make_parameters(600.0, 7.2, 400.0)
+    assert event_threshold_error_n(p3) == pytest.approx(78.87, abs=0.01)
+    assert 0.16 < event_threshold_error_n(P) / 250.0 < 0.18
+    assert 0.19 < event_threshold_error_n(p3) / 400.0 < 0.21
+    assert event_threshold_error_n(P, 0.0) == 1000.0
+    assert event_threshold_error_n(P, 0.05) > event_threshold_error_n(P)
+
+
+@pytest.mark.parametrize('sgn', [1.0, -1.0])
+def test_controller_fires_at_the_event_threshold(sgn):
+    threshold = event_threshold_error_n(P)
+    below, t = _converged()
+    assert not below.step(t, sgn * (threshold - 0.05), 0.0).event
+    above, t = _converged()
+    step = above.step(t, sgn * (threshold + 0.05), 0.0)
+    assert step.event and not step.breach and step.funnel_n == 1000.0
+
+
+# -- Theorem 1 / 2 numbers (errata 2 and 6) ----------------------------------------------
+def test_lipschitz_and_omega():
+    assert lipschitz_psi(P) == pytest.approx(5400.0)
+    assert omega(P) == pytest.approx(7400.0)
+    assert omega(FunnelParameters(disturbance_rate_bound_n_per_s=500.0)) == 7900.0
+    assert lipschitz_psi(make_parameters(750.0, 1.25, 250.0)) == 937.5
+
+
+@pytest.mark.parametrize('funnel, varpi, delta_s, rho5_bound', [
+    ((750.0, 7.20, 250.0), 1e6 / 14800.0, 1.45072e-4, 0.26),
+    ((750.0, 1.25, 250.0), 125.0, 2500.0 / 820312.5, 0.70625),
+    ((600.0, 7.20, 400.0), 1.6e6 / 12640.0, 6.7945e-4, 0.368),
+])
+def test_feasibility_numbers_of_the_paper_sets(funnel, varpi, delta_s, rho5_bound):
+    report = feasibility(make_parameters(*funnel))
+    assert report.feasible and report.reasons == []
+    assert report.varpi_n == pytest.approx(varpi)
+    assert report.delta_s == pytest.approx(delta_s, rel=1e-4)
+    assert report.rho5_bound == pytest.approx(rho5_bound)
+    assert report.max_force_rate_n_per_s == 10000.0
+    assert report.varrho_u_max == pytest.approx(0.8)
+    assert 'feasible' in report.summary()
+
+
+def test_delta_by_hand():
+    # delta = rho5 varrho U varpi^2 / (a b (a + xi - varpi)), seconds.
+    varpi = 5000.0 * 0.8 * 250.0 / (2.0 * 7400.0)
+    hand = 0.2 * 0.4 * 2.0 * varpi ** 2 / (750.0 * 7.2 * (1000.0 - varpi))
+    assert feasibility(P).delta_s == pytest.approx(hand)
+    report = feasibility(P, initial_error_n=-950.0)     # varpi limited by psi0 - |e(0)|
+    assert report.varpi_n == pytest.approx(50.0)
+    assert report.delta_s == pytest.approx(0.16 * 2500.0 / (5400.0 * 950.0))
+
+
+@pytest.mark.parametrize('params, word', [
+    (FunnelParameters(rho5=0.3), 'rho5'),
+    (FunnelParameters(u_max=1.0, varrho=0.4), 'Omega'),
+    (FunnelParameters(varrho=0.6), 'varrho*Umax'),
+    (FunnelParameters(force_rate_bound_n_per_s=5000.0), 'Omega'),
+    (FunnelParameters(a_n=-1.0), 'a_n'),
+])
+def test_infeasible_sets_give_reasons(params, word):
+    report = feasibility(params)
+    assert not report.feasible
+    assert any(word in r for r in report.reasons), report.reasons
+
+
+def test_initial_error_outside_psi0_is_infeasible():
+    report = feasibility(P, initial_error_n=712.86 + 300.0)
+    assert not report.feasible and any('e(0)' in r for r in report.reasons)
+
+
+def test_all_paper_sets_feasible_with_default_plant():
+    assert all(feasibility(make_parameters(*s)).feasible for s in PAPER_FUNNEL_SETS)
+
+
+# -- the record ----------------------------------------------------------------------------
+def test_step_record_matches_contract():
+    names = {f for f in FunnelStep.__dataclass_fields__}
+    assert set(contract.FUNNEL_STATE_NAMES) <= names
+    ctrl = FunnelController(P)
+    record = ctrl.step(1.0, 800.0, 700.0).as_record()
+    assert list(record) == list(contract.FUNNEL_STATE_NAMES)
+    parsed = parse_funnel_state(build_funnel_state(record))
+    assert parsed['error_n'] == 100.0 and parsed['funnel_n'] == 1000.0
+    assert parsed['event'] == 0.0 and parsed['violation'] == 0.0
