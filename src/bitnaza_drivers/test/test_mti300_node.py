@@ -1,0 +1,235 @@
+"""The driver node against the MTi-300 emulator on a real pty, launch-free."""
+import math
+import os
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+import yaml
+
+from bitnaza_drivers import xbus
+from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
+from bitnaza_drivers.mti300_node import Mti300DriverNode
+from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
+from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.qos import DIAGNOSTICS_QOS, SENSOR_QOS
+from bitnaza_msgs_py.testing import wait_for
+
+pytestmark = pytest.mark.ros
+
+
+class Rig:
+    """Emulator + driver + probe node on one executor."""
+
+    def __init__(self, context, emulator, **params):
+        self.emulator = emulator.start()
+        overrides = [Parameter('port', value=emulator.link_path),
+                     Parameter('reconnect_backoff_min_s', value=0.1),
+                     Parameter('reconnect_backoff_max_s', value=0.5)]
+        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        self.node = Mti300DriverNode(context=context, parameter_overrides=overrides)
+        self.probe = rclpy.create_node('probe', context=context)
+        self.imu, self.rpy, self.diag = [], [], []
+        self.probe.create_subscription(
+            Imu, '/imu/data', lambda m: self.imu.append((time.monotonic(), m)), SENSOR_QOS)
+        self.probe.create_subscription(Vector3Stamped, '/imu/rpy', self.rpy.append,
+                                       SENSOR_QOS)
+        self.probe.create_subscription(DiagnosticArray, '/diagnostics', self.diag.append,
+                                       DIAGNOSTICS_QOS)
+        self.executor = make_executor('events', context=context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.probe)
+
+    def wait(self, predicate, timeout_s=10.0):
+        return wait_for(self.executor, predicate, timeout_s)
+
+    def spin_for(self, duration_s):
+        wait_for(self.executor, lambda: False, duration_s)
+
+    def last_status(self) -> DiagnosticStatus:
+        return self.diag[-1].status[0]
+
+    def last_values(self):
+        return {kv.key: kv.value for kv in self.last_status().values}
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.probe.destroy_node()
+        self.emulator.stop()
+
+
+@pytest.fixture
+def rig_factory(ros_context):
+    rigs = []
+
+    def make(emulator=None, **params):
+        rig = Rig(ros_context, emulator or Mti300Emulator(), **params)
+        rigs.append(rig)
+        return rig
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+def test_configures_and_publishes_orientation_at_20_hz(rig_factory):
+    rig = rig_factory(Mti300Emulator(state=ImuState(
+        roll_rad=0.1, pitch_rad=-0.2, yaw_rad=0.5, rate_of_turn_rad_per_s=(0.01, 0.02, 0.03),
+        acceleration_m_per_s2=(0.1, -0.2, 9.8))))
+    assert rig.wait(lambda: len(rig.imu) >= 3), 'no imu/data'
+    assert rig.node.session == 'measuring'
+    # The emulator was streaming at 100 Hz; the driver reconfigured it to 20 Hz.
+    assert rig.emulator.rate_hz == 20
+    assert rig.emulator.received[:5] == [0x30, 0x00, 0x12, 0xC0, 0x10]
+    start = len(rig.imu)
+    t0 = time.monotonic()
+    rig.spin_for(2.0)
+    rate_hz = (len(rig.imu) - start) / (time.monotonic() - t0)
+    assert 15.0 <= rate_hz <= 25.0
+    msg = rig.imu[-1][1]
+    sample = parse_imu(msg)
+    assert sample.orientation_valid
+    assert (sample.roll_rad, sample.pitch_rad, sample.yaw_rad) == pytest.approx(
+        (0.1, -0.2, 0.5), abs=1e-5)
+    assert sample.angular_velocity_rad_per_s == pytest.approx((0.01, 0.02, 0.03), abs=1e-6)
+    assert sample.linear_acceleration_m_per_s2 == pytest.approx((0.1, -0.2, 9.8), abs=1e-5)
+    assert msg.header.frame_id == 'imu_link'
+    assert msg.orientation_covariance[0] == pytest.approx(0.0035 ** 2)
+    assert msg.angular_velocity_covariance[4] == pytest.approx(0.002 ** 2)
+    assert msg.linear_acceleration_covariance[8] == pytest.approx(0.01 ** 2)
+    assert abs(seconds_from_time(msg.header.stamp) - time.time()) < 2.0
+    assert rig.wait(lambda: rig.rpy and rig.diag)
+    assert (rig.rpy[-1].vector.x, rig.rpy[-1].vector.y) == pytest.approx((0.1, -0.2), abs=1e-5)
+    assert rig.wait(lambda: rig.last_values().get('session') == 'measuring')
+    values = rig.last_values()
+    assert values['device_id'] == '0x03701234' and values['firmware'] == '1.8.2'
+    assert rig.last_status().level == DiagnosticStatus.OK
+    assert values['packet_gaps'] == '0' and values['checksum_failures'] == '0'
+
+
+def test_invalid_orientation_is_marked_absent(rig_factory):
+    rig = rig_factory(Mti300Emulator(state=ImuState(roll_rad=0.3, status_word=0x1)))
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    msg = rig.imu[-1][1]
+    assert msg.orientation_covariance[0] == -1.0
+    assert msg.angular_velocity_covariance[0] >= 0.0
+    assert rig.rpy == []
+    assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.WARN)
+    assert 'orientation' in rig.last_status().message
+    rig.emulator.set_state(status_word=0x3)
+    assert rig.wait(lambda: rig.imu[-1][1].orientation_covariance[0] > 0.0, 5.0)
+    assert parse_imu(rig.imu[-1][1]).roll_rad == pytest.approx(0.3, abs=1e-5)
+
+
+def test_unplug_and_replug_recovers(rig_factory):
+    rig = rig_factory()
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    rig.emulator.unplug()
+    assert rig.wait(lambda: rig.node.session == 'disconnected', 5.0)
+    assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.ERROR,
+                    5.0)
+    rig.spin_for(0.5)                       # a few failed re-opens with back-off
+    count = len(rig.imu)
+    rig.emulator.replug()
+    assert rig.wait(lambda: len(rig.imu) >= count + 5, 10.0), 'messages did not resume'
+    assert rig.wait(lambda: int(rig.last_values().get('reconnects', 0)) >= 1
+                    and rig.last_status().level == DiagnosticStatus.OK, 5.0)
+    assert rig.emulator.rate_hz == 20        # reconfigured after the replug
+
+
+def test_garbage_corrupt_checksums_and_gaps_are_counted(rig_factory):
+    rig = rig_factory(Mti300Emulator(state=ImuState(pitch_rad=0.25)), rate_hz=50)
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    rig.emulator.inject_garbage(300)
+    rig.emulator.inject_garbage(bytes.fromhex('FA FF 36 05 FA FA'))
+    rig.emulator.corrupt_checksums(4)
+    rig.spin_for(0.3)
+    rig.emulator.skip_packets(7)
+    rig.spin_for(0.3)
+    count = len(rig.imu)
+    assert rig.wait(lambda: len(rig.imu) >= count + 10)
+
+    def counted():
+        v = rig.last_values() if rig.diag else {}
+        return (int(v.get('checksum_failures', 0)) >= 4 and int(v.get('resyncs', 0)) >= 300
+                and int(v.get('packet_gaps', 0)) >= 1 and int(v.get('packets_lost', 0)) >= 7)
+    assert rig.wait(counted, 5.0), rig.last_values()
+    assert rig.node.session == 'measuring'
+    assert parse_imu(rig.imu[-1][1]).pitch_rad == pytest.approx(0.25, abs=1e-5)
+
+
+@pytest.mark.parametrize('precision, frame', [(xbus.FP1632, xbus.FRAME_NED),
+                                              (xbus.FP1220, xbus.FRAME_NWU)])
+def test_other_precisions_and_frames_from_the_device(rig_factory, precision, frame):
+    # The emulator ignores the requested format (as a misconfigured device would).
+    rig = rig_factory(Mti300Emulator(state=ImuState(roll_rad=-0.4, pitch_rad=0.15,
+                                                    yaw_rad=2.0),
+                                     precision=precision, frame=frame))
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    sample = parse_imu(rig.imu[-1][1])
+    assert (sample.roll_rad, sample.pitch_rad, sample.yaw_rad) == pytest.approx(
+        (-0.4, 0.15, 2.0), abs=1e-5)
+
+
+def test_rate_parameter_validation_and_live_change(rig_factory):
+    rig = rig_factory()
+    assert rig.wait(lambda: len(rig.imu) >= 2)
+    (result,) = rig.node.set_parameters([Parameter('rate_hz', value=30)])
+    assert not result.successful and 'divisor of 400' in result.reason
+    (result,) = rig.node.set_parameters([Parameter('rate_hz', value=50)])
+    assert result.successful
+    assert rig.wait(lambda: rig.emulator.rate_hz == 50 and rig.node.session == 'measuring')
+    start = len(rig.imu)
+    t0 = time.monotonic()
+    rig.spin_for(1.0)
+    assert 35.0 <= (len(rig.imu) - start) / (time.monotonic() - t0) <= 65.0
+
+
+def test_without_configuration_it_reads_the_stored_output(rig_factory):
+    rig = rig_factory(Mti300Emulator(state=ImuState(roll_rad=0.05)), configure_device=False)
+    assert rig.wait(lambda: len(rig.imu) >= 10)
+    assert rig.emulator.received == []
+    assert rig.emulator.rate_hz == 100
+    assert parse_imu(rig.imu[-1][1]).roll_rad == pytest.approx(0.05, abs=1e-5)
+
+
+def test_read_timeout_reconnects(rig_factory):
+    emulator = Mti300Emulator()
+    rig = rig_factory(emulator, read_timeout_s=0.3)
+    assert rig.wait(lambda: len(rig.imu) >= 2)
+    emulator.start_in_measurement = False
+    emulator.measuring = False                # the device goes quiet, the pty stays
+    assert rig.wait(lambda: rig.node.counters['read_timeouts'] >= 1, 5.0)
+    assert rig.wait(lambda: rig.node.counters['reconnects'] >= 1, 5.0)
+    count = len(rig.imu)
+    assert rig.wait(lambda: len(rig.imu) > count, 5.0)    # reconfigured: streams again
+
+
+def test_bad_start_up_rate_is_refused(ros_context):
+    with pytest.raises(ValueError, match='divisor'):
+        Mti300DriverNode(context=ros_context,
+                         parameter_overrides=[Parameter('rate_hz', value=7)])
+
+
+def test_config_file_keys_are_declared(ros_context, config_dir):
+    with open(os.path.join(config_dir, 'mti300_driver.yaml')) as f:
+        params = yaml.safe_load(f)['mti300_driver']['ros__parameters']
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
+    node = Mti300DriverNode(context=ros_context, parameter_overrides=overrides,
+                            port_factory=_no_port)
+    try:
+        for key, value in params.items():
+            assert node.has_parameter(key), key
+            got = node.get_parameter(key).value
+            assert got == value or (isinstance(value, float) and math.isclose(got, value))
+        assert node.get_parameter('rate_hz').value == 20
+    finally:
+        node.destroy_node()
+
+
+def _no_port(path, baudrate):
+    raise OSError('no port in this test')
