@@ -224,7 +224,7 @@ class FeasibilityReport:
     psi0_n: float
 
     def summary(self) -> str:
-        """Return a one-line human summary (for logs and diagnostics)."""
+        """Return the report in one line, for logs and diagnostics."""
         verdict = 'feasible' if self.feasible else 'INFEASIBLE: ' + '; '.join(self.reasons)
         return (f'{verdict}; Omega = {self.omega_n_per_s:.1f} N/s, kp*Umax = '
                 f'{self.max_force_rate_n_per_s:.1f} N/s, rho5 < {self.rho5_bound:.4f}, '

@@ -1,0 +1,273 @@
+"""FunnelControllerNode in one process: probe topics, parameter services, watchdog, YAML."""
+import math
+import os
+import time
+
+import pytest
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import (build_leg_forces, parse_funnel_state,
+                                      seconds_from_time)
+from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_msgs_py.testing import wait_for, wait_for_matched
+from bitnaza_posture.funnel_controller_node import FunnelControllerNode
+
+pytestmark = pytest.mark.ros
+
+LEG = 3
+KP_OVER_K = 5000.0 / 36000.0
+
+
+class Harness:
+    """The node under test, a probe node and one executor."""
+
+    def __init__(self, context, overrides=(), cli_args=None, executor='single'):
+        params = [Parameter('leg', value=LEG)] + [Parameter(k, value=v) for k, v in overrides]
+        kwargs = dict(context=context, namespace=f'/leg_{LEG}', parameter_overrides=params)
+        if cli_args:
+            kwargs['cli_args'] = cli_args
+        self.node = FunnelControllerNode(**kwargs)
+        self.probe = rclpy.create_node('funnel_probe', context=context)
+        self.executor = make_executor(executor, context=context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.probe)
+        self.commands, self.states, self.diagnostics = [], [], []
+        p = self.probe
+        self.force_pub = p.create_publisher(JointState, contract.LEGS_FORCE.name,
+                                            qos_for(contract.LEGS_FORCE))
+        self.desired_pub = p.create_publisher(JointState, contract.LEGS_FORCE_DESIRED.name,
+                                              qos_for(contract.LEGS_FORCE_DESIRED))
+        subs = [
+            p.create_subscription(JointState, contract.cylinder_command_topic(LEG),
+                                  self.commands.append, qos_for(contract.CYLINDER_COMMAND)),
+            p.create_subscription(Float64MultiArray, contract.funnel_state_topic(LEG),
+                                  self.states.append, qos_for(contract.FUNNEL_STATE)),
+            p.create_subscription(DiagnosticArray, contract.DIAGNOSTICS.name,
+                                  self.diagnostics.append, qos_for(contract.DIAGNOSTICS)),
+        ]
+        assert wait_for_matched(self.executor, [self.force_pub, self.desired_pub, *subs], 10.0)
+        self.client = p.create_client(SetParameters, f'/leg_{LEG}/funnel_controller/'
+                                      'set_parameters')
+        assert self.client.wait_for_service(timeout_sec=10.0)
+
+    def now(self):
+        return self.node.get_clock().now()
+
+    def send_desired(self, desired_n):
+        forces = [700.0] * 6
+        forces[LEG - 1] = desired_n
+        self.desired_pub.publish(build_leg_forces(self.now().to_msg(), forces))
+        assert wait_for(self.executor, lambda: self.node.desired_force_n == desired_n, 5.0)
+
+    def send_force(self, force_n, stamp=None, others=700.0):
+        """Publish one force sample; return the command answering it (or fail)."""
+        forces = [others] * 6
+        forces[LEG - 1] = force_n
+        stamp = stamp if stamp is not None else self.now().to_msg()
+        count = len(self.commands)
+        self.force_pub.publish(build_leg_forces(stamp, forces))
+        assert wait_for(self.executor, lambda: any(
+            c.header.stamp == stamp for c in self.commands[count:]), 5.0), 'no command'
+        return next(c for c in self.commands[count:] if c.header.stamp == stamp)
+
+    def set(self, name, value):
+        request = SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()])
+        future = self.client.call_async(request)
+        assert wait_for(self.executor, future.done, 10.0), 'parameter service did not answer'
+        return future.result().results[0]
+
+    def spin_for(self, duration_s):
+        wait_for(self.executor, lambda: False, duration_s)
+
+    def statuses(self):
+        name = f'funnel_controller: leg_{LEG}'
+        return [s for arr in self.diagnostics for s in arr.status if s.name == name]
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.probe.destroy_node()
+
+
+@pytest.fixture
+def harness(ros_context):
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 2.0)])
+    yield h
+    h.close()
+
+
+def _velocity(command):
+    assert list(command.name) == [f'leg_{LEG}']
+    (v,) = command.velocity
+    assert math.isfinite(v)
+    return v
+
+
+def test_command_sign_value_and_funnel_state(harness):
+    h = harness
+    h.send_desired(900.0)
+    cmd = h.send_force(800.0)                      # e = +100 N, first sample: psi = psi(0)
+    assert _velocity(cmd) == pytest.approx(100.0 / 900.0 * KP_OVER_K)
+    assert wait_for(h.executor, lambda: len(h.states) >= 1, 5.0)
+    state = parse_funnel_state(h.states[-1])
+    assert state['error_n'] == pytest.approx(100.0)
+    assert state['funnel_n'] == pytest.approx(1000.0)
+    assert state['u'] == pytest.approx(100.0 / 900.0)
+    assert state['force_measured_n'] == 800.0 and state['force_desired_n'] == 900.0
+    assert state['time_s'] == pytest.approx(seconds_from_time(cmd.header.stamp))
+    assert state['velocity_command_m_per_s'] == pytest.approx(_velocity(cmd))
+    assert h.states[-1].layout.dim[0].label.split(',') == list(contract.FUNNEL_STATE_NAMES)
+    cmd = h.send_force(1000.0)                     # e = -100 N: lower the force
+    assert _velocity(cmd) < 0.0
+    assert h.node.stop_reason is None
+
+
+def test_parameter_changes_through_the_service(harness):
+    h = harness
+    h.send_desired(900.0)
+    h.send_force(800.0)
+    for name, value, words in [
+            ('funnel.a', -1.0, ['funnel.a']), ('funnel.b', 0.0, ['funnel.b']),
+            ('funnel.xi', 0.0, ['funnel.xi']), ('u_max', 0.0, ['u_max']),
+            ('event.rho5', 1.0, ['event.rho5']), ('event.varrho', 0.0, ['event.varrho']),
+            ('event.rho5', 0.3, ['infeasible', 'rho5']),
+            ('u_max', 0.05, ['infeasible', 'Omega'])]:
+        result = h.set(name, value)
+        assert not result.successful, (name, value)
+        assert all(w in result.reason for w in words), result.reason
+    assert not h.set('leg', 4).successful
+    assert h.node.controller.params.u_max == 2.0 and h.node.controller.params.rho5 == 0.2
+
+    result = h.set('funnel.b', 5.0)
+    assert result.successful, result.reason
+    assert h.node.controller.params.b_per_s == 5.0
+    assert h.node.feasibility_report.lipschitz_psi_n_per_s == pytest.approx(3750.0)
+    assert wait_for(h.executor, lambda: any(
+        any(kv.key == 'omega_n_per_s' and float(kv.value) == pytest.approx(5750.0)
+            for kv in s.values) for s in h.statuses()), 5.0)
+    h.spin_for(0.05)
+    count = len(h.states)
+    h.send_force(850.0)                            # small error: no event expected
+    assert wait_for(h.executor, lambda: len(h.states) > count, 5.0)
+    state = parse_funnel_state(h.states[-1])
+    tau = state['time_s'] - state['event_time_s']
+    assert tau > 0.0 and state['event'] == 0.0
+    assert state['funnel_n'] == pytest.approx(750.0 * math.exp(-5.0 * tau) + 250.0)
+
+    # An infeasible set is accepted once require_feasible is off, and applies next tick.
+    assert h.set('require_feasible', False).successful
+    assert h.set('u_max', 0.05).successful
+    assert not h.node.feasibility_report.feasible
+    cmd = h.send_force(850.0)
+    assert _velocity(cmd) == pytest.approx(0.05 * KP_OVER_K)
+    assert wait_for(h.executor, lambda: any(
+        s.level == DiagnosticStatus.WARN for s in h.statuses()), 5.0)
+
+
+def test_watchdog_stops_on_silence_old_samples_and_old_desired(ros_context):
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.3)])
+    try:
+        h.send_desired(900.0)
+        assert _velocity(h.send_force(800.0)) > 0.0
+        # Force samples stop: the timer publishes zero and an ERROR diagnostic.
+        count, diag_count = len(h.commands), len(h.diagnostics)
+        assert wait_for(h.executor, lambda: any(
+            _velocity(c) == 0.0 for c in h.commands[count:]), 5.0)
+        assert wait_for(h.executor, lambda: any(
+            s.level == DiagnosticStatus.ERROR and 'no force sample' in s.message
+            for arr in h.diagnostics[diag_count:] for s in arr.status), 5.0)
+        # An old sample (stamp 1 s in the past) is answered with zero.
+        h.send_desired(900.0)
+        old = (h.now() - rclpy.duration.Duration(seconds=1.0)).to_msg()
+        assert _velocity(h.send_force(800.0, stamp=old)) == 0.0
+        assert 'old' in h.node.stop_reason
+        # Fresh again: control resumes (reset from the measured force).
+        h.send_desired(900.0)
+        assert _velocity(h.send_force(800.0)) == pytest.approx(100.0 / 900.0 * KP_OVER_K)
+        # The desired force goes stale while samples keep coming.
+        deadline = time.monotonic() + 0.6
+        while time.monotonic() < deadline:
+            h.spin_for(0.05)
+        diag_count = len(h.diagnostics)
+        assert _velocity(h.send_force(800.0)) == 0.0
+        assert 'desired force' in h.node.stop_reason
+        assert wait_for(h.executor, lambda: any(
+            s.level == DiagnosticStatus.ERROR and 'desired' in s.message
+            for arr in h.diagnostics[diag_count:] for s in arr.status), 5.0)
+    finally:
+        h.close()
+
+
+def test_bad_messages_are_ignored_without_nan(harness):
+    h = harness
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0)) > 0.0
+    before = h.node.bad_messages
+    wrong_names = JointState(name=['a', 'b'], effort=[1.0, 2.0])
+    wrong_names.header.stamp = h.now().to_msg()
+    wrong_length = JointState(name=list(contract.LEG_NAMES), effort=[1.0, 2.0, 3.0])
+    wrong_length.header.stamp = h.now().to_msg()
+    count = len(h.commands)
+    for msg in (wrong_names, wrong_length):
+        h.force_pub.publish(msg)
+        h.desired_pub.publish(msg)
+    assert wait_for(h.executor, lambda: h.node.bad_messages >= before + 4, 5.0)
+    h.spin_for(0.2)
+    assert len(h.commands) == count                # nothing answered a malformed sample
+    nan_desired = build_leg_forces(h.now().to_msg(), [700.0, 700.0, math.nan] + [700.0] * 3)
+    h.desired_pub.publish(nan_desired)
+    assert wait_for(h.executor, lambda: h.node.bad_messages >= before + 5, 5.0)
+    assert h.node.desired_force_n == 900.0
+    # NaN on this leg = invalid sensor: zero command. NaN on another leg: normal control.
+    assert _velocity(h.send_force(math.nan)) == 0.0
+    assert 'invalid' in h.node.stop_reason
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0, others=math.nan)) > 0.0
+    assert all(math.isfinite(v) for c in h.commands for v in c.velocity)
+    for msg in h.states:
+        assert all(math.isfinite(v) for v in msg.data)
+
+
+def test_events_executor_runs_the_loop(ros_context):
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 2.0)], executor='events')
+    try:
+        h.send_desired(712.86)
+        velocities = [_velocity(h.send_force(712.86 - e)) for e in (50.0, -50.0)]
+        assert velocities[0] > 0.0 > velocities[1]
+    finally:
+        h.close()
+
+
+def test_parameter_file_loads_and_every_key_is_declared(ros_context, config_dir):
+    path = os.path.join(config_dir, 'funnel_controller.yaml')
+    with open(path, encoding='utf-8') as handle:
+        document = yaml.safe_load(handle)
+    keys = document['/**']['ros__parameters']
+    node = FunnelControllerNode(context=ros_context, namespace=f'/leg_{LEG}',
+                                cli_args=['--ros-args', '--params-file', path],
+                                parameter_overrides=[Parameter('leg', value=LEG)])
+    try:
+        undeclared = [k for k in keys if not node.has_parameter(k)]
+        assert not undeclared
+        for key, value in keys.items():
+            assert node.get_parameter(key).value == value, key
+        assert node.get_parameter('leg').value == LEG
+        assert node.feasibility_report.feasible
+        assert node.get_fully_qualified_name() == f'/leg_{LEG}/funnel_controller'
+    finally:
+        node.destroy_node()
+
+
+def test_infeasible_startup_is_refused(ros_context):
+    with pytest.raises(ValueError, match='infeasible'):
+        FunnelControllerNode(context=ros_context,
+                             parameter_overrides=[Parameter('event.rho5', value=0.5)])
