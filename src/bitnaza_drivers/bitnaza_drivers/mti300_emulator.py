@@ -248,7 +248,8 @@ class Mti300Emulator:
                         self._handle(msg)
                 now = time.monotonic()
                 if self.measuring and now >= self._next_sample:
-                    self._send_sample(now)
+                    # SampleTimeFine follows the device's own schedule, not our jitter.
+                    self._send_sample(self._next_sample)
                     period = 1.0 / self.rate_hz
                     self._next_sample += period
                     if self._next_sample < now - 0.1:
