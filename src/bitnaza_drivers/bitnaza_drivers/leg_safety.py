@@ -213,6 +213,11 @@ class LegSafetySupervisor:
         """Return True while enabled and not tripped."""
         return self._enabled and not self._stop_reasons
 
+    @property
+    def stopping(self) -> bool:
+        """Return True while a trip or quick stop is latched (until enabled or recovered)."""
+        return bool(self._stop_reasons)
+
     def faults(self) -> List[str]:
         """Return the latched drive faults and lost heartbeats."""
         return self._fault_reasons()
@@ -233,8 +238,9 @@ class LegSafetySupervisor:
                 and now_s - self._stop_time_s >= self.config.quick_stop_delay_s)
             self._quick_stop_now = self._quick_stop_now or quick
             self._stop_cycles += 1
-            return SafetyDecision(_ZERO, True, quick,
-                                  list(self._stop_reasons) + self._fault_reasons())
+            reasons = list(self._stop_reasons)
+            reasons += [r for r in self._fault_reasons() if r not in reasons]
+            return SafetyDecision(_ZERO, True, quick, reasons)
         if not self._enabled:
             return SafetyDecision(_ZERO, True, False, ['not enabled'] + self._fault_reasons())
         velocities = []

@@ -1,0 +1,555 @@
+"""
+An emulator of the legs' CAN devices: six CiA 402 drives and six force sensors.
+
+No ROS import. :class:`LegCanEmulator` runs on any python-can bus (``virtual`` in one
+process) or on :class:`SlcanPtyBus`, the adapter side of an slcan link over a pseudo-terminal
+(it acknowledges every frame with ``z\\r`` like a real adapter), so the driver can use
+python-can's ``slcan`` interface on the pty's slave end from another thread or process.
+
+Drives (node = leg): NMT, boot-up and heartbeat producer, the 402 state machine driven by the
+controlword (RPDOs applied at SYNC), CSV or PV (mode written by SDO 0x6060), rod kinematics
+with speed and stroke limits, TPDO1 on SYNC, EMCY on faults, master heartbeat consumer.
+Sensors (node 0x10 + leg): the DBC frame on every SYNC with a rolling counter.
+
+A physics simulation can own the rods: construct with ``external_kinematics=True``, read
+:meth:`LegCanEmulator.target_velocity_m_per_s` and call
+:meth:`LegCanEmulator.set_rod_state` every step; without it the emulator integrates the
+commanded velocity between SYNCs. Forces come from :meth:`LegCanEmulator.set_force` or a
+``force_source(leg, t_s) -> N`` callable.
+"""
+import argparse
+import math
+import os
+import select
+import signal
+import threading
+import time
+import tty
+from typing import Callable, Dict, Iterable, List, Optional, Tuple
+
+import can
+
+from bitnaza_drivers import cia402
+from bitnaza_drivers.cia402 import State
+from bitnaza_drivers.force_sensor import ForceSensorBank
+
+STROKE_M = (0.0, 0.160)
+
+
+class EmulatedDrive:
+    """One CiA 402 electric cylinder."""
+
+    def __init__(self, node: int, counts_per_metre: float = 1e6,
+                 max_velocity_m_per_s: float = 0.2, stroke_m: Tuple[float, float] = STROKE_M,
+                 extension_m: float = 0.08, acceleration_m_per_s2: float = 2.0) -> None:
+        """Create a drive in NMT pre-operational, switch on disabled."""
+        self.node = node
+        self.counts_per_metre = counts_per_metre
+        self.max_velocity_m_per_s = max_velocity_m_per_s
+        self.stroke_m = stroke_m
+        self.acceleration_m_per_s2 = acceleration_m_per_s2
+        self.extension_m = extension_m
+        self.velocity_m_per_s = 0.0
+        self.torque_raw = 0
+        self.state = State.SWITCH_ON_DISABLED
+        self.nmt = cia402.HB_PRE_OPERATIONAL
+        self.mode = cia402.MODE_CYCLIC_SYNC_VELOCITY
+        self.controlword = 0
+        self._pending: Optional[Tuple[int, int]] = None
+        self.target_counts = 0
+        self.heartbeat_enabled = True
+        self.silent = False
+        self.fault_code = 0
+        self.rpdo_count = 0
+
+    @property
+    def target_velocity_m_per_s(self) -> float:
+        """Return the velocity the drive is trying to reach now [m/s]."""
+        if self.state == State.OPERATION_ENABLED:
+            v = self.target_counts / self.counts_per_metre
+            return max(-self.max_velocity_m_per_s, min(self.max_velocity_m_per_s, v))
+        return 0.0
+
+    @property
+    def statusword(self) -> int:
+        """Return the statusword (with bit 11 at a stroke end)."""
+        sw = cia402.STATUSWORDS[self.state]
+        if self.extension_m <= self.stroke_m[0] or self.extension_m >= self.stroke_m[1]:
+            sw |= cia402.SW_INTERNAL_LIMIT
+        return sw
+
+    def on_rpdo(self, data: bytes) -> None:
+        """Buffer RPDO1 (applied at the next SYNC)."""
+        self._pending = cia402.decode_rpdo1(data)
+        self.rpdo_count += 1
+
+    def apply_pending(self) -> None:
+        """Apply the buffered RPDO: controlword transitions and target velocity."""
+        if self._pending is None:
+            return
+        cw, target = self._pending
+        self._pending = None
+        previous, self.controlword = self.controlword, cw
+        self.target_counts = target
+        s = self.state
+        if s == State.FAULT:
+            if cw & 0x80 and not previous & 0x80 and not self.fault_code:
+                self.state = State.SWITCH_ON_DISABLED
+            return
+        if cw & 0x80:
+            return
+        if cw & 0x02 == 0:                          # disable voltage
+            self.state = State.SWITCH_ON_DISABLED
+        elif cw & 0x06 == 0x02:                     # quick stop
+            self.state = State.QUICK_STOP_ACTIVE if s == State.OPERATION_ENABLED \
+                else (State.SWITCH_ON_DISABLED if s != State.QUICK_STOP_ACTIVE else s)
+        elif cw & 0x07 == 0x06:                     # shutdown
+            if s in (State.SWITCH_ON_DISABLED, State.SWITCHED_ON, State.OPERATION_ENABLED,
+                     State.READY_TO_SWITCH_ON):
+                self.state = State.READY_TO_SWITCH_ON
+        elif cw & 0x0F == 0x07:                     # switch on / disable operation
+            if s in (State.READY_TO_SWITCH_ON, State.OPERATION_ENABLED, State.SWITCHED_ON):
+                self.state = State.SWITCHED_ON
+        elif cw & 0x0F == 0x0F:                     # enable operation
+            if s in (State.SWITCHED_ON, State.QUICK_STOP_ACTIVE, State.OPERATION_ENABLED):
+                self.state = State.OPERATION_ENABLED
+
+    def integrate(self, dt_s: float) -> None:
+        """Advance the rod by ``dt_s`` (used when no external physics owns it)."""
+        dt_s = max(0.0, min(dt_s, 0.1))
+        target = self.target_velocity_m_per_s
+        if self.state == State.OPERATION_ENABLED and self.mode == cia402.MODE_PROFILE_VELOCITY:
+            step = self.acceleration_m_per_s2 * dt_s
+            target = self.velocity_m_per_s + max(-step, min(step, target - self.velocity_m_per_s))
+        elif self.state == State.QUICK_STOP_ACTIVE:
+            step = 4.0 * self.acceleration_m_per_s2 * dt_s
+            target = self.velocity_m_per_s - max(-step, min(step, self.velocity_m_per_s))
+        self.velocity_m_per_s = target
+        self.extension_m += target * dt_s
+        low, high = self.stroke_m
+        if self.extension_m <= low or self.extension_m >= high:
+            self.extension_m = max(low, min(high, self.extension_m))
+            self.velocity_m_per_s = 0.0
+
+    def fault(self, code: int) -> None:
+        """Enter FAULT with error ``code`` (the EMCY is sent by the emulator)."""
+        self.fault_code = code
+        self.state = State.FAULT
+        self.velocity_m_per_s = 0.0
+
+    def tpdo(self) -> cia402.Frame:
+        """Return TPDO1 with the present state."""
+        return cia402.tpdo1(self.node, self.statusword,
+                            int(round(self.extension_m * self.counts_per_metre)), self.torque_raw)
+
+
+class EmulatedForceSensor:
+    """One load-cell amplifier answering SYNC."""
+
+    def __init__(self, leg: int, node: int) -> None:
+        """Create a sensor of ``leg`` at CANopen node ``node`` (pre-operational)."""
+        self.leg = leg
+        self.node = node
+        self.force_n = 0.0
+        self.status: Dict[str, int] = {}
+        self.counter = 0
+        self.frozen = False
+        self.silent = False
+        self.nmt = cia402.HB_PRE_OPERATIONAL
+
+
+class LegCanEmulator:
+    """Six drives and six force sensors on one python-can bus."""
+
+    def __init__(self, bus: can.BusABC, dbc_path: Optional[str] = None,
+                 legs: Iterable[int] = range(1, 7), counts_per_metre: float = 1e6,
+                 heartbeat_period_s: float = 0.1, master_node_id: int = 0x7F,
+                 master_heartbeat_timeout_s: float = 0.0,
+                 force_source: Optional[Callable[[int, float], float]] = None,
+                 external_kinematics: bool = False, sensor_node_base: int = 0x10,
+                 max_velocity_m_per_s: float = 0.2, extension_m: float = 0.08) -> None:
+        """
+        Create the devices; :meth:`start` runs them on a thread of their own.
+
+        :param bus: the python-can bus the emulator speaks on (it does not own it)
+        :param dbc_path: force frame layout (default: the package's legs.dbc)
+        :param legs: the legs emulated on this bus
+        :param master_heartbeat_timeout_s: > 0: an enabled drive faults (EMCY 0x8130) when
+            the master's heartbeat is silent this long
+        :param force_source: ``f(leg, t_s) -> force [N]``, overrides :meth:`set_force`
+        :param external_kinematics: True: rods only move through :meth:`set_rod_state`
+        """
+        self.bus = bus
+        self.legs = tuple(legs)
+        self.sensors_dbc = ForceSensorBank(dbc_path or default_dbc_path(), self.legs)
+        self.drives = {leg: EmulatedDrive(leg, counts_per_metre,
+                                          max_velocity_m_per_s=max_velocity_m_per_s,
+                                          extension_m=extension_m) for leg in self.legs}
+        self.sensors = {leg: EmulatedForceSensor(leg, sensor_node_base + leg)
+                        for leg in self.legs}
+        self.heartbeat_period_s = heartbeat_period_s
+        self.master_node_id = master_node_id
+        self.master_heartbeat_timeout_s = master_heartbeat_timeout_s
+        self.force_source = force_source
+        self.external_kinematics = external_kinematics
+        self.sync_count = 0
+        self.received: List[can.Message] = []     # RPDOs kept for tests (bounded)
+        self._lock = threading.RLock()
+        self._last_sync_s: Optional[float] = None
+        self._next_hb_s = 0.0
+        self._master_hb_s: Optional[float] = None
+        self._thread: Optional[threading.Thread] = None
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+
+    # -- public API for tests and physics simulations ----------------------------------
+    def set_force(self, leg: int, force_n: float) -> None:
+        """Set the force [N] leg ``leg``'s sensor reports (compression positive)."""
+        self.sensors[leg].force_n = float(force_n)
+
+    def set_sensor_status(self, leg: int, **bits: int) -> None:
+        """Set status signals of a sensor, e.g. ``status_over_range=1`` (0 clears)."""
+        self.sensors[leg].status.update(bits)
+
+    def freeze_counter(self, leg: int, frozen: bool = True) -> None:
+        """Freeze (or unfreeze) a sensor's rolling counter."""
+        self.sensors[leg].frozen = frozen
+
+    def silence_sensor(self, leg: int, silent: bool = True) -> None:
+        """Stop (or resume) a sensor's frames."""
+        self.sensors[leg].silent = silent
+
+    def inject_drive_fault(self, leg: int, code: int = 0x2310) -> None:
+        """Put a drive in FAULT and send its EMCY (default 0x2310 over-current)."""
+        with self._lock:
+            self.drives[leg].fault(code)
+            self._send(*cia402.emcy(leg, code, 0x03))
+
+    def clear_drive_fault(self, leg: int) -> None:
+        """Remove the fault condition (the master must still reset with the bit-7 edge)."""
+        self.drives[leg].fault_code = 0
+
+    def inject_heartbeat_loss(self, leg: int, lost: bool = True) -> None:
+        """Stop (or resume) a drive's heartbeat; ``lost`` also silences its TPDOs."""
+        self.drives[leg].heartbeat_enabled = not lost
+        self.drives[leg].silent = lost
+
+    def target_velocity_m_per_s(self, leg: int) -> float:
+        """Return the rod velocity drive ``leg`` is commanded to now [m/s] (0 unless enabled)."""
+        return self.drives[leg].target_velocity_m_per_s
+
+    def set_rod_state(self, leg: int, extension_m: float, velocity_m_per_s: float) -> None:
+        """Set the rod state from an external simulation (reported in the next TPDO1)."""
+        drive = self.drives[leg]
+        drive.extension_m = float(extension_m)
+        drive.velocity_m_per_s = float(velocity_m_per_s)
+
+    def rod_extension_m(self, leg: int) -> float:
+        """Return the rod extension of drive ``leg`` [m]."""
+        return self.drives[leg].extension_m
+
+    def drive_state(self, leg: int) -> State:
+        """Return the 402 state of drive ``leg``."""
+        return self.drives[leg].state
+
+    def last_rpdo(self, leg: int) -> Optional[Tuple[int, int]]:
+        """Return the last (controlword, target counts) applied by drive ``leg``."""
+        drive = self.drives[leg]
+        return drive.controlword, drive.target_counts
+
+    # -- running --------------------------------------------------------------------------
+    def start(self) -> 'LegCanEmulator':
+        """Send the boot-ups and start the receive/heartbeat thread."""
+        for leg in self.legs:
+            self._send(*cia402.heartbeat(leg, cia402.HB_BOOTUP))
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name='leg-can-emulator',
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread (the bus stays open: its owner shuts it down)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def __enter__(self) -> 'LegCanEmulator':
+        """Start on entering a ``with`` block."""
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        """Stop on leaving the ``with`` block."""
+        self.stop()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(0.005)
+            except (can.CanError, OSError, ValueError):
+                time.sleep(0.01)
+                continue
+            now = time.monotonic()
+            if msg is not None:
+                self.process(msg, now)
+            self.tick(now)
+
+    def tick(self, now_s: float) -> None:
+        """Produce heartbeats and watch the master's heartbeat (call often)."""
+        with self._lock:
+            if now_s >= self._next_hb_s:
+                self._next_hb_s = now_s + self.heartbeat_period_s
+                for drive in self.drives.values():
+                    if drive.heartbeat_enabled:
+                        self._send(*cia402.heartbeat(drive.node, drive.nmt))
+            if self.master_heartbeat_timeout_s > 0 and self._master_hb_s is not None \
+                    and now_s - self._master_hb_s > self.master_heartbeat_timeout_s:
+                for leg, drive in self.drives.items():
+                    if drive.state == State.OPERATION_ENABLED:
+                        drive.fault(0x8130)
+                        self._send(*cia402.emcy(leg, 0x8130, 0x11))
+
+    def process(self, msg: can.Message, now_s: float) -> None:
+        """React to one frame from the master."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        cob, data = msg.arbitration_id, bytes(msg.data)
+        with self._lock:
+            try:
+                if cob == cia402.NMT_ID and len(data) == 2:
+                    self._nmt(data[0], data[1])
+                elif cob == cia402.SYNC_ID:
+                    self._sync(now_s)
+                elif cob == cia402.HEARTBEAT_BASE + self.master_node_id:
+                    self._master_hb_s = now_s
+                elif cob & 0x780 == cia402.RPDO1_BASE and (cob & 0x7F) in self.drives:
+                    drive = self.drives[cob & 0x7F]
+                    if drive.nmt == cia402.HB_OPERATIONAL:
+                        drive.on_rpdo(data)
+                        if len(self.received) < 100_000:
+                            self.received.append(msg)
+                elif cob & 0x780 == cia402.SDO_RX_BASE and (cob & 0x7F) in self.drives:
+                    self._sdo(self.drives[cob & 0x7F], data)
+            except cia402.CanOpenError:
+                pass        # a malformed frame from the master is ignored, like a device
+
+    def _nmt(self, command: int, node: int) -> None:
+        targets = [d for d in self.drives.values() if node in (0, d.node)]
+        sensors = [s for s in self.sensors.values() if node in (0, s.node)]
+        for dev in targets + sensors:
+            if command == cia402.NMT_START:
+                dev.nmt = cia402.HB_OPERATIONAL
+            elif command == cia402.NMT_STOP:
+                dev.nmt = cia402.HB_STOPPED
+            elif command == cia402.NMT_PRE_OPERATIONAL:
+                dev.nmt = cia402.HB_PRE_OPERATIONAL
+            elif command in (cia402.NMT_RESET_NODE, cia402.NMT_RESET_COMMUNICATION):
+                dev.nmt = cia402.HB_PRE_OPERATIONAL
+                if isinstance(dev, EmulatedDrive):
+                    dev.state = State.SWITCH_ON_DISABLED
+                    self._send(*cia402.heartbeat(dev.node, cia402.HB_BOOTUP))
+
+    def _sdo(self, drive: EmulatedDrive, data: bytes) -> None:
+        command, index, sub, value = cia402.decode_sdo_request(data)
+        if value is None:
+            self._send(*cia402.sdo_abort(drive.node, index, sub, 0x05040001))
+        elif index == cia402.OD_MODES_OF_OPERATION:
+            if value not in (cia402.MODE_PROFILE_VELOCITY, cia402.MODE_CYCLIC_SYNC_VELOCITY):
+                self._send(*cia402.sdo_abort(drive.node, index, sub, 0x06090030))
+                return
+            drive.mode = value
+            self._send(*cia402.sdo_download_response(drive.node, index, sub))
+        elif index == cia402.OD_PRODUCER_HEARTBEAT:
+            self.heartbeat_period_s = max(0.01, value / 1000.0)
+            self._send(*cia402.sdo_download_response(drive.node, index, sub))
+        else:
+            self._send(*cia402.sdo_abort(drive.node, index, sub, 0x06020000))
+
+    def _sync(self, now_s: float) -> None:
+        self.sync_count += 1
+        dt = 0.0 if self._last_sync_s is None else now_s - self._last_sync_s
+        self._last_sync_s = now_s
+        t = now_s - self._t0
+        for leg in self.legs:
+            drive = self.drives[leg]
+            if drive.nmt == cia402.HB_OPERATIONAL:
+                drive.apply_pending()
+                if not self.external_kinematics:
+                    drive.integrate(dt)
+                if not drive.silent:
+                    self._send(*drive.tpdo())
+            sensor = self.sensors[leg]
+            if sensor.nmt == cia402.HB_OPERATIONAL and not sensor.silent:
+                if not sensor.frozen:
+                    sensor.counter = (sensor.counter + 1) & 0xF
+                force = sensor.force_n
+                if self.force_source is not None:
+                    try:
+                        force = float(self.force_source(leg, t))
+                    except Exception:  # noqa: B902 - a user callable must not kill the bus
+                        force = math.nan
+                if not math.isfinite(force):
+                    force = 0.0
+                    status = dict(sensor.status, status_adc_fault=1)
+                else:
+                    status = sensor.status
+                force = max(-2e7, min(2e7, force))
+                data = self.sensors_dbc.encode(leg, force, sensor.counter, **status)
+                self._send(self.sensors_dbc.frame_id(leg), data)
+
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                      is_extended_id=False), timeout=0.01)
+        except (can.CanError, OSError, ValueError):
+            pass
+
+
+# -- slcan over a pseudo-terminal --------------------------------------------------------
+class SlcanPtyBus(can.BusABC):
+    """
+    The adapter end of an slcan link over a pty: the other end uses ``interface='slcan'``.
+
+    Answers ``t...`` frames with ``z\\r`` and commands (``O``, ``C``, ``S8``, ...) with
+    ``\\r``, as a CANable/Lawicel adapter does.
+    """
+
+    def __init__(self, channel: Optional[str] = None, **kwargs) -> None:
+        """Open a new pty; :attr:`slave_name` is the path to give python-can's slcan."""
+        self._master_fd, self._slave_fd = os.openpty()
+        tty.setraw(self._slave_fd)
+        self.slave_name = os.ttyname(self._slave_fd)
+        self._buffer = bytearray()
+        self._pending: List[can.Message] = []
+        self.channel_info = f'slcan pty {self.slave_name}'
+        self._lock = threading.Lock()
+        self._closed = False
+        super().__init__(channel=self.slave_name, **kwargs)
+
+    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
+        """Write one frame as an slcan line."""
+        line = f't{msg.arbitration_id:03X}{len(msg.data)}{bytes(msg.data).hex().upper()}\r'
+        self._write(line.encode())
+
+    def _write(self, data: bytes) -> None:
+        with self._lock:
+            try:
+                os.write(self._master_fd, data)
+            except OSError as exc:
+                raise can.CanOperationError(f'pty write failed: {exc}') from exc
+
+    def _recv_internal(self, timeout: Optional[float]) -> Tuple[Optional[can.Message], bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if self._pending:
+                return self._pending.pop(0), False
+            msg = self._parse()
+            if msg is not None:
+                return msg, False
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                ready, _, _ = select.select([self._master_fd], [], [], remaining)
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f'pty closed: {exc}') from exc
+            if not ready:
+                return None, False
+            try:
+                self._buffer += os.read(self._master_fd, 4096)
+            except OSError as exc:
+                raise can.CanOperationError(f'pty read failed: {exc}') from exc
+
+    def _parse(self) -> Optional[can.Message]:
+        while True:
+            end = self._buffer.find(b'\r')
+            if end < 0:
+                return None
+            line = bytes(self._buffer[:end]).decode('ascii', 'replace')
+            del self._buffer[:end + 1]
+            if line.startswith('t') and len(line) >= 5:
+                try:
+                    dlc = int(line[4])
+                    msg = can.Message(arbitration_id=int(line[1:4], 16),
+                                      data=bytes.fromhex(line[5:5 + 2 * dlc]),
+                                      is_extended_id=False, timestamp=time.time())
+                except ValueError:
+                    self._write(b'\x07')
+                    continue
+                self._write(b'z\r')
+                return msg
+            self._write(b'\r')
+
+    def shutdown(self) -> None:
+        """Close both ends of the pty."""
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        for fd in (self._master_fd, self._slave_fd):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+def default_dbc_path() -> str:
+    """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        path = os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
+                            'legs.dbc')
+        if os.path.isfile(path):
+            return path
+    except (ImportError, LookupError, ValueError):
+        pass
+    here = os.path.dirname(os.path.abspath(__file__))
+    for candidate in (os.path.join(here, '..', '..', '..', 'config', 'legs.dbc'),
+                      os.path.join(here, '..', 'config', 'legs.dbc')):
+        if os.path.isfile(candidate):
+            return os.path.abspath(candidate)
+    raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
+
+
+def main(args=None) -> int:
+    """Run the emulator standalone: on an slcan pty (prints its path) or a python-can bus."""
+    parser = argparse.ArgumentParser(description='Emulate six CiA 402 drives and six force '
+                                     'sensors of the BITNAZA legs.')
+    parser.add_argument('--interface', default='slcan-pty',
+                        help="'slcan-pty' (default: create a pty) or a python-can interface")
+    parser.add_argument('--channel', default='emu', help='python-can channel')
+    parser.add_argument('--link', default='', help='symlink to create to the pty slave')
+    parser.add_argument('--legs', default='1,2,3,4,5,6', help='legs on this bus')
+    parser.add_argument('--force-n', type=float, default=712.86, help='force of every sensor')
+    parser.add_argument('--dbc', default=None, help='DBC file (default legs.dbc)')
+    parser.add_argument('--duration-s', type=float, default=0.0, help='0: until signalled')
+    opts = parser.parse_args(args)
+    if opts.interface == 'slcan-pty':
+        bus: can.BusABC = SlcanPtyBus()
+        print(bus.slave_name, flush=True)
+        if opts.link:
+            if os.path.lexists(opts.link):
+                os.unlink(opts.link)
+            os.symlink(bus.slave_name, opts.link)
+    else:
+        bus = can.Bus(interface=opts.interface, channel=opts.channel)
+    legs = [int(x) for x in opts.legs.split(',') if x.strip()]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    emulator = LegCanEmulator(bus, opts.dbc, legs)
+    for leg in legs:
+        emulator.set_force(leg, opts.force_n)
+    emulator.start()
+    try:
+        stop.wait(opts.duration_s if opts.duration_s > 0 else None)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.stop()
+        bus.shutdown()
+        if opts.link and os.path.islink(opts.link):
+            os.unlink(opts.link)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

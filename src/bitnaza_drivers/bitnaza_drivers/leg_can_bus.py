@@ -1,0 +1,523 @@
+"""
+The legs' CAN master cycle, without ROS: drives, force sensors, safety, bus health.
+
+One :class:`LegCanMaster` owns one or more python-can buses (a :class:`BusLink` each, with
+the legs wired to it). Each call of :meth:`LegCanMaster.cycle` (one control period):
+
+1. takes the frames the reader threads handed over since the last cycle (the answers to the
+   previous SYNC; drained by count, never stopping at the first ``None``);
+2. updates drives (TPDO1, EMCY, heartbeat, SDO), force sensors (DBC) and the safety supervisor;
+3. evaluates :class:`~bitnaza_drivers.leg_safety.LegSafetySupervisor` and steps every drive's
+   non-blocking :class:`~bitnaza_drivers.cia402.DriveStateMachine`;
+4. writes the RPDOs, then SYNC, then (when due) the master heartbeat, on every bus.
+
+Reader threads only call ``bus.recv(timeout)`` and append frames to a deque; a failed bus
+(reader error, bus-off error frame, repeated send errors) is closed and reopened with
+exponential back-off through a bus factory. Nothing here blocks longer than a send timeout.
+"""
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple
+
+import can
+
+from bitnaza_drivers import cia402
+from bitnaza_drivers.force_sensor import ForceSensorBank
+from bitnaza_drivers.leg_safety import LEGS, LegSafetySupervisor, SafetyDecision
+
+CAN_ERR_BUSOFF = 0x40       # SocketCAN error class bit in an error frame's id
+
+
+class LegCanError(RuntimeError):
+    """The master's configuration is inconsistent (legs missing or on two buses)."""
+
+
+def frame_bits(dlc: int, worst_case_stuffing: bool = True) -> int:
+    """
+    Return the bits of a CAN 2.0A data frame on the wire (incl. intermission).
+
+    47 + 8 * dlc bits without stuffing; with worst-case stuffing one bit per 4 of the 34 + 8
+    * dlc stuffed bits (SOF to CRC): 111 and 135 bits for 8 bytes.
+    """
+    bits = 47 + 8 * dlc
+    if worst_case_stuffing:
+        bits += (34 + 8 * dlc - 1) // 4
+    return bits
+
+
+@dataclass
+class MasterConfig:
+    """
+    Settings of the CAN master.
+
+    :param counts_per_metre: drive position/velocity units per metre (per m/s)
+    :param mode: 'csv' (cyclic synchronous velocity) or 'pv' (profile velocity)
+    :param heartbeat_timeout_s: a drive heard once and silent this long is lost
+    :param master_node_id: node id of the master's own heartbeat
+    :param master_heartbeat_period_s: period of the master heartbeat
+    :param enable_timeout_s: no progress of a drive's state machine this long is a fault
+    :param rated_torque_nm: torque actual (per mille of rated) times this / 1000 = N m
+    :param sensor_node_base: leg i's force sensor is node sensor_node_base + i
+    :param max_frames_per_cycle: drain at most this many frames per bus per cycle
+    :param send_timeout_s: timeout of one ``bus.send`` (never None: a stalled port)
+    :param send_errors_to_reopen: consecutive send errors that declare the bus down
+    :param reopen_backoff_s: (first, max) delay before reopening a failed bus
+    :param bitrate: bit rate for the bus load estimate [bit/s]
+    """
+
+    counts_per_metre: float = 1_000_000.0
+    mode: str = 'csv'
+    heartbeat_timeout_s: float = 0.5
+    master_node_id: int = 0x7F
+    master_heartbeat_period_s: float = 0.1
+    enable_timeout_s: float = 2.0
+    rated_torque_nm: float = 1.0
+    sensor_node_base: int = 0x10
+    max_frames_per_cycle: int = 512
+    send_timeout_s: float = 0.002
+    send_errors_to_reopen: int = 20
+    reopen_backoff_s: Tuple[float, float] = (0.1, 2.0)
+    bitrate: int = 1_000_000
+
+
+@dataclass
+class DriveInfo:
+    """What the master knows about one leg's drive."""
+
+    leg: int
+    machine: cia402.DriveStateMachine
+    position_counts: Optional[int] = None
+    torque_raw: int = 0
+    velocity_m_per_s: float = math.nan
+    tpdo_sync_s: Optional[float] = None
+    heartbeat_s: Optional[float] = None
+    nmt_state: Optional[int] = None
+    heartbeat_lost: bool = False
+    last_emcy: str = ''
+    emcy_count: int = 0
+    last_target_counts: int = 0
+    last_controlword: int = 0
+    in_fault: bool = False
+
+
+@dataclass
+class BusStats:
+    """Counters of one bus."""
+
+    frames_sent: int = 0
+    frames_received: int = 0
+    bits_sent: int = 0
+    bits_received: int = 0
+    send_errors: int = 0
+    error_frames: int = 0
+    bus_off: int = 0
+    reopens: int = 0
+    reopen_failures: int = 0
+    last_error: str = ''
+
+
+class BusLink:
+    """One python-can bus, the legs on it, its reader thread and its health."""
+
+    def __init__(self, bus: Optional[can.BusABC], legs: Sequence[int], name: str = 'can0',
+                 factory: Optional[Callable[[], can.BusABC]] = None,
+                 recv_timeout_s: float = 0.01) -> None:
+        """
+        Wrap ``bus`` (or open one with ``factory`` when None).
+
+        :param legs: leg numbers wired to this bus
+        :param name: the channel name, for diagnostics
+        :param factory: opens a new bus (for reopening); None: a failed bus stays down
+        """
+        self.name = name
+        self.legs = tuple(legs)
+        self.factory = factory
+        self.stats = BusStats()
+        self.rx: Deque[can.Message] = collections.deque()
+        self._recv_timeout_s = recv_timeout_s
+        self._thread: Optional[threading.Thread] = None
+        self._stop = threading.Event()
+        self._reader_error: Optional[str] = None
+        self._consecutive_send_errors = 0
+        self.down_since_s: Optional[float] = None
+        self._next_open_s = 0.0
+        self._backoff_s = 0.0
+        self.bus = bus if bus is not None else (factory() if factory else None)
+        if self.bus is None:
+            raise LegCanError(f'bus {name}: neither a bus nor a factory given')
+        self._start_reader()
+
+    @property
+    def up(self) -> bool:
+        """Return True while the bus is open and healthy."""
+        return self.bus is not None and self.down_since_s is None
+
+    def _start_reader(self) -> None:
+        self._stop = threading.Event()
+        self._reader_error = None
+        self._thread = threading.Thread(target=self._read, args=(self.bus, self._stop),
+                                        name=f'can-rx-{self.name}', daemon=True)
+        self._thread.start()
+
+    def _read(self, bus: can.BusABC, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                msg = bus.recv(self._recv_timeout_s)
+            except (can.CanError, OSError, ValueError) as exc:
+                if not stop.is_set():
+                    self._reader_error = f'receive failed: {exc}'
+                return
+            if msg is not None:
+                self.rx.append(msg)
+
+    def take(self, limit: int) -> List[can.Message]:
+        """Return up to ``limit`` frames handed over by the reader (oldest first)."""
+        out = []
+        rx = self.rx
+        while rx and len(out) < limit:
+            out.append(rx.popleft())
+        return out
+
+    def send(self, arbitration_id: int, data: bytes, timeout_s: float) -> bool:
+        """Send one frame; count and swallow errors; return True when sent."""
+        if not self.up:
+            return False
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self.bus.send(msg, timeout=timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.stats.send_errors += 1
+            self.stats.last_error = f'send failed: {exc}'
+            self._consecutive_send_errors += 1
+            return False
+        self._consecutive_send_errors = 0
+        self.stats.frames_sent += 1
+        self.stats.bits_sent += frame_bits(len(data))
+        return True
+
+    def check(self, now_s: float, config: MasterConfig) -> Optional[str]:
+        """Detect a failed bus, close it and reopen it when the back-off allows."""
+        event = None
+        if self.up:
+            reason = self._reader_error
+            if reason is None and self._consecutive_send_errors >= config.send_errors_to_reopen:
+                reason = f'{self._consecutive_send_errors} consecutive send errors'
+            if reason is not None:
+                self.fail(reason, now_s, config)
+                event = f'bus {self.name} down: {reason}'
+        elif self.factory is not None and now_s >= self._next_open_s:
+            try:
+                self.bus = self.factory()
+            except (can.CanError, OSError, ValueError) as exc:
+                self.stats.reopen_failures += 1
+                self.stats.last_error = f'reopen failed: {exc}'
+                self._backoff_s = min(self._backoff_s * 2.0, config.reopen_backoff_s[1])
+                self._next_open_s = now_s + self._backoff_s
+                return None
+            self.stats.reopens += 1
+            self.down_since_s = None
+            self._consecutive_send_errors = 0
+            self._backoff_s = 0.0
+            self._start_reader()
+            event = f'bus {self.name} reopened'
+        return event
+
+    def fail(self, reason: str, now_s: float, config: MasterConfig) -> None:
+        """Mark the bus down and close it (reopened later by :meth:`check`)."""
+        self.stats.last_error = reason
+        self.down_since_s = now_s
+        self._backoff_s = max(self._backoff_s, config.reopen_backoff_s[0])
+        self._next_open_s = now_s + self._backoff_s
+        self._close_bus(shutdown=self.factory is not None)
+        if self.factory is None:
+            self.bus = None
+
+    def _close_bus(self, shutdown: bool) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+        self._thread = None
+        if shutdown and self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except (can.CanError, OSError, ValueError):
+                pass
+
+    def close(self, shutdown: bool) -> None:
+        """Stop the reader; shut the bus down if ``shutdown`` (when the link owns it)."""
+        self._close_bus(shutdown)
+
+
+@dataclass
+class CycleResult:
+    """What one cycle measured and decided (indices 0..5 = leg_1..leg_6)."""
+
+    now_s: float
+    forces_n: Tuple[float, ...]
+    force_reasons: Tuple[str, ...]
+    extension_m: Tuple[float, ...]
+    velocity_m_per_s: Tuple[float, ...]
+    torque_nm: Tuple[float, ...]
+    decision: SafetyDecision
+    targets_counts: Tuple[int, ...]
+    events: List[str] = field(default_factory=list)
+
+
+class LegCanMaster:
+    """The CANopen master of the six legs (drives + force sensors) over one or more buses."""
+
+    def __init__(self, links: Sequence[BusLink], sensors: ForceSensorBank,
+                 supervisor: LegSafetySupervisor, config: Optional[MasterConfig] = None,
+                 owns_buses: bool = False) -> None:
+        """
+        Create the master; call :meth:`start` once, then :meth:`cycle` every period.
+
+        :param links: the buses; every leg 1..6 on exactly one of them
+        :param sensors: the force-sensor decoder
+        :param supervisor: the safety supervisor (fed and evaluated every cycle)
+        :param owns_buses: shut the buses down in :meth:`close`
+        :raises LegCanError: a leg missing or on two buses, an unknown mode
+        """
+        self.config = config or MasterConfig()
+        if self.config.mode not in cia402.MODES:
+            raise LegCanError(f'mode must be one of {sorted(cia402.MODES)}')
+        seen: Dict[int, BusLink] = {}
+        for link in links:
+            for leg in link.legs:
+                if leg in seen or leg not in LEGS:
+                    raise LegCanError(f'leg {leg!r} unknown or on two buses')
+                seen[leg] = link
+        if sorted(seen) != list(LEGS):
+            raise LegCanError(f'legs {sorted(set(LEGS) - set(seen))} are on no bus')
+        self.links = list(links)
+        self._link_of = seen
+        self.sensors = sensors
+        self.supervisor = supervisor
+        self.owns_buses = owns_buses
+        mode = cia402.MODES[self.config.mode]
+        self.drives = {leg: DriveInfo(leg, cia402.DriveStateMachine(
+            leg, mode, self.config.enable_timeout_s)) for leg in LEGS}
+        self._sensor_leg = {cia402.HEARTBEAT_BASE + self.config.sensor_node_base + leg: leg
+                            for leg in LEGS}
+        self._last_sync_s: Optional[float] = None
+        self._prev_sync_s: Optional[float] = None
+        self._next_heartbeat_s = 0.0
+        self._recover = False
+        self._nmt_sent_s: Dict[Tuple[str, int], float] = {}
+        self.cycles = 0
+
+    # -- requests (called from service callbacks, same thread as cycle) -----------------
+    def start(self, now_s: float) -> None:
+        """Send NMT start to every node on every bus."""
+        for link in self.links:
+            link.send(*cia402.nmt(cia402.NMT_START, 0), self.config.send_timeout_s)
+        self._next_heartbeat_s = now_s
+
+    def command(self, leg: int, velocity_m_per_s: float, now_s: float) -> None:
+        """Store a velocity command [m/s] of ``leg`` (raises SafetyInputError if bad)."""
+        self.supervisor.command(leg, velocity_m_per_s, now_s)
+
+    def enable(self, enabled: bool, now_s: float) -> Tuple[bool, str]:
+        """Request enable/disable; returns the supervisor's (accepted, message)."""
+        missing = [f'leg_{leg}' for leg, d in self.drives.items()
+                   if d.heartbeat_s is None and d.position_counts is None]
+        if enabled and missing:
+            return False, f'enable refused: no answer from drives {missing}'
+        faulted = [f'leg_{leg}' for leg, d in self.drives.items() if d.in_fault]
+        if enabled and faulted:
+            return False, f'enable refused: drives {faulted} in fault (call recover)'
+        return self.supervisor.set_enabled(enabled, now_s)
+
+    def quick_stop(self, now_s: float) -> None:
+        """Quick-stop every drive now."""
+        self.supervisor.quick_stop(now_s)
+
+    def recover(self, now_s: float) -> None:
+        """Reset faults in the supervisor and the drives (bit-7 edge); stay disabled."""
+        self.supervisor.recover(now_s)
+        for drive in self.drives.values():
+            drive.heartbeat_lost = False
+            drive.last_emcy = ''
+            drive.machine.error = None
+        self._recover = True
+
+    # -- the cycle ------------------------------------------------------------------------
+    def cycle(self, now_s: float) -> CycleResult:
+        """Run one control cycle at ``now_s`` (monotonic seconds)."""
+        cfg = self.config
+        events: List[str] = []
+        for link in self.links:
+            event = link.check(now_s, cfg)
+            if event:
+                events.append(event)
+                if link.up:      # reopened: restart its nodes
+                    link.send(*cia402.nmt(cia402.NMT_START, 0), cfg.send_timeout_s)
+            for msg in link.take(cfg.max_frames_per_cycle):
+                self._dispatch(link, msg, now_s, events)
+        # Force sensors -> supervisor.
+        forces, reasons = [], []
+        for leg in LEGS:
+            reading = self.sensors.reading(leg, now_s)
+            self.supervisor.force_sample(leg, reading.valid, reading.stamp_s
+                                         if reading.stamp_s is not None else now_s)
+            forces.append(reading.force_n if reading.valid else math.nan)
+            reasons.append(reading.reason)
+        # Heartbeats, state-machine errors -> supervisor.
+        for leg, drive in self.drives.items():
+            if (drive.heartbeat_s is not None and not drive.heartbeat_lost
+                    and now_s - drive.heartbeat_s > cfg.heartbeat_timeout_s):
+                drive.heartbeat_lost = True
+                self.supervisor.heartbeat_lost(leg)
+                events.append(f'leg_{leg}: drive heartbeat lost')
+            if drive.machine.error:
+                self.supervisor.drive_fault(leg, drive.machine.error)
+        decision = self.supervisor.evaluate(now_s)
+        goal = self._goal(decision)
+        targets = []
+        for leg, drive in self.drives.items():
+            machine = drive.machine
+            if goal is not None:
+                machine.set_goal(goal, now_s)
+            controlword, sdo = machine.step(None, now_s)
+            velocity = decision.velocities_m_per_s[leg - 1]
+            target = 0
+            if machine.operation_enabled and not decision.stop_all:
+                target = int(round(velocity * cfg.counts_per_metre))
+            link = self._link_of[leg]
+            if sdo is not None:
+                link.send(*sdo, cfg.send_timeout_s)
+            link.send(*cia402.rpdo1(leg, controlword, target), cfg.send_timeout_s)
+            drive.last_target_counts = target
+            drive.last_controlword = controlword
+            targets.append(target)
+        if self._recover and all(d.machine.goal != cia402.Goal.FAULT_RESET
+                                 for d in self.drives.values()):
+            self._recover = False
+        for link in self.links:
+            link.send(*cia402.sync(), cfg.send_timeout_s)
+        self._prev_sync_s, self._last_sync_s = self._last_sync_s, now_s
+        if now_s >= self._next_heartbeat_s:
+            for link in self.links:
+                link.send(*cia402.heartbeat(cfg.master_node_id), cfg.send_timeout_s)
+            self._next_heartbeat_s = now_s + cfg.master_heartbeat_period_s
+        self.cycles += 1
+        return CycleResult(
+            now_s, tuple(forces), tuple(reasons),
+            tuple(d.position_counts / cfg.counts_per_metre if d.position_counts is not None
+                  else math.nan for d in self.drives.values()),
+            tuple(d.velocity_m_per_s for d in self.drives.values()),
+            tuple(d.torque_raw * cfg.rated_torque_nm / 1000.0 for d in self.drives.values()),
+            decision, tuple(targets), events)
+
+    def _goal(self, decision: SafetyDecision) -> Optional[cia402.Goal]:
+        if decision.quick_stop:
+            return cia402.Goal.QUICK_STOP
+        if self._recover:
+            return cia402.Goal.FAULT_RESET
+        if self.supervisor.stopping:
+            return None           # keep the drives as they are, target 0 (then quick stop)
+        if decision.stop_all:
+            return cia402.Goal.OFF
+        return cia402.Goal.ENABLE
+
+    def _dispatch(self, link: BusLink, msg: can.Message, now_s: float,
+                  events: List[str]) -> None:
+        stats = link.stats
+        if msg.is_error_frame:
+            stats.error_frames += 1
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                stats.bus_off += 1
+                link.fail('bus-off', now_s, self.config)
+                events.append(f'bus {link.name}: bus-off')
+            return
+        stats.frames_received += 1
+        data = bytes(msg.data)
+        stats.bits_received += frame_bits(len(data))
+        cob = msg.arbitration_id
+        leg = self.sensors.handle(cob, data, now_s)
+        if leg is not None:
+            return
+        function, node = cob & 0x780, cob & 0x7F
+        drive = self.drives.get(node) if self._link_of.get(node) is link else None
+        if drive is not None:
+            try:
+                self._drive_frame(drive, function, data, now_s, link, events)
+            except cia402.CanOpenError as exc:
+                stats.last_error = f'leg_{node}: {exc}'
+            return
+        sensor_leg = self._sensor_leg.get(cob)
+        if sensor_leg is not None and len(data) == 1 and data[0] in (
+                cia402.HB_BOOTUP, cia402.HB_PRE_OPERATIONAL):
+            self._restart_node(link, self.config.sensor_node_base + sensor_leg, now_s)
+
+    def _drive_frame(self, drive: DriveInfo, function: int, data: bytes, now_s: float,
+                     link: BusLink, events: List[str]) -> None:
+        leg = drive.leg
+        if function == cia402.TPDO1_BASE:
+            statusword, position, torque = cia402.decode_tpdo1(data)
+            sync_s = self._prev_sync_s if self._last_sync_s is None else self._last_sync_s
+            if drive.position_counts is not None and sync_s is not None \
+                    and drive.tpdo_sync_s is not None and sync_s > drive.tpdo_sync_s:
+                drive.velocity_m_per_s = ((position - drive.position_counts)
+                                          / self.config.counts_per_metre
+                                          / (sync_s - drive.tpdo_sync_s))
+            drive.position_counts, drive.torque_raw, drive.tpdo_sync_s = \
+                position, torque, sync_s
+            drive.machine.statusword = statusword
+            drive.machine.state = cia402.state_of(statusword)
+            self.supervisor.rod_position(leg, position / self.config.counts_per_metre)
+            fault = bool(statusword & cia402.SW_FAULT)
+            if fault and not drive.in_fault:     # latch on the edge, not on every frame
+                self.supervisor.drive_fault(leg, f'statusword 0x{statusword:04X} fault')
+                events.append(f'leg_{leg}: drive in fault')
+            drive.in_fault = fault
+        elif function == cia402.EMCY_BASE:
+            message = cia402.decode_emcy(data)
+            drive.emcy_count += 1
+            if not message.is_reset:
+                drive.last_emcy = message.text
+                self.supervisor.drive_fault(leg, message.text)
+                events.append(f'leg_{leg}: {message.text}')
+        elif function == cia402.HEARTBEAT_BASE:
+            state = cia402.decode_heartbeat(data)
+            previous = drive.nmt_state
+            drive.nmt_state, drive.heartbeat_s = state, now_s
+            if state in (cia402.HB_BOOTUP, cia402.HB_PRE_OPERATIONAL):
+                if state == cia402.HB_BOOTUP and previous is not None:
+                    self.supervisor.drive_fault(leg, 'drive rebooted')
+                    events.append(f'leg_{leg}: drive rebooted')
+                self._restart_node(link, leg, now_s)
+        elif function == cia402.SDO_TX_BASE:
+            drive.machine.on_sdo_response(data)
+
+    def _restart_node(self, link: BusLink, node: int, now_s: float) -> None:
+        key = (link.name, node)
+        if now_s - self._nmt_sent_s.get(key, -1e9) >= 0.05:
+            self._nmt_sent_s[key] = now_s
+            link.send(*cia402.nmt(cia402.NMT_START, node), self.config.send_timeout_s)
+
+    # -- reporting ------------------------------------------------------------------------
+    def bus_load(self, elapsed_s: float) -> Dict[str, float]:
+        """Return each bus's load estimate (frames sent + received, worst-case stuffing)."""
+        out = {}
+        for link in self.links:
+            bits = link.stats.bits_sent + link.stats.bits_received
+            out[link.name] = bits / max(elapsed_s, 1e-9) / self.config.bitrate
+        return out
+
+    def close(self) -> None:
+        """Send zero velocity with quick stop once, stop the readers, release owned buses."""
+        for leg, drive in self.drives.items():
+            link = self._link_of[leg]
+            link.send(*cia402.rpdo1(leg, cia402.CW_QUICK_STOP, 0), self.config.send_timeout_s)
+        for link in self.links:
+            link.send(*cia402.sync(), self.config.send_timeout_s)
+            link.close(shutdown=self.owns_buses)
+
+
+def monotonic_s() -> float:
+    """Return the master's clock (time.monotonic)."""
+    return time.monotonic()

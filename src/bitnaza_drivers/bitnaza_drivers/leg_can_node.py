@@ -1,0 +1,300 @@
+"""
+The ``leg_can_driver`` node: the legs' CAN bus(es) in ROS 2.
+
+Thin: the cycle (drives, sensors, safety, bus health) is :class:`LegCanMaster` in
+:mod:`bitnaza_drivers.leg_can_bus`; this node declares the parameters, opens the buses (or
+takes open ones from the constructor), runs the cycle from a timer (never blocking: frames
+arrive through reader threads), subscribes to ``/leg_<i>/cylinder_command``, serves
+``/legs/enable``, ``/legs/stop``, ``/legs/recover`` and publishes ``/legs/force``,
+``/legs/cylinder_state`` and ``/diagnostics``.
+"""
+import time
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import can
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+from bitnaza_drivers.can_emulator import default_dbc_path
+from bitnaza_drivers.force_sensor import ForceSensorBank
+from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
+from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
+                                      build_leg_forces, ContractError,
+                                      parse_cylinder_command)
+from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_msgs_py.robot import STROKE_M
+
+BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
+SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
+               'max_velocity_m_per_s', 'quick_stop_delay_s')
+
+
+def parse_leg_groups(groups: Sequence[str]) -> List[Tuple[int, ...]]:
+    """Parse ``['1,2,3', '4,5,6']`` into leg tuples; raise ValueError when malformed."""
+    out = []
+    for text in groups:
+        try:
+            out.append(tuple(int(x) for x in str(text).split(',') if x.strip()))
+        except ValueError as exc:
+            raise ValueError(f'buses.legs entry {text!r} is not a comma-separated list') \
+                from exc
+    return out
+
+
+class LegCanDriverNode(Node):
+    """CANopen master of the six legs (CiA 402 cylinders + force sensors)."""
+
+    def __init__(self, buses: Optional[BusSpec] = None, **kwargs) -> None:
+        """
+        Create the node.
+
+        :param buses: already-open python-can bus(es) (tests): one bus for all legs or a list
+            of (bus, legs); None opens them from the ``interface``/``channel``/``buses.*``
+            parameters (and reopens them after a failure)
+        :param kwargs: forwarded to :class:`rclpy.node.Node`
+        """
+        super().__init__('leg_can_driver', **kwargs)
+        p = ParameterSet(self, on_change=self._apply)
+        self.params = p
+        p.declare_string('interface', 'socketcan', 'python-can interface',
+                         choices=['socketcan', 'slcan', 'virtual', 'pcan', 'kvaser'],
+                         read_only=True)
+        p.declare_string('channel', 'can0', 'python-can channel (one bus for all legs when '
+                         'buses.channels is empty)', read_only=True)
+        p.declare_int('bitrate', 1_000_000, 'CAN bit rate [bit/s]', 10_000, 1_000_000,
+                      read_only=True)
+        self._declare_string_array('buses.channels', 'one channel per bus (empty: channel)')
+        self._declare_string_array('buses.legs', "legs on each bus, e.g. ['1,2,3', '4,5,6']")
+        p.declare_string('dbc_file', '', 'force sensor DBC (empty: share/bitnaza_drivers/'
+                         'config/legs.dbc)', read_only=True)
+        p.declare_float('cycle_rate_hz', 250.0, 'control cycle rate', 'Hz', 10.0, 2000.0,
+                        read_only=True)
+        p.declare_float('counts_per_metre', 1_000_000.0, 'drive units per metre', 'count/m',
+                        1.0, 1e9, read_only=True)
+        p.declare_string('mode', 'csv', 'drive mode of operation', choices=['csv', 'pv'],
+                         read_only=True)
+        p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
+                        's', 0.001, 10.0)
+        p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
+                        's', 0.001, 10.0)
+        p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
+                        STROKE_M[0], STROKE_M[1])
+        p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
+                        STROKE_M[0], STROKE_M[1])
+        p.declare_float('max_velocity_m_per_s', 0.1, 'rod velocity clamp', 'm/s', 0.0, 1.0,
+                        open_low=True)
+        p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
+                        's', 0.0, 1.0)
+        p.declare_float('heartbeat_timeout_s', 0.5, 'a drive heartbeat silent this long is a '
+                        'fault', 's', 0.01, 10.0, read_only=True)
+        p.declare_float('master_heartbeat_period_s', 0.1, 'period of our own heartbeat', 's',
+                        0.01, 5.0, read_only=True)
+        p.declare_int('master_node_id', 127, 'node id of our heartbeat', 1, 127,
+                      read_only=True)
+        p.declare_float('enable_timeout_s', 2.0, 'no enable progress this long is a fault',
+                        's', 0.05, 30.0, read_only=True)
+        p.declare_float('rated_torque_nm', 1.0, 'rated torque (torque actual is per mille)',
+                        'N m', 0.0, 1e4, read_only=True)
+        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
+                        0.05, 60.0, read_only=True)
+        p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
+                    if v['stroke_min_m'] >= v['stroke_max_m'] else None)
+        self.supervisor = LegSafetySupervisor(self._safety_config(p.values))
+        p.finish()
+        v = p.values
+        self.config = MasterConfig(
+            counts_per_metre=v['counts_per_metre'], mode=v['mode'],
+            heartbeat_timeout_s=v['heartbeat_timeout_s'], master_node_id=v['master_node_id'],
+            master_heartbeat_period_s=v['master_heartbeat_period_s'],
+            enable_timeout_s=v['enable_timeout_s'], rated_torque_nm=v['rated_torque_nm'],
+            bitrate=v['bitrate'])
+        dbc = v['dbc_file'] or default_dbc_path()
+        self.sensors = ForceSensorBank(dbc, timeout_s=v['force_timeout_s'])
+        links, owned = self._links(buses)
+        self.master = LegCanMaster(links, self.sensors, self.supervisor, self.config,
+                                   owns_buses=owned)
+        self._period_s = 1.0 / v['cycle_rate_hz']
+        self._start_s = time.monotonic()
+        self.master.start(self._start_s)
+        self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
+                                                qos_for(contract.LEGS_FORCE))
+        self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
+                                                qos_for(contract.LEGS_CYLINDER_STATE))
+        for leg in contract.LEG_NUMBERS:
+            self.create_subscription(
+                JointState, contract.cylinder_command_topic(leg),
+                lambda msg, leg=leg: self._on_command(leg, msg),
+                qos_for(contract.CYLINDER_COMMAND))
+        self.create_service(SetBool, contract.LEGS_ENABLE.name, self._on_enable)
+        self.create_service(Trigger, contract.LEGS_STOP.name, self._on_stop)
+        self.create_service(Trigger, contract.LEGS_RECOVER.name, self._on_recover)
+        self._diag = DiagnosticsPublisher(self)
+        self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
+                                            cycle_time_sum_s=0.0, bad_commands=0)
+        self.last_result = None
+        self._last_tick_s: Optional[float] = None
+        self._timer = self.create_timer(self._period_s, self._tick)
+        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag)
+        self.get_logger().info(
+            f'leg CAN driver on {[link.name for link in links]} at {v["cycle_rate_hz"]} Hz, '
+            f'mode {v["mode"]}, DBC {self.sensors.dbc_path}')
+
+    # -- set-up ---------------------------------------------------------------------------
+    def _declare_string_array(self, name: str, description: str) -> None:
+        self.declare_parameter(name, [''], ParameterDescriptor(
+            name=name, type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description=description))
+
+    @staticmethod
+    def _safety_config(v: Dict[str, object]) -> SafetyConfig:
+        return SafetyConfig(**{k: float(v[k]) for k in SAFETY_KEYS})
+
+    def _apply(self, values: Dict[str, object]) -> None:
+        if hasattr(self, 'supervisor'):
+            self.supervisor.config = self._safety_config(values)
+        if hasattr(self, 'sensors'):
+            self.sensors.timeout_s = float(values['force_timeout_s'])
+
+    def _links(self, buses: Optional[BusSpec]) -> Tuple[List[BusLink], bool]:
+        if isinstance(buses, can.BusABC):
+            return [BusLink(buses, contract.LEG_NUMBERS, str(buses.channel_info))], False
+        if buses is not None:
+            return [BusLink(bus, legs, f'bus{i}') for i, (bus, legs) in enumerate(buses)], False
+        v = self.params.values
+        channels = [c for c in self.get_parameter('buses.channels').value if c]
+        groups = parse_leg_groups([g for g in self.get_parameter('buses.legs').value if g])
+        if not channels:
+            channels, groups = [v['channel']], [contract.LEG_NUMBERS]
+        if len(groups) != len(channels):
+            raise ValueError(f'buses.legs has {len(groups)} entries for {len(channels)} '
+                             f'buses.channels')
+        links = []
+        for channel, legs in zip(channels, groups):
+            links.append(BusLink(None, legs, channel, factory=self._factory(channel)))
+        return links, True
+
+    def _factory(self, channel: str):
+        v = self.params.values
+        kwargs = dict(interface=v['interface'], channel=channel, bitrate=v['bitrate'])
+        if v['interface'] == 'slcan':
+            kwargs['sleep_after_open'] = 0.0
+        if v['interface'] == 'virtual':
+            kwargs = dict(interface='virtual', channel=channel, receive_own_messages=False)
+        return lambda: can.Bus(**kwargs)
+
+    # -- callbacks ------------------------------------------------------------------------
+    def _on_command(self, leg: int, msg: JointState) -> None:
+        try:
+            velocity = parse_cylinder_command(msg, leg)
+            self.master.command(leg, velocity, time.monotonic())
+        except (ContractError, SafetyInputError) as exc:
+            self.stats['bad_commands'] += 1
+            self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+
+    def _on_enable(self, request: SetBool.Request, response: SetBool.Response):
+        ok, message = self.master.enable(bool(request.data), time.monotonic())
+        response.success, response.message = ok, message
+        self.get_logger().info(f'/legs/enable {request.data}: {message}')
+        return response
+
+    def _on_stop(self, request: Trigger.Request, response: Trigger.Response):
+        self.master.quick_stop(time.monotonic())
+        response.success, response.message = True, 'quick stop'
+        self.get_logger().warning('/legs/stop: quick stop of every cylinder')
+        return response
+
+    def _on_recover(self, request: Trigger.Request, response: Trigger.Response):
+        self.master.recover(time.monotonic())
+        response.success = True
+        response.message = 'faults reset; legs stay disabled until /legs/enable'
+        return response
+
+    def _tick(self) -> None:
+        start = time.monotonic()
+        if self._last_tick_s is not None and start - self._last_tick_s > 1.5 * self._period_s:
+            self.stats['overruns'] += 1
+        self._last_tick_s = start
+        result = self.master.cycle(start)
+        self.last_result = result
+        stamp = self.get_clock().now().to_msg()
+        self._force_pub.publish(build_leg_forces(stamp, result.forces_n))
+        self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
+                                                     result.velocity_m_per_s,
+                                                     result.torque_nm))
+        for event in result.events:
+            self.get_logger().warning(event, throttle_duration_sec=1.0)
+        elapsed = time.monotonic() - start
+        self.stats['cycles'] += 1
+        self.stats['cycle_time_sum_s'] += elapsed
+        self.stats['cycle_time_max_s'] = max(self.stats['cycle_time_max_s'], elapsed)
+
+    def diagnostics(self) -> list:
+        """Return the DiagnosticStatus list (overall, per leg, per bus)."""
+        now = time.monotonic()
+        result = self.last_result
+        s = self.stats
+        decision = result.decision if result else None
+        level = 'OK' if decision and decision.enabled else 'WARN'
+        if decision and (decision.quick_stop or self.supervisor.faults()):
+            level = 'ERROR'
+        cycles = max(1, s['cycles'])
+        out = [build_diagnostic_status(
+            'leg_can_driver', level,
+            '; '.join(decision.reasons[:4]) if decision and decision.reasons else 'moving',
+            {'cycles': s['cycles'], 'overruns': s['overruns'],
+             'cycle_time_mean_s': f'{s["cycle_time_sum_s"] / cycles:.6f}',
+             'cycle_time_max_s': f'{s["cycle_time_max_s"]:.6f}',
+             'bad_commands': s['bad_commands'],
+             'enabled': self.supervisor.enabled})]
+        for leg, drive in self.master.drives.items():
+            reading = self.sensors.reading(leg, now)
+            hb_age = '' if drive.heartbeat_s is None else f'{now - drive.heartbeat_s:.3f}'
+            ok = reading.valid and not drive.in_fault and not drive.heartbeat_lost
+            out.append(build_diagnostic_status(
+                f'leg_can_driver: leg_{leg}', 'OK' if ok else 'ERROR',
+                'ok' if ok else (reading.reason or drive.last_emcy or 'drive fault'),
+                {'force_valid': reading.valid, 'force_reason': reading.reason,
+                 'drive_state': drive.machine.state.value,
+                 'drive_error': drive.machine.error or '',
+                 'nmt_state': drive.nmt_state, 'heartbeat_age_s': hb_age,
+                 'heartbeat_lost': drive.heartbeat_lost, 'last_emcy': drive.last_emcy,
+                 **self.sensors.counts(leg)}, hardware_id=f'node {leg}'))
+        loads = self.master.bus_load(now - self._start_s)
+        for link in self.master.links:
+            st = link.stats
+            out.append(build_diagnostic_status(
+                f'leg_can_driver: bus {link.name}', 'OK' if link.up else 'ERROR',
+                'up' if link.up else f'down: {st.last_error}',
+                {'legs': ','.join(map(str, link.legs)), 'frames_sent': st.frames_sent,
+                 'frames_received': st.frames_received, 'send_errors': st.send_errors,
+                 'error_frames': st.error_frames, 'bus_off': st.bus_off,
+                 'reopens': st.reopens, 'reopen_failures': st.reopen_failures,
+                 'bus_load_estimate': f'{loads[link.name]:.3f}',
+                 'last_error': st.last_error}, hardware_id=link.name))
+        return out
+
+    def _publish_diag(self) -> None:
+        self._diag.publish(self.diagnostics())
+
+    def destroy_node(self) -> None:
+        """Quick-stop the drives, release the buses, destroy the node."""
+        master = getattr(self, 'master', None)
+        if master is not None:
+            master.close()
+            self.master = None
+        super().destroy_node()
+
+
+def main(args=None) -> int:
+    """Run the leg CAN driver."""
+    return run_node(LegCanDriverNode, args=args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
