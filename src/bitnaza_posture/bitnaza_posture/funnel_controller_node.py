@@ -13,7 +13,8 @@ force of this leg give a zero velocity command and an ERROR diagnostic; a timer 
 zero when force samples stop arriving altogether.
 """
 import math
-from typing import Dict, Optional
+import time
+from typing import Dict, Optional, Tuple
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -120,6 +121,13 @@ class FunnelControllerNode(Node):
         self._state_pub = self.create_publisher(
             Float64MultiArray, contract.FUNNEL_STATE_RELATIVE, qos_for(contract.FUNNEL_STATE))
         self._diagnostics = DiagnosticsPublisher(self)
+        self._clock = self.get_clock()
+        # Latency: the messages are built once by the contract helpers and then only their
+        # stamp and values change (rclpy serialises on publish, so reuse is safe).
+        self._command_msg = build_cylinder_command(0.0, self.leg, 0.0)
+        self._state_msg = build_funnel_state({n: 0.0 for n in contract.FUNNEL_STATE_NAMES})
+        self._known_names: Optional[Tuple[str, ...]] = None
+        self._known_index = 0
         p.finish()      # applies the parameters once: builds the controller and the timer
         self._running = True
         self.create_subscription(JointState, contract.LEGS_FORCE.name, self._on_force,
@@ -181,7 +189,31 @@ class FunnelControllerNode(Node):
 
     # -- control -------------------------------------------------------------------------
     def _now_s(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        if self._clock.ros_time_is_active:      # use_sim_time: the /clock time
+            return self._clock.now().nanoseconds * 1e-9
+        return time.time_ns() * 1e-9            # the ROS clock is the system clock then
+
+    def _own_force(self, msg: JointState) -> float:
+        """Return this leg's force of a /legs/force message; raise ContractError if bad."""
+        names = msg.name
+        effort = msg.effort
+        # Fast path: the names the contract parser validated last time, same order.
+        if self._known_names is not None and len(effort) == len(names) \
+                and tuple(names) == self._known_names:
+            return float(effort[self._known_index])
+        value = parse_leg_forces(msg)[self._index]
+        self._known_names = tuple(names)
+        self._known_index = self._known_names.index(self._leg_name)
+        return value
+
+    def _publish_command(self, stamp, velocity_m_per_s: float) -> None:
+        if not math.isfinite(velocity_m_per_s):
+            velocity_m_per_s = 0.0
+        msg = self._command_msg
+        msg.header.stamp = stamp
+        msg.velocity[0] = velocity_m_per_s
+        self._command_pub.publish(msg)
+        self.commands_published += 1
 
     def _on_desired(self, msg: JointState) -> None:
         try:
@@ -203,7 +235,7 @@ class FunnelControllerNode(Node):
     def _on_force(self, msg: JointState) -> None:
         now_s = self._now_s()
         try:
-            forces = parse_leg_forces(msg)
+            force_n = self._own_force(msg)
         except ContractError as exc:
             self.bad_messages += 1
             self.get_logger().warning(f'ignoring {contract.LEGS_FORCE.name}: {exc}',
@@ -211,7 +243,6 @@ class FunnelControllerNode(Node):
             return
         stamp = msg.header.stamp
         self._last_force_rx_s = now_s
-        force_n = forces[self._index]
         if not math.isfinite(force_n):
             self.bad_messages += 1
             self._stop('sensor', f'force sensor of {self._leg_name} invalid ({force_n!r})',
@@ -241,9 +272,10 @@ class FunnelControllerNode(Node):
         velocity = min(self._max_velocity, max(-self._max_velocity,
                                                step.velocity_command_m_per_s))
         step.velocity_command_m_per_s = velocity
-        self._command_pub.publish(build_cylinder_command(stamp, self.leg, velocity))
-        self.commands_published += 1
-        self._state_pub.publish(build_funnel_state(step.as_record()))
+        self._publish_command(stamp, velocity)
+        state = self._state_msg
+        state.data = [float(getattr(step, n)) for n in contract.FUNNEL_STATE_NAMES]
+        self._state_pub.publish(state)
         if self._stop_reason is not None:
             self.get_logger().info(f'{self._leg_name}: control running again')
             self._stop_reason = None
@@ -252,8 +284,7 @@ class FunnelControllerNode(Node):
 
     def _stop(self, kind: str, reason: str, stamp) -> None:
         """Publish a zero command; on a new stop cause, log and send an ERROR diagnostic."""
-        self._command_pub.publish(build_cylinder_command(stamp, self.leg, 0.0))
-        self.commands_published += 1
+        self._publish_command(stamp, 0.0)
         self._needs_reset = True
         self._stop_reason = reason
         if kind != self._stop_kind:
