@@ -1,0 +1,335 @@
+"""
+The ``mock_hardware`` node: the simulated BITNAZA behind the drivers' topic face.
+
+Thin: the physics is :class:`bitnaza_drivers.physics.RobotSimulator`, the stop rules are the
+CAN driver's :class:`bitnaza_drivers.leg_safety.LegSafetySupervisor`. A timer at
+``force_rate_hz`` feeds the supervisor, steps the physics by ``real_time_factor /
+force_rate_hz`` simulated seconds with the velocities it allows, and publishes
+``/legs/force`` (NaN effort for an invalid sensor) and ``/legs/cylinder_state``; a timer at
+``imu_rate_hz`` publishes ``/imu/data`` and ``/imu/rpy`` (MTi-300 model); another publishes
+``/legs/foot_trajectory`` (terrain knowledge). It consumes ``/leg_<i>/cylinder_command`` and
+serves ``/legs/enable``, ``/legs/stop`` and ``/legs/recover`` like the CAN driver.
+
+Faults are injected with the live ``fault.*`` parameters: a silent or stuck force sensor,
+a silent IMU, a drive fault (the cylinder freezes; the supervisor stops every leg) and a lost
+drive heartbeat (the supervisor stops every leg).
+"""
+import time
+from dataclasses import fields
+from typing import Dict, Optional
+
+import numpy as np
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, JointState
+from std_srvs.srv import SetBool, Trigger
+
+from bitnaza_drivers.courses import CourseError, load_course
+from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
+from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
+from bitnaza_drivers.sensors import ImuNoiseParameters
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
+                                      build_foot_trajectory, build_imu_from_rpy,
+                                      build_leg_forces, build_rpy, ContractError,
+                                      parse_cylinder_command)
+from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_msgs_py.robot import STROKE_M
+
+SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
+               'max_velocity_m_per_s', 'quick_stop_delay_s')
+IMU_KEYS = ('angle_white_stddev_rad', 'angle_bias_stddev_rad', 'angle_markov_stddev_rad',
+            'angle_markov_time_constant_s', 'yaw_bias_stddev_rad',
+            'gyro_noise_density_rad_per_s_sqrt_hz', 'gyro_bias_stddev_rad_per_s',
+            'accel_noise_density_m_per_s2_sqrt_hz', 'accel_bias_stddev_m_per_s2')
+IMU_UNITS = {'rad': 'rad', 's': 's', 'rad_per_s_sqrt_hz': 'rad/s/sqrt(Hz)',
+             'rad_per_s': 'rad/s', 'm_per_s2_sqrt_hz': 'm/s^2/sqrt(Hz)', 'm_per_s2': 'm/s^2'}
+
+
+def _imu_unit(key: str) -> str:
+    for suffix in sorted(IMU_UNITS, key=len, reverse=True):
+        if key.endswith('_' + suffix):
+            return IMU_UNITS[suffix]
+    return '1'
+
+
+class MockHardwareNode(Node):
+    """The mock robot: publishes what the drivers publish, obeys what they obey."""
+
+    def __init__(self, simulator: Optional[RobotSimulator] = None, **kwargs) -> None:
+        """
+        Create the node.
+
+        :param simulator: a ready simulator (tests); None builds one from the parameters
+            (``course``, ``speed_m_per_s``, ``seed``, noise, ...), which a given simulator
+            makes irrelevant
+        :param kwargs: forwarded to :class:`rclpy.node.Node`
+        """
+        super().__init__('mock_hardware', **kwargs)
+        p = ParameterSet(self, on_change=self._apply)
+        self.params = p
+        p.declare_string('course', 'flat', 'terrain course: a name (flat, parallel, '
+                         'separated, rough) or a YAML path', read_only=True)
+        p.declare_float('speed_m_per_s', 0.3, 'forward speed along the course', 'm/s',
+                        0.0, 3.0, read_only=True)
+        p.declare_float('start_delay_s', 0.0, 'stand still this long (simulated) before '
+                        'driving', 's', 0.0, 3600.0, read_only=True)
+        p.declare_int('seed', 0, 'seed of the sensor noise and of rough ground', 0,
+                      2 ** 31 - 1, read_only=True)
+        p.declare_float('force_rate_hz', 250.0, 'force loop and physics timer rate', 'Hz',
+                        10.0, 2000.0, read_only=True)
+        p.declare_float('imu_rate_hz', 20.0, 'IMU output rate', 'Hz', 1.0, 400.0,
+                        read_only=True)
+        p.declare_float('foot_trajectory_rate_hz', 50.0, 'preset foot trajectory rate', 'Hz',
+                        1.0, 1000.0, read_only=True)
+        p.declare_float('real_time_factor', 1.0, 'simulated seconds per wall second', '1',
+                        0.01, 100.0, read_only=True)
+        p.declare_bool('auto_enable', False, 'enable the legs as soon as every force sensor '
+                       'is fresh (otherwise wait for /legs/enable)', read_only=True)
+        p.declare_float('force_noise_stddev_n', 5.0, 'force sensor white noise', 'N',
+                        0.0, 1000.0, read_only=True)
+        p.declare_float('force_bias_stddev_n', 0.0, 'spread of the force sensor biases', 'N',
+                        0.0, 1000.0, read_only=True)
+        defaults = ImuNoiseParameters()
+        for key in IMU_KEYS:
+            p.declare_float(f'imu.{key}', getattr(defaults, key), f'IMU model {key}',
+                            _imu_unit(key), 1e-3 if key.endswith('constant_s') else 0.0,
+                            1e4, read_only=True)
+        p.declare_float('cylinder_time_constant_s', 0.02, 'rod velocity lag', 's',
+                        1e-4, 10.0, read_only=True)
+        p.declare_float('max_substep_s', 0.002, 'largest physics integration step', 's',
+                        1e-5, 0.05, read_only=True)
+        # The stop rules, with the CAN driver's names and defaults.
+        p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
+                        's', 0.001, 10.0)
+        p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
+                        's', 0.001, 10.0)
+        p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
+                        STROKE_M[0], STROKE_M[1])
+        p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
+                        STROKE_M[0], STROKE_M[1])
+        p.declare_float('max_velocity_m_per_s', 0.1, 'rod velocity clamp', 'm/s', 0.0, 1.0,
+                        open_low=True)
+        p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
+                        's', 0.0, 1.0)
+        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
+                        0.05, 60.0, read_only=True)
+        # Fault injection (live).
+        p.declare_int('fault.force_silent_leg', 0, 'leg whose force sensor is silent '
+                      '(0 = none)', 0, 6)
+        p.declare_int('fault.force_stuck_leg', 0, 'leg whose force sensor repeats its last '
+                      'value (0 = none)', 0, 6)
+        p.declare_bool('fault.imu_silent', False, 'the IMU publishes nothing (unplugged)')
+        p.declare_int('fault.drive_fault_leg', 0, 'leg whose drive is in fault: its cylinder '
+                      'freezes and every leg stops (0 = none)', 0, 6)
+        p.declare_int('fault.heartbeat_lost_leg', 0, 'leg whose drive heartbeat is lost: '
+                      'every leg stops (0 = none)', 0, 6)
+        p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
+                    if v['stroke_min_m'] >= v['stroke_max_m'] else None)
+        p.add_check(lambda v: 'force_silent_leg and force_stuck_leg must differ'
+                    if v['fault.force_silent_leg'] and
+                    v['fault.force_silent_leg'] == v['fault.force_stuck_leg'] else None)
+        v = p.values
+        self.supervisor = LegSafetySupervisor(self._safety_config(v))
+        self.simulator = simulator if simulator is not None else self._build_simulator(v)
+        self.stats: Dict[str, float] = dict(ticks=0, overruns=0, bad_commands=0,
+                                            enable_requests=0, imu_samples=0)
+        self.last_decision = None
+        self._auto_enable_pending = bool(v['auto_enable'])
+        p.finish()          # applies the fault parameters to the simulator
+        self._period_s = 1.0 / v['force_rate_hz']
+        self._sim_dt_s = v['real_time_factor'] / v['force_rate_hz']
+        self._forces = np.zeros(contract.LEG_COUNT)
+        self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
+                                                qos_for(contract.LEGS_FORCE))
+        self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
+                                                qos_for(contract.LEGS_CYLINDER_STATE))
+        self._foot_pub = self.create_publisher(JointState, contract.LEGS_FOOT_TRAJECTORY.name,
+                                               qos_for(contract.LEGS_FOOT_TRAJECTORY))
+        self._imu_pub = self.create_publisher(Imu, contract.IMU_DATA.name,
+                                              qos_for(contract.IMU_DATA))
+        self._rpy_pub = self.create_publisher(Vector3Stamped, contract.IMU_RPY.name,
+                                              qos_for(contract.IMU_RPY))
+        for leg in contract.LEG_NUMBERS:
+            self.create_subscription(
+                JointState, contract.cylinder_command_topic(leg),
+                lambda msg, leg=leg: self._on_command(leg, msg),
+                qos_for(contract.CYLINDER_COMMAND))
+        self.create_service(SetBool, contract.LEGS_ENABLE.name, self._on_enable)
+        self.create_service(Trigger, contract.LEGS_STOP.name, self._on_stop)
+        self.create_service(Trigger, contract.LEGS_RECOVER.name, self._on_recover)
+        self._diag = DiagnosticsPublisher(self)
+        self._wall_start_s = time.monotonic()
+        self._last_tick_s: Optional[float] = None
+        self._timer = self.create_timer(self._period_s, self._tick)
+        self._imu_timer = self.create_timer(1.0 / v['imu_rate_hz'], self._publish_imu)
+        self._foot_timer = self.create_timer(1.0 / v['foot_trajectory_rate_hz'],
+                                             self._publish_foot_trajectory)
+        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag)
+        self.get_logger().info(
+            f'mock robot on course {self.simulator.course.name!r} at '
+            f'{self.simulator.params.speed_m_per_s} m/s, physics at {v["force_rate_hz"]} Hz '
+            f'x {v["real_time_factor"]} real time; legs '
+            f'{"enable automatically" if v["auto_enable"] else "wait for /legs/enable"}')
+
+    # -- set-up ---------------------------------------------------------------------------
+    @staticmethod
+    def _safety_config(v: Dict[str, object]) -> SafetyConfig:
+        return SafetyConfig(**{k: float(v[k]) for k in SAFETY_KEYS})
+
+    @staticmethod
+    def _build_simulator(v: Dict[str, object]) -> RobotSimulator:
+        imu_fields = {f.name for f in fields(ImuNoiseParameters)}
+        imu = ImuNoiseParameters(rate_hz=float(v['imu_rate_hz']),
+                                 **{k: float(v[f'imu.{k}']) for k in IMU_KEYS
+                                    if k in imu_fields})
+        params = SimulationParameters(
+            speed_m_per_s=float(v['speed_m_per_s']), start_delay_s=float(v['start_delay_s']),
+            cylinder_time_constant_s=float(v['cylinder_time_constant_s']),
+            max_substep_s=float(v['max_substep_s']),
+            force_noise_stddev_n=float(v['force_noise_stddev_n']),
+            force_bias_stddev_n=float(v['force_bias_stddev_n']), imu=imu)
+        try:
+            course = load_course(str(v['course']), seed=int(v['seed']))
+        except CourseError as exc:
+            raise ValueError(f'course: {exc}') from exc
+        return RobotSimulator(params, course, seed=int(v['seed']))
+
+    def _apply(self, values: Dict[str, object]) -> None:
+        if not hasattr(self, 'simulator'):
+            return
+        self.supervisor.config = self._safety_config(values)
+        sim = self.simulator
+        sim.force_model.clear_faults()
+        if values['fault.force_silent_leg']:
+            sim.set_force_sensor_fault(int(values['fault.force_silent_leg']), 'silent')
+        if values['fault.force_stuck_leg']:
+            sim.set_force_sensor_fault(int(values['fault.force_stuck_leg']), 'stuck')
+        faulted = int(values['fault.drive_fault_leg'])
+        for leg in contract.LEG_NUMBERS:
+            sim.set_drive_fault(leg, leg == faulted)
+
+    # -- callbacks ------------------------------------------------------------------------
+    def _on_command(self, leg: int, msg: JointState) -> None:
+        try:
+            velocity = parse_cylinder_command(msg, leg)
+            self.supervisor.command(leg, velocity, time.monotonic())
+        except (ContractError, SafetyInputError) as exc:
+            self.stats['bad_commands'] += 1
+            self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+
+    def _on_enable(self, request: SetBool.Request, response: SetBool.Response):
+        self.stats['enable_requests'] += 1
+        ok, message = self.supervisor.set_enabled(bool(request.data), time.monotonic())
+        response.success, response.message = ok, message
+        self.get_logger().info(f'/legs/enable {request.data}: {message}')
+        return response
+
+    def _on_stop(self, request: Trigger.Request, response: Trigger.Response):
+        self.supervisor.quick_stop(time.monotonic())
+        response.success, response.message = True, 'quick stop'
+        self.get_logger().warning('/legs/stop: quick stop of every cylinder')
+        return response
+
+    def _on_recover(self, request: Trigger.Request, response: Trigger.Response):
+        self.supervisor.recover(time.monotonic())
+        response.success = True
+        response.message = 'faults reset; legs stay disabled until /legs/enable'
+        return response
+
+    # -- the cycle ------------------------------------------------------------------------
+    def _tick(self) -> None:
+        now = time.monotonic()
+        if self._last_tick_s is not None and now - self._last_tick_s > 1.5 * self._period_s:
+            self.stats['overruns'] += 1
+        self._last_tick_s = now
+        sim = self.simulator
+        v = self.params.values
+        sup = self.supervisor
+        if v['fault.drive_fault_leg']:
+            sup.drive_fault(int(v['fault.drive_fault_leg']), 'injected (fault.drive_fault_leg)')
+        if v['fault.heartbeat_lost_leg']:
+            sup.heartbeat_lost(int(v['fault.heartbeat_lost_leg']))
+        for leg, extension in zip(contract.LEG_NUMBERS, sim.rod_extension_m().tolist()):
+            sup.rod_position(leg, extension)
+        decision = sup.evaluate(now)
+        self.last_decision = decision
+        sim.step(self._sim_dt_s, decision.velocities_m_per_s)
+        forces = sim.force_sample(out=self._forces)
+        silent = sim.force_model.silent
+        for leg in contract.LEG_NUMBERS:
+            if not silent[leg - 1]:       # a silent sensor sends nothing: it goes stale
+                sup.force_sample(leg, bool(np.isfinite(forces[leg - 1])), now)
+        if self._auto_enable_pending:
+            ok, _ = sup.set_enabled(True, now)
+            self._auto_enable_pending = not ok
+            if ok:
+                self.get_logger().info('legs enabled automatically')
+        stamp = self.get_clock().now().to_msg()
+        self._force_pub.publish(build_leg_forces(stamp, forces.tolist()))
+        self._state_pub.publish(build_cylinder_state(stamp, sim.rod_extension_m().tolist(),
+                                                     sim.rod_velocity_m_per_s().tolist()))
+        self.stats['ticks'] += 1
+
+    def _publish_imu(self) -> None:
+        if self.params.values['fault.imu_silent']:
+            return
+        reading = self.simulator.imu_sample()
+        stamp = self.get_clock().now().to_msg()
+        p = self.simulator.params.imu
+        angle_stddev = (p.angle_white_stddev_rad ** 2 + p.angle_bias_stddev_rad ** 2
+                        + p.angle_markov_stddev_rad ** 2) ** 0.5
+        self._imu_pub.publish(build_imu_from_rpy(
+            stamp, reading.roll_rad, reading.pitch_rad, reading.yaw_rad,
+            reading.angular_velocity_rad_per_s, reading.linear_acceleration_m_per_s2,
+            orientation_stddev_rad=max(angle_stddev, 1e-6),
+            angular_velocity_stddev_rad_per_s=max(
+                p.gyro_noise_density_rad_per_s_sqrt_hz * (p.rate_hz / 2.0) ** 0.5, 1e-6),
+            linear_acceleration_stddev_m_per_s2=max(
+                p.accel_noise_density_m_per_s2_sqrt_hz * (p.rate_hz / 2.0) ** 0.5, 1e-6)))
+        self._rpy_pub.publish(build_rpy(stamp, reading.roll_rad, reading.pitch_rad,
+                                        reading.yaw_rad))
+        self.stats['imu_samples'] += 1
+
+    def _publish_foot_trajectory(self) -> None:
+        extension, rate = self.simulator.foot_trajectory()
+        self._foot_pub.publish(build_foot_trajectory(self.get_clock().now().to_msg(),
+                                                     extension.tolist(), rate.tolist()))
+
+    def diagnostics(self) -> list:
+        """Return the node's DiagnosticStatus list."""
+        sim = self.simulator
+        decision = self.last_decision
+        s = self.stats
+        level = 'OK' if decision is not None and decision.enabled else 'WARN'
+        if decision is not None and (decision.quick_stop or self.supervisor.faults()):
+            level = 'ERROR'
+        wall_s = max(1e-9, time.monotonic() - self._wall_start_s)
+        message = '; '.join(decision.reasons[:4]) if decision and decision.reasons \
+            else 'moving'
+        v = self.params.values
+        return [build_diagnostic_status('mock_hardware', level, message, {
+            'course': sim.course.name, 'sim_time_s': f'{sim.time_s:.3f}',
+            'x_m': f'{sim.x_m:.3f}', 'roll_rad': f'{sim.roll_rad:.5f}',
+            'pitch_rad': f'{sim.pitch_rad:.5f}', 'heave_m': f'{sim.heave_m:.4f}',
+            'in_contact': ','.join(str(int(c)) for c in sim.in_contact()),
+            'sim_per_wall': f'{sim.time_s / wall_s:.3f}', 'ticks': s['ticks'],
+            'overruns': s['overruns'], 'bad_commands': s['bad_commands'],
+            'rejected_commands': sim.rejected_commands, 'imu_samples': s['imu_samples'],
+            'enabled': self.supervisor.enabled,
+            'faults': ','.join(f'{k}={v[k]}' for k in sorted(v) if k.startswith('fault.')
+                               and v[k])}, hardware_id='mock')]
+
+    def _publish_diag(self) -> None:
+        self._diag.publish(self.diagnostics())
+
+
+def main(args=None) -> int:
+    """Run the mock robot."""
+    return run_node(MockHardwareNode, args=args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
