@@ -61,7 +61,7 @@ def test_slcan_pty_acknowledges(no_leaked_buses):  # noqa: F811
         msg = bus.recv(1.0)
         assert msg.arbitration_id == 0x123 and bytes(msg.data) == b'\x11\x22'
         bus.send(can.Message(arbitration_id=0x181, data=b'\x01', is_extended_id=False))
-        expected = b'\rz\rt18110\r'
+        expected = b'\rz\rt181101\r'
         got = b''
         deadline = time.monotonic() + 2.0
         while len(got) < len(expected) and time.monotonic() < deadline:
