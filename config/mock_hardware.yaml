@@ -14,7 +14,7 @@ mock_hardware:
     force_noise_stddev_n: 5.0
     force_bias_stddev_n: 0.0
     cylinder_time_constant_s: 0.02
-    max_substep_s: 0.002
+    max_substep_s: 0.004
     imu:
       angle_white_stddev_rad: 0.000349      # 0.02 deg
       angle_bias_stddev_rad: 0.001745       # 0.1 deg

@@ -78,29 +78,31 @@ class Slope:
         slope_x += np.interp(x, *self._slope_table) * inside
 
     @property
-    def _height_table(self) -> Tuple[Tuple[float, ...], Tuple[float, ...]]:
+    def _height_table(self) -> Tuple[np.ndarray, np.ndarray]:
         cached = self.__dict__.get('_height_cache')
         if cached is None:
             x0, lr, lp = self.start_x_m, self.ramp_length_m, self.plateau_length_m
-            cached = ((x0, x0 + lr, x0 + lr + lp, x0 + 2.0 * lr + lp),
-                      (0.0, self.height_m, self.height_m, 0.0))
+            cached = (np.array([x0, x0 + lr, x0 + lr + lp, x0 + 2.0 * lr + lp]),
+                      np.array([0.0, self.height_m, self.height_m, 0.0]))
             object.__setattr__(self, '_height_cache', cached)
         return cached
 
     @property
-    def _slope_table(self) -> Tuple[Tuple[float, ...], Tuple[float, ...]]:
+    def _slope_table(self) -> Tuple[np.ndarray, np.ndarray]:
         cached = self.__dict__.get('_slope_cache')
         if cached is None:
             # Piecewise-constant gradient as a piecewise-linear table with 1 um steps.
             eps = 1e-6
             xs, _ = self._height_table
             grad = self.height_m / self.ramp_length_m
-            cached = ((xs[0] - eps, xs[0] + eps, xs[1] - eps, xs[1] + eps,
-                       xs[2] - eps, xs[2] + eps, xs[3] - eps, xs[3] + eps),
-                      (0.0, grad, grad, 0.0, 0.0, -grad, -grad, 0.0))
             if self.plateau_length_m < 4.0 * eps:
-                cached = ((xs[0] - eps, xs[0] + eps, xs[1] - eps, xs[3] - eps, xs[3] + eps),
-                          (0.0, grad, grad, -grad, 0.0))
+                table = ((xs[0] - eps, xs[0] + eps, xs[1] - eps, xs[3] - eps, xs[3] + eps),
+                         (0.0, grad, grad, -grad, 0.0))
+            else:
+                table = ((xs[0] - eps, xs[0] + eps, xs[1] - eps, xs[1] + eps,
+                          xs[2] - eps, xs[2] + eps, xs[3] - eps, xs[3] + eps),
+                         (0.0, grad, grad, 0.0, 0.0, -grad, -grad, 0.0))
+            cached = (np.array(table[0]), np.array(table[1]))
             object.__setattr__(self, '_slope_cache', cached)
         return cached
 

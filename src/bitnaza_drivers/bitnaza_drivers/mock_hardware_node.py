@@ -98,7 +98,7 @@ class MockHardwareNode(Node):
                             1e4, read_only=True)
         p.declare_float('cylinder_time_constant_s', 0.02, 'rod velocity lag', 's',
                         1e-4, 10.0, read_only=True)
-        p.declare_float('max_substep_s', 0.002, 'largest physics integration step', 's',
+        p.declare_float('max_substep_s', 0.004, 'largest physics integration step', 's',
                         1e-5, 0.05, read_only=True)
         # The stop rules, with the CAN driver's names and defaults.
         p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',

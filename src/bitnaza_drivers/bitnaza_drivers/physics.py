@@ -67,7 +67,7 @@ class SimulationParameters:
     start_delay_s: float = 0.0
     cylinder_time_constant_s: float = 0.02
     max_rod_velocity_m_per_s: float = 0.3
-    max_substep_s: float = 0.002
+    max_substep_s: float = 0.004
     force_noise_stddev_n: float = 5.0
     force_bias_stddev_n: float = 0.0
     imu: ImuNoiseParameters = field(default_factory=ImuNoiseParameters)
