@@ -174,7 +174,9 @@ def test_recover_then_enable(harness):
     h = harness
     h.enable()
     h.emu.inject_drive_fault(2, 0x3210)
-    assert wait_for(h.executor, h.targets_zero, 3.0)
+    assert wait_for(h.executor, lambda: h.node.master.drives[2].in_fault
+                    and h.node.supervisor.faults(), 3.0)
+    assert h.targets_zero()
     assert not h.call(h.enable_client, SetBool.Request(data=True)).success
     h.emu.clear_drive_fault(2)
     assert h.call(h.recover_client, Trigger.Request()).success
