@@ -22,7 +22,9 @@ def config_files(subdir=''):
     for pattern in config_patterns:
         if os.path.dirname(pattern) == subdir:
             found += sorted(glob.glob(os.path.join(config_dir, pattern)))
-    return found
+    # colcon requires data_files sources relative to the package folder.
+    here = os.path.dirname(os.path.abspath(__file__))
+    return [os.path.relpath(f, here) for f in found]
 
 
 data_files = [
