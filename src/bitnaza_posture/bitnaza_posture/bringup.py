@@ -1,0 +1,389 @@
+"""
+Bringup: the whole BITNAZA graph in one process, a launch-free stand-in for a launch file.
+
+``ros2 run bitnaza_posture bringup --ros-args --params-file config/bringup.yaml`` starts, on
+one executor, the hardware (``mock``: the mock robot's topic face; ``mock_wire``: the mock
+robot behind the device emulators with the real ``mti300_driver`` and ``leg_can_driver`` in
+the loop; ``robot``: the two drivers on the real devices), the posture planner and six
+funnel controllers (or six impedance controllers). Each node keeps its own parameter file
+from ``share/<pkg>/config`` and stays runnable alone with ``ros2 run``. Bringup enables the
+legs once every force sensor reports, prints a progress line while running and the posture
+report at the end (roll and pitch variation and range, force errors per leg, events,
+violations, watchdog stops).
+"""
+import json
+import math
+import os
+import sys
+import time
+from typing import Dict, List, Optional
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool
+
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_state,
+                                      parse_imu)
+from bitnaza_msgs_py.node_tools import make_executor, ParameterSet
+from bitnaza_msgs_py.qos import qos_for
+
+HARDWARE = ('mock', 'mock_wire', 'robot')
+CONTROLLERS = ('funnel', 'impedance')
+
+
+def config_file(package: str, name: str) -> str:
+    """Return a config file of ``package``: the installed share/ copy, else the source."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        path = os.path.join(get_package_share_directory(package), 'config', name)
+        if os.path.exists(path):
+            return path
+    except (ImportError, LookupError, ValueError):
+        pass
+    here = os.path.dirname(os.path.abspath(__file__))
+    return os.path.normpath(os.path.join(here, '..', '..', '..', 'config', name))
+
+
+class PostureMonitor:
+    """Collects the posture report from the graph's topics (ROS-free bookkeeping)."""
+
+    def __init__(self) -> None:
+        self.imu_time_s: List[float] = []
+        self.roll_rad: List[float] = []
+        self.pitch_rad: List[float] = []
+        self.error_min_n = [math.inf] * contract.LEG_COUNT
+        self.error_max_n = [-math.inf] * contract.LEG_COUNT
+        self.events = [0] * contract.LEG_COUNT
+        self.violations = [0] * contract.LEG_COUNT
+        self.funnel_ticks = [0] * contract.LEG_COUNT
+        self.watchdog_stops: Dict[str, str] = {}
+        self.force_samples = 0
+        self.nonzero_commands_after_stop = 0
+        self.commands = 0
+        self.first_force_wall_s: Optional[float] = None
+
+    def add_imu(self, t_s: float, roll_rad: float, pitch_rad: float) -> None:
+        """Record one IMU sample."""
+        self.imu_time_s.append(t_s)
+        self.roll_rad.append(roll_rad)
+        self.pitch_rad.append(pitch_rad)
+
+    def add_funnel_state(self, leg: int, record: Dict[str, float], count_errors: bool) -> None:
+        """Record one funnel-state message of ``leg``."""
+        i = leg - 1
+        self.funnel_ticks[i] += 1
+        self.events[i] = max(self.events[i], int(record['event_count']))
+        if record['violation'] > 0.5:
+            self.violations[i] += 1
+        e = record['error_n']
+        if count_errors and math.isfinite(e):
+            self.error_min_n[i] = min(self.error_min_n[i], e)
+            self.error_max_n[i] = max(self.error_max_n[i], e)
+
+    def summary(self, skip_s: float = 0.0) -> Dict[str, object]:
+        """Return the posture report; angles from IMU samples later than ``skip_s``."""
+        pairs = [(r, p) for t, r, p in zip(self.imu_time_s, self.roll_rad, self.pitch_rad)
+                 if t >= (self.imu_time_s[0] + skip_s if self.imu_time_s else 0.0)]
+        out: Dict[str, object] = {'imu_samples': len(pairs), 'force_samples':
+                                  self.force_samples}
+        if pairs:
+            roll = [math.degrees(r) for r, _ in pairs]
+            pitch = [math.degrees(p) for _, p in pairs]
+            out.update(roll_min_deg=min(roll), roll_max_deg=max(roll),
+                       roll_range_deg=max(roll) - min(roll), pitch_min_deg=min(pitch),
+                       pitch_max_deg=max(pitch), pitch_range_deg=max(pitch) - min(pitch))
+            which = 'roll' if out['roll_range_deg'] >= out['pitch_range_deg'] else 'pitch'
+            out.update(angle=which, angle_range_deg=out[f'{which}_range_deg'])
+        out.update(force_error_min_n=[None if math.isinf(v) else v for v in self.error_min_n],
+                   force_error_max_n=[None if math.isinf(v) else v for v in self.error_max_n],
+                   events=list(self.events), violations=list(self.violations),
+                   funnel_ticks=list(self.funnel_ticks),
+                   watchdog_stops=dict(self.watchdog_stops))
+        return out
+
+
+def format_report(summary: Dict[str, object], title: str) -> str:
+    """Return the posture report as text."""
+    lines = [f'== {title}']
+    if 'roll_range_deg' in summary:
+        lines.append(f"roll  {summary['roll_min_deg']:+.3f} .. {summary['roll_max_deg']:+.3f} "
+                     f"deg  (range {summary['roll_range_deg']:.3f} deg)")
+        lines.append(f"pitch {summary['pitch_min_deg']:+.3f} .. "
+                     f"{summary['pitch_max_deg']:+.3f} deg  "
+                     f"(range {summary['pitch_range_deg']:.3f} deg)")
+    else:
+        lines.append('no IMU samples received')
+    lines.append('leg  E-force min .. max [N]   range [N]  events  violations')
+    for i in range(contract.LEG_COUNT):
+        lo, hi = summary['force_error_min_n'][i], summary['force_error_max_n'][i]
+        if lo is None:
+            lines.append(f'  {i + 1}  (no funnel state)')
+            continue
+        lines.append(f'  {i + 1}  {lo:+8.1f} .. {hi:+8.1f}   {hi - lo:8.1f}  '
+                     f"{summary['events'][i]:6d}  {summary['violations'][i]:10d}")
+    stops = summary['watchdog_stops']
+    lines.append('watchdog stops: ' + (', '.join(f'{k}: {v}' for k, v in stops.items())
+                                       if stops else 'none'))
+    return '\n'.join(lines)
+
+
+class BringupNode(Node):
+    """The bringup's own node: parameters, legs enable, progress and the posture report."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('bringup', **kwargs)
+        p = ParameterSet(self)
+        self.params = p
+        p.declare_string('hardware', 'mock', 'what stands for the robot', list(HARDWARE),
+                         read_only=True)
+        p.declare_string('controller', 'funnel', 'leg force controller', list(CONTROLLERS),
+                         read_only=True)
+        p.declare_string('course', 'parallel', 'mock robot course (flat, parallel, '
+                         'separated, rough or a YAML path)', read_only=True)
+        p.declare_float('funnel.a', 750.0, 'funnel a of all six legs', 'N', 0.0, 1e5,
+                        read_only=True, open_low=True)
+        p.declare_float('funnel.b', 7.20, 'funnel b of all six legs', '1/s', 0.0, 1e3,
+                        read_only=True, open_low=True)
+        p.declare_float('funnel.xi', 250.0, 'funnel xi of all six legs', 'N', 0.0, 1e5,
+                        read_only=True, open_low=True)
+        p.declare_float('duration_s', 0.0, 'run time; 0: the mock course duration plus '
+                        'settle time, or until Ctrl-C on the robot', 's', 0.0, 3600.0,
+                        read_only=True)
+        p.declare_float('start_delay_s', 3.0, 'mock robot stands this long before driving',
+                        's', 0.0, 60.0, read_only=True)
+        p.declare_float('speed_m_per_s', 0.3, 'mock robot forward speed', 'm/s', 0.0, 3.0,
+                        read_only=True)
+        p.declare_int('seed', 1, 'mock robot noise seed', 0, 2 ** 31 - 1, read_only=True)
+        p.declare_bool('enable_legs', True, 'call /legs/enable once every force sensor '
+                       'reports')
+        p.declare_float('progress_period_s', 1.0, 'progress line period (0: none)', 's',
+                        0.0, 60.0)
+        p.declare_string('executor', 'events', 'rclpy executor', ['events', 'single'],
+                         read_only=True)
+        p.declare_string('report_json', '', 'write the posture report here (empty: no file)')
+        p.finish()
+        self.monitor = PostureMonitor()
+        self.enabled = False
+        self._enable_future = None
+        self._start_wall_s = time.monotonic()
+        self._enable_wall_s: Optional[float] = None
+        self._enable_client = self.create_client(SetBool, contract.LEGS_ENABLE.name)
+        self.create_subscription(Imu, contract.IMU_DATA.name, self._on_imu,
+                                 qos_for(contract.IMU_DATA))
+        self.create_subscription(JointState, contract.LEGS_FORCE.name, self._on_force,
+                                 qos_for(contract.LEGS_FORCE))
+        self.create_subscription(DiagnosticArray, contract.DIAGNOSTICS.name,
+                                 self._on_diagnostics, qos_for(contract.DIAGNOSTICS))
+        for leg in contract.LEG_NUMBERS:
+            self.create_subscription(
+                Float64MultiArray, contract.funnel_state_topic(leg),
+                lambda msg, leg=leg: self._on_funnel_state(leg, msg),
+                qos_for(contract.FUNNEL_STATE))
+        self._last_force = None
+        period = p.values['progress_period_s']
+        if period > 0.0:
+            self.create_timer(period, self._progress)
+
+    @property
+    def value(self):
+        """Return the parameter values."""
+        return self.params.values
+
+    def _on_imu(self, msg: Imu) -> None:
+        try:
+            sample = parse_imu(msg)
+        except ContractError:
+            return
+        self.monitor.add_imu(sample.stamp_s, sample.roll_rad, sample.pitch_rad)
+
+    def _on_force(self, msg: JointState) -> None:
+        try:
+            forces = joint_values(msg, 'effort')
+        except ContractError:
+            return
+        self.monitor.force_samples += 1
+        self._last_force = forces
+        if self.value['enable_legs'] and not self.enabled and self._enable_future is None \
+                and all(math.isfinite(f) for f in forces):
+            if self._enable_client.service_is_ready():
+                self._enable_future = self._enable_client.call_async(SetBool.Request(data=True))
+                self._enable_future.add_done_callback(self._on_enabled)
+
+    def _on_enabled(self, future) -> None:
+        result = future.result()
+        if result is not None and result.success:
+            self.enabled = True
+            self._enable_wall_s = time.monotonic()
+            self.get_logger().info(f'legs enabled: {result.message}')
+        else:
+            self._enable_future = None     # try again on the next force sample
+
+    def _on_funnel_state(self, leg: int, msg: Float64MultiArray) -> None:
+        try:
+            record = parse_funnel_state(msg)
+        except ContractError:
+            return
+        # Force errors count once the legs are enabled and the first second has passed.
+        counting = self._enable_wall_s is not None and \
+            time.monotonic() - self._enable_wall_s > 1.0
+        self.monitor.add_funnel_state(leg, record, counting)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            level = status.level if isinstance(status.level, int) else \
+                int.from_bytes(status.level, 'little')
+            if level == int.from_bytes(DiagnosticStatus.ERROR, 'little') \
+                    and 'controller' in status.name and self.enabled:
+                self.monitor.watchdog_stops.setdefault(status.name, status.message)
+
+    def _progress(self) -> None:
+        m = self.monitor
+        t = time.monotonic() - self._start_wall_s
+        angles = ''
+        if m.roll_rad:
+            angles = (f'roll {math.degrees(m.roll_rad[-1]):+6.2f} deg  '
+                      f'pitch {math.degrees(m.pitch_rad[-1]):+6.2f} deg')
+        worst = max((max(abs(lo), abs(hi)) for lo, hi in zip(m.error_min_n, m.error_max_n)
+                     if math.isfinite(lo)), default=float('nan'))
+        print(f'[bringup] t {t:6.1f} s  {"enabled " if self.enabled else "disabled"}  '
+              f'{angles}  |e|max {worst:7.1f} N  events {sum(m.events):4d}  '
+              f'violations {sum(m.violations)}  stops {len(m.watchdog_stops)}', flush=True)
+
+
+def build_graph(bringup: BringupNode, context=None) -> List[Node]:
+    """Create the hardware, planner and controller nodes bringup's parameters ask for."""
+    from bitnaza_posture.funnel_controller_node import FunnelControllerNode
+    from bitnaza_posture.impedance_controller_node import ImpedanceControllerNode
+    from bitnaza_posture.posture_planner_node import PosturePlannerNode
+    v = bringup.value
+    nodes: List[Node] = []
+
+    def params_file(package, name):
+        return ['--ros-args', '--params-file', config_file(package, name)]
+
+    mock_overrides = [Parameter('course', value=v['course']),
+                      Parameter('start_delay_s', value=v['start_delay_s']),
+                      Parameter('speed_m_per_s', value=v['speed_m_per_s']),
+                      Parameter('seed', value=v['seed'])]
+    if v['hardware'] == 'mock':
+        from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+        nodes.append(MockHardwareNode(context=context,
+                                      cli_args=params_file('bitnaza_drivers',
+                                                           'mock_hardware.yaml'),
+                                      parameter_overrides=mock_overrides))
+    elif v['hardware'] == 'mock_wire':
+        from bitnaza_drivers.mock_wire import build_mock_wire_graph
+        nodes += build_mock_wire_graph(context=context, mock_overrides=mock_overrides)
+    else:
+        from bitnaza_drivers.leg_can_node import LegCanDriverNode
+        from bitnaza_drivers.mti300_node import Mti300DriverNode
+        nodes.append(Mti300DriverNode(context=context, cli_args=params_file(
+            'bitnaza_drivers', 'mti300_driver.yaml')))
+        nodes.append(LegCanDriverNode(context=context, cli_args=params_file(
+            'bitnaza_drivers', 'leg_can_driver.yaml')))
+    nodes.append(PosturePlannerNode(context=context, cli_args=params_file(
+        'bitnaza_posture', 'posture_planner.yaml')))
+    for leg in contract.LEG_NUMBERS:
+        if v['controller'] == 'funnel':
+            nodes.append(FunnelControllerNode(
+                context=context, namespace=contract.leg_namespace(leg),
+                cli_args=params_file('bitnaza_posture', 'funnel_controller.yaml'),
+                parameter_overrides=[Parameter('leg', value=leg),
+                                     Parameter('funnel.a', value=v['funnel.a']),
+                                     Parameter('funnel.b', value=v['funnel.b']),
+                                     Parameter('funnel.xi', value=v['funnel.xi'])]))
+        else:
+            nodes.append(ImpedanceControllerNode(
+                context=context, namespace=contract.leg_namespace(leg),
+                cli_args=params_file('bitnaza_posture', 'impedance_controller.yaml'),
+                parameter_overrides=[Parameter('leg', value=leg)]))
+    return nodes
+
+
+def run_duration_s(bringup: BringupNode) -> float:
+    """Return how long bringup runs (inf: until Ctrl-C)."""
+    v = bringup.value
+    if v['duration_s'] > 0.0:
+        return v['duration_s']
+    if v['hardware'] == 'robot':
+        return math.inf
+    from bitnaza_drivers.courses import load_course
+    course = load_course(v['course'], seed=v['seed'])
+    # Start-up (enable) plus the stand-still delay plus the crossing.
+    return 2.0 + course.duration_s(v['speed_m_per_s'], v['start_delay_s'])
+
+
+def run(args=None, parameter_overrides=None, context=None,
+        print_report: bool = True) -> Dict[str, object]:
+    """
+    Run bringup to the end; return the posture report (also printed).
+
+    :param args: command-line arguments (``--ros-args ...``)
+    :param parameter_overrides: bringup parameters (list of rclpy Parameter)
+    :param context: an initialised rclpy Context (None: init the default one here)
+    """
+    own_context = context is None
+    if own_context:
+        rclpy.init(args=args)
+    bringup = BringupNode(context=context, parameter_overrides=parameter_overrides or [])
+    nodes = build_graph(bringup, context)
+    executor = make_executor(bringup.value['executor'], context=context)
+    for node in [bringup, *nodes]:
+        executor.add_node(node)
+    duration = run_duration_s(bringup)
+    v = bringup.value
+    title = (f"{v['controller']} on {v['hardware']}, course {v['course']}"
+             + (f", funnel [{v['funnel.a']:g}, {v['funnel.b']:g}, {v['funnel.xi']:g}]"
+                if v['controller'] == 'funnel' else ''))
+    print(f'[bringup] {title}: {len(nodes)} nodes, running '
+          f'{"until Ctrl-C" if math.isinf(duration) else f"{duration:.1f} s"}', flush=True)
+    cpu0 = time.process_time()
+    wall0 = time.monotonic()
+    interrupted = False
+    try:
+        deadline = wall0 + duration
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        interrupted = True
+    wall = time.monotonic() - wall0
+    summary = bringup.monitor.summary(skip_s=1.0)
+    summary.update(title=title, wall_time_s=wall,
+                   cpu_fraction_of_one_core=(time.process_time() - cpu0) / max(wall, 1e-9),
+                   legs_enabled=bringup.enabled, interrupted=interrupted,
+                   hardware=v['hardware'], controller=v['controller'], course=v['course'],
+                   funnel=[v['funnel.a'], v['funnel.b'], v['funnel.xi']])
+    if print_report:
+        print(format_report(summary, title), flush=True)
+        print(f"[bringup] CPU {summary['cpu_fraction_of_one_core'] * 100:.0f} % of one core "
+              f'over {wall:.1f} s', flush=True)
+    if v['report_json']:
+        with open(v['report_json'], 'w', encoding='utf-8') as handle:
+            json.dump(summary, handle, indent=2)
+    executor.shutdown()
+    for node in [*nodes, bringup]:
+        node.destroy_node()
+    if own_context:
+        rclpy.try_shutdown()
+    return summary
+
+
+def main(args=None) -> int:
+    """Entry point of ``ros2 run bitnaza_posture bringup``."""
+    try:
+        summary = run(args=args if args is not None else sys.argv)
+    except (ValueError, ImportError) as exc:
+        print(f'[bringup] {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    return 0 if summary.get('legs_enabled') or summary.get('interrupted') else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
