@@ -3,8 +3,8 @@ ROS 2 node ``impedance_controller``: the paper's impedance baseline for one leg.
 
 Run one per leg, like the funnel controller::
 
-    ros2 run bitnaza_posture impedance_controller --ros-args -r __ns:=/leg_3 -p leg:=3 \\
-        --params-file config/impedance_controller.yaml
+    ros2 run bitnaza_posture impedance_controller --ros-args -r __ns:=/leg_3 -p leg:=3
+        --params-file config/impedance_controller.yaml   (one command line)
 
 Inputs (absolute topics): /legs/force (measured force), /legs/force_desired (the planner's
 F*, when ``force_reference`` is ``planner``), /legs/foot_trajectory (preset rod extension),
@@ -203,7 +203,9 @@ class ImpedanceControllerNode(Node):
 
 def main(args=None) -> int:
     """Run the impedance controller of one leg."""
-    return run_node(ImpedanceControllerNode, args=args)
+    # 'single': measured here, rclpy's EventsExecutor.spin() never answered the
+    # parameter services (ros2 param set timed out) and ignored Ctrl-C.
+    return run_node(ImpedanceControllerNode, args=args, executor_kind='single')
 
 
 if __name__ == '__main__':

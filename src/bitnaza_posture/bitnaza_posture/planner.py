@@ -86,7 +86,7 @@ class BodyModel:
     @classmethod
     def box(cls, mass_kg: float = robot.BODY_MASS_KG,
             size_m: Tuple[float, float, float] = robot.BODY_SIZE_M) -> 'BodyModel':
-        """Return the model of a solid box (the paper's 1.6 x 1.6 x 1.2 m body)."""
+        """Return the model of a solid box body, by default the paper's 1.6 x 1.6 x 1.2 m."""
         return cls(mass_kg, robot.box_inertia_kg_m2(mass_kg, size_m))
 
     def _principal(self) -> Tuple[float, float, float]:
@@ -416,7 +416,7 @@ class PosturePlanner:
 
     @property
     def reference(self) -> Tuple[float, float]:
-        """Return the reference (roll, pitch) [rad]."""
+        """Return the reference roll and pitch [rad]."""
         return float(self._reference[0]), float(self._reference[1])
 
     # -- inputs --------------------------------------------------------------------------

@@ -224,7 +224,9 @@ class PosturePlannerNode(Node):
 
 def main(args=None) -> int:
     """Run the posture planner."""
-    return run_node(PosturePlannerNode, args=args)
+    # 'single': measured here, rclpy's EventsExecutor.spin() never answered the
+    # parameter services (ros2 param set timed out) and ignored Ctrl-C.
+    return run_node(PosturePlannerNode, args=args, executor_kind='single')
 
 
 if __name__ == '__main__':
