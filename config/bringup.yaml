@@ -15,5 +15,5 @@ bringup:
     seed: 1
     enable_legs: true
     progress_period_s: 1.0
-    executor: events
+    executor: auto              # events where rclpy >= 7.1.11 (serves parameter services), else single
     report_json: ''

@@ -18,6 +18,7 @@ prints. Accepted changes are applied by ``on_change(values)`` after they are sto
 i.e. on the next tick of the node.
 """
 import math
+import os
 import sys
 from typing import Callable, Dict, List, Optional
 
@@ -220,23 +221,57 @@ class DiagnosticsPublisher:
         self._pub.publish(msg)
 
 
-def make_executor(kind: str = 'events', context=None):
+# rclpy's EventsExecutor only serves async service callbacks (the parameter services that
+# `ros2 param set` calls) and honours Ctrl-C from Jazzy's rclpy 7.1.11 on (ros2/rclpy#1613);
+# the PyPI wheel here is 7.1.6, on which a node spun by it never answers `ros2 param set`.
+EVENTS_EXECUTOR_MIN_RCLPY = (7, 1, 11)
+
+
+def rclpy_version() -> Optional[tuple]:
+    """Return rclpy's version as a tuple of ints, or None when it cannot be found."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        import xml.etree.ElementTree as ElementTree
+        path = os.path.join(get_package_share_directory('rclpy'), 'package.xml')
+        text = ElementTree.parse(path).getroot().findtext('version')
+    except Exception:     # not an ament install (PyPI wheels): ask the Python metadata
+        try:
+            from importlib.metadata import version
+            text = version('rclpy')
+        except Exception:
+            return None
+    try:
+        return tuple(int(part) for part in text.strip().split('.')[:3])
+    except (AttributeError, ValueError):
+        return None
+
+
+def events_executor_usable() -> bool:
+    """Return whether this rclpy's EventsExecutor serves parameter services correctly."""
+    found = rclpy_version()
+    return found is not None and found >= EVENTS_EXECUTOR_MIN_RCLPY
+
+
+def make_executor(kind: str = 'auto', context=None):
     """
     Return the executor the suite uses.
 
     ``context`` is the rclpy Context (None: the default one). ``events`` is
-    rclpy.experimental.EventsExecutor (measured several times faster here
-    for a 250 Hz loop); ``single`` the SingleThreadedExecutor.
+    rclpy.experimental.EventsExecutor (measured several times cheaper here for a 250 Hz
+    loop, but broken for service callbacks before rclpy 7.1.11); ``single`` the
+    SingleThreadedExecutor; ``auto`` picks ``events`` where it works, else ``single``.
     """
+    if kind == 'auto':
+        kind = 'events' if events_executor_usable() else 'single'
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
     if kind == 'single':
         return rclpy.executors.SingleThreadedExecutor(context=context)
-    raise ValueError(f'unknown executor {kind!r} (events or single)')
+    raise ValueError(f'unknown executor {kind!r} (auto, events or single)')
 
 
-def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 'events') -> int:
+def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 'auto') -> int:
     """
     Run one node the Jazzy way; return the process exit code.
 

@@ -164,7 +164,8 @@ class BringupNode(Node):
                        'reports')
         p.declare_float('progress_period_s', 1.0, 'progress line period (0: none)', 's',
                         0.0, 60.0)
-        p.declare_string('executor', 'events', 'rclpy executor', ['events', 'single'],
+        p.declare_string('executor', 'auto', 'rclpy executor (auto: events where rclpy >= 7.1.11)',
+                         ['auto', 'events', 'single'],
                          read_only=True)
         p.declare_string('report_json', '', 'write the posture report here (empty: no file)')
         p.finish()
@@ -229,17 +230,19 @@ class BringupNode(Node):
             record = parse_funnel_state(msg)
         except ContractError:
             return
-        # Force errors count once the legs are enabled and the first second has passed.
-        counting = self._enable_wall_s is not None and \
-            time.monotonic() - self._enable_wall_s > 1.0
-        self.monitor.add_funnel_state(leg, record, counting)
+        self.monitor.add_funnel_state(leg, record, self._settled())
+
+    def _settled(self) -> bool:
+        # Force errors and stops count once the legs are enabled and a second has passed
+        # (start-up: reliable topics still matching, controllers taking their first F*).
+        return self._enable_wall_s is not None and time.monotonic() - self._enable_wall_s > 1.0
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
             level = status.level if isinstance(status.level, int) else \
                 int.from_bytes(status.level, 'little')
             if level == int.from_bytes(DiagnosticStatus.ERROR, 'little') \
-                    and 'controller' in status.name and self.enabled:
+                    and 'controller' in status.name and self._settled():
                 self.monitor.watchdog_stops.setdefault(status.name, status.message)
 
     def _progress(self) -> None:

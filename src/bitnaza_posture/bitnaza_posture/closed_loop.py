@@ -14,7 +14,7 @@ import numpy as np
 
 from bitnaza_drivers.courses import load_course
 from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
-from bitnaza_msgs_py import robot
+from bitnaza_msgs_py import contract, robot
 from bitnaza_posture.funnel import FunnelController, FunnelParameters, make_parameters
 from bitnaza_posture.impedance import ImpedanceConfig, ImpedanceLegController
 from bitnaza_posture.planner import PlannerConfig, PosturePlanner
@@ -46,6 +46,7 @@ class PostureRun:
     events: np.ndarray                   # (6,) event counts
     event_times_s: List[np.ndarray] = field(default_factory=list)
     violations: np.ndarray = field(default_factory=lambda: np.zeros(LEG_COUNT, dtype=int))
+    funnel_records: Optional[np.ndarray] = None   # (n, 6, FUNNEL_STATE_NAMES), funnel only
     wall_time_s: float = 0.0
 
     @property
@@ -135,6 +136,8 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
     violations = np.zeros(LEG_COUNT, dtype=int)
     event_times: List[List[float]] = [[] for _ in range(LEG_COUNT)]
     commands = np.zeros(LEG_COUNT)
+    fields = contract.FUNNEL_STATE_NAMES
+    records = np.full((n, LEG_COUNT, len(fields)), np.nan) if funnels else None
     next_imu = 0.0
     started = False
     wall0 = _time.perf_counter()
@@ -160,6 +163,7 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
                 step = ctrl.step(t, float(desired[i]), float(forces[i]))
                 commands[i] = step.velocity_command_m_per_s
                 rec['psi'][k, i] = step.funnel_n
+                records[k, i] = [float(getattr(step, f)) for f in fields]
                 if step.event:
                     events[i] += 1
                     event_times[i].append(t)
@@ -191,4 +195,4 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
         true_pitch_rad=true_pitch, force_desired_n=rec['fd'], force_measured_n=rec['fm'],
         funnel_n=rec['psi'], velocity_m_per_s=rec['v'], rod_extension_m=rec['rod'],
         events=events, event_times_s=[np.array(e) for e in event_times],
-        violations=violations, wall_time_s=wall)
+        violations=violations, wall_time_s=wall, funnel_records=records)

@@ -205,7 +205,7 @@ def main(args=None) -> int:
     """Run the impedance controller of one leg."""
     # 'single': measured here, rclpy's EventsExecutor.spin() never answered the
     # parameter services (ros2 param set timed out) and ignored Ctrl-C.
-    return run_node(ImpedanceControllerNode, args=args, executor_kind='single')
+    return run_node(ImpedanceControllerNode, args=args, executor_kind='auto')
 
 
 if __name__ == '__main__':

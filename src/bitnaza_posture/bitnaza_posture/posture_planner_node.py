@@ -226,7 +226,7 @@ def main(args=None) -> int:
     """Run the posture planner."""
     # 'single': measured here, rclpy's EventsExecutor.spin() never answered the
     # parameter services (ros2 param set timed out) and ignored Ctrl-C.
-    return run_node(PosturePlannerNode, args=args, executor_kind='single')
+    return run_node(PosturePlannerNode, args=args, executor_kind='auto')
 
 
 if __name__ == '__main__':
