@@ -331,8 +331,15 @@ class FunnelControllerNode(Node):
 
 
 def main(args=None) -> int:
-    """Run the node (``ros2 run bitnaza_posture funnel_controller``)."""
-    return run_node(lambda: FunnelControllerNode(), args=args)
+    """
+    Run the node (``ros2 run bitnaza_posture funnel_controller``).
+
+    One node per process uses the SingleThreadedExecutor: here ``EventsExecutor.spin()``
+    (rclpy.experimental) burnt ~40 % of a core while idle and ignored SIGINT (measured with
+    an empty node too). The one-process six-leg graph uses the EventsExecutor through
+    ``spin_once`` (see benchmarks/bench_control_graph.py), which shows neither problem.
+    """
+    return run_node(lambda: FunnelControllerNode(), args=args, executor_kind='single')
 
 
 if __name__ == '__main__':
