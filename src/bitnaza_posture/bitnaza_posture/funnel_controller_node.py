@@ -13,6 +13,7 @@ force of this leg give a zero velocity command and an ERROR diagnostic; a timer 
 zero when force samples stop arriving altogether.
 """
 import math
+import sys
 import time
 from typing import Dict, Optional, Tuple
 
@@ -334,13 +335,12 @@ def main(args=None) -> int:
     """
     Run the node (``ros2 run bitnaza_posture funnel_controller``).
 
-    One node per process uses the SingleThreadedExecutor: here ``EventsExecutor.spin()``
-    (rclpy.experimental) burnt ~40 % of a core while idle and ignored SIGINT (measured with
-    an empty node too). The one-process six-leg graph uses the EventsExecutor through
-    ``spin_once`` (see benchmarks/bench_control_graph.py), which shows neither problem.
+    ``run_node``'s ``auto`` executor: ``EventsExecutor.spin()`` of older rclpy (ros2/rclpy#1613)
+    idled at ~40 % of a core and ignored SIGINT here, so it falls back to the
+    SingleThreadedExecutor there (one callback per sample: cheap for one leg per process).
     """
-    return run_node(lambda: FunnelControllerNode(), args=args, executor_kind='single')
+    return run_node(lambda: FunnelControllerNode(), args=args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
