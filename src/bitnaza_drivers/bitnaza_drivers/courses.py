@@ -1,6 +1,8 @@
 """
-Terrain courses of the mock robot: ground height under each wheel and the preset foot
-trajectory ("terrain knowledge") the impedance baseline needs.
+Terrain courses of the mock robot.
+
+The ground height under each wheel and the preset foot trajectory ("terrain knowledge")
+the impedance baseline needs.
 
 Plain Python and numpy; no ROS import. A course is a sum of features on flat ground at
 height 0 (world frame: x along the robot's path, y to the left, z up, REP-103):
