@@ -292,8 +292,8 @@ class LegCanDriverNode(Node):
 
 
 def main(args=None) -> int:
-    """Run the leg CAN driver."""
-    return run_node(LegCanDriverNode, args=args)
+    """Run the leg CAN driver (SingleThreadedExecutor: the EventsExecutor ignores SIGINT here)."""
+    return run_node(LegCanDriverNode, args=args, executor_kind='single')
 
 
 if __name__ == '__main__':
