@@ -15,5 +15,5 @@ bringup:
     seed: 1
     enable_legs: true
     progress_period_s: 1.0
-    executor: auto              # events where rclpy >= 7.1.11 (serves parameter services), else single
+    executor: auto              # auto = events (EventsExecutor, spun with spin_once) | single
     report_json: ''

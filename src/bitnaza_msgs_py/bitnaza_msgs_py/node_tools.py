@@ -18,7 +18,6 @@ prints. Accepted changes are applied by ``on_change(values)`` after they are sto
 i.e. on the next tick of the node.
 """
 import math
-import os
 import sys
 from typing import Callable, Dict, List, Optional
 
@@ -221,54 +220,35 @@ class DiagnosticsPublisher:
         self._pub.publish(msg)
 
 
-# rclpy's EventsExecutor only serves async service callbacks (the parameter services that
-# `ros2 param set` calls) and honours Ctrl-C from Jazzy's rclpy 7.1.11 on (ros2/rclpy#1613);
-# the PyPI wheel here is 7.1.6, on which a node spun by it never answers `ros2 param set`.
-EVENTS_EXECUTOR_MIN_RCLPY = (7, 1, 11)
-
-
-def rclpy_version() -> Optional[tuple]:
-    """Return rclpy's version as a tuple of ints, or None when it cannot be found."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        import xml.etree.ElementTree as ElementTree
-        path = os.path.join(get_package_share_directory('rclpy'), 'package.xml')
-        text = ElementTree.parse(path).getroot().findtext('version')
-    except Exception:     # not an ament install (PyPI wheels): ask the Python metadata
-        try:
-            from importlib.metadata import version
-            text = version('rclpy')
-        except Exception:
-            return None
-    try:
-        return tuple(int(part) for part in text.strip().split('.')[:3])
-    except (AttributeError, ValueError):
-        return None
-
-
-def events_executor_usable() -> bool:
-    """Return whether this rclpy's EventsExecutor serves parameter services correctly."""
-    found = rclpy_version()
-    return found is not None and found >= EVENTS_EXECUTOR_MIN_RCLPY
-
-
 def make_executor(kind: str = 'auto', context=None):
     """
     Return the executor the suite uses.
 
-    ``context`` is the rclpy Context (None: the default one). ``events`` is
-    rclpy.experimental.EventsExecutor (measured several times cheaper here for a 250 Hz
-    loop, but broken for service callbacks before rclpy 7.1.11); ``single`` the
-    SingleThreadedExecutor; ``auto`` picks ``events`` where it works, else ``single``.
+    ``context`` is the rclpy Context (None: the default one). ``events`` (and ``auto``, the
+    suite's choice) is rclpy.experimental.EventsExecutor, several times cheaper here than
+    ``single``, the SingleThreadedExecutor, for a 250 Hz loop. Spin either with
+    :func:`spin_until_shutdown`, never with ``EventsExecutor.spin()`` (see there).
     """
-    if kind == 'auto':
-        kind = 'events' if events_executor_usable() else 'single'
-    if kind == 'events':
+    if kind in ('auto', 'events'):
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
     if kind == 'single':
         return rclpy.executors.SingleThreadedExecutor(context=context)
     raise ValueError(f'unknown executor {kind!r} (auto, events or single)')
+
+
+def spin_until_shutdown(executor, context=None, step_s: float = 0.1) -> None:
+    """
+    Spin ``executor`` until its context shuts down (Ctrl-C, ``rclpy.shutdown``).
+
+    ``EventsExecutor.spin()`` of the Jazzy rclpy on PyPI (7.1.6) never answers the
+    parameter services that ``ros2 param set`` calls, ignores Ctrl-C and burns a core
+    idle (measured here; ros2/rclpy#1613 fixed async service callbacks in 7.1.11);
+    ``spin_once`` in a loop has none of these problems, with either executor.
+    """
+    context = context or rclpy.get_default_context()
+    while context.ok():
+        executor.spin_once(timeout_sec=step_s)
 
 
 def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 'auto') -> int:
@@ -286,7 +266,7 @@ def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 
         node = node_factory()
         executor = make_executor(executor_kind)
         executor.add_node(node)
-        executor.spin()
+        spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, ParameterException) as exc:

@@ -164,7 +164,7 @@ class BringupNode(Node):
                        'reports')
         p.declare_float('progress_period_s', 1.0, 'progress line period (0: none)', 's',
                         0.0, 60.0)
-        p.declare_string('executor', 'auto', 'rclpy executor (auto: events where rclpy >= 7.1.11)',
+        p.declare_string('executor', 'auto', 'rclpy executor (auto: the EventsExecutor)',
                          ['auto', 'events', 'single'],
                          read_only=True)
         p.declare_string('report_json', '', 'write the posture report here (empty: no file)')
