@@ -2,11 +2,11 @@
 posture_planner:
   ros__parameters:
     law: virtual_model            # virtual_model (erratum 10) | paper (eq. (6), drifts)
-    # omega_n = 4 rad/s, zeta = 0.9: K_P = omega_n^2 [1/s^2], K_D = 2 zeta omega_n [1/s]
-    gains.kp_roll: 16.0
-    gains.kd_roll: 7.2
-    gains.kp_pitch: 16.0
-    gains.kd_pitch: 7.2
+    # omega_n = 20 rad/s, zeta = 0.8: K_P = omega_n^2 [1/s^2], K_D = 2 zeta omega_n [1/s]
+    gains.kp_roll: 400.0
+    gains.kd_roll: 32.0
+    gains.kp_pitch: 400.0
+    gains.kd_pitch: 32.0
     gains.kd_heave: 2.0           # [1/s] on the leaky-integrated vertical velocity
     heave.leak_time_s: 1.0
     reference.roll_rad: 0.0
@@ -20,3 +20,9 @@ posture_planner:
     rate_hz: 100.0                # fallback rate without a /legs/force stream
     force_stream_timeout_s: 0.1
     diagnostics_period_s: 1.0
+    # Rod centring (not in the paper): the heave row steers the mean rod extension back to
+    # the working extension at omega_c = 2 rad/s, zeta = 0.7, using /legs/cylinder_state.
+    rod_centering.gain_per_s2: 4.0
+    rod_centering.damping_per_s: 2.8
+    rod_centering.working_extension_m: 0.080
+    rod_centering.timeout_s: 0.25

@@ -153,6 +153,7 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
             imu_roll.append(reading.roll_rad)
             imu_pitch.append(reading.pitch_rad)
             next_imu += imu_period
+        planner.update_rods(t, sim.rod_extension_m(), sim.rod_velocity_m_per_s())
         desired = planner.desired_forces(t)
         if controller == 'funnel':
             if not started:

@@ -109,7 +109,7 @@ def ordering(ranges: Dict[int, float], tests: Sequence[int]) -> List[int]:
 def tables_markdown(runs: Dict[int, PostureRun],
                     realtime: Dict[int, Dict[str, object]]) -> str:
     """Return the result tables in the paper's format, the paper's numbers beside ours."""
-    lines = ['# The paper\'s Tests 1-9 in simulation', '',
+    lines = ["# The paper's Tests 1-9 in simulation", '',
              'Simulation: `bitnaza_posture.closed_loop` (fast path; planner and controllers '
              'stepped against the mock physics at 250 Hz, IMU at 20 Hz) and, for Tests 4-9, '
              '`bringup` on the mock robot over ROS topics (real-time path). Paper: hardware '
@@ -297,7 +297,7 @@ def write_bag(run: PostureRun, path: str) -> None:
 
 def main(argv=None) -> int:
     """Run the experiments and write the results folder."""
-    parser = argparse.ArgumentParser(description='The paper\'s Tests 1-9 in simulation.')
+    parser = argparse.ArgumentParser(description="The paper's Tests 1-9 in simulation.")
     parser.add_argument('--out', default='results', help='results folder')
     parser.add_argument('--seed', type=int, default=1)
     parser.add_argument('--no-realtime', action='store_true',

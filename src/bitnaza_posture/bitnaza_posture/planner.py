@@ -277,15 +277,15 @@ class PlannerConfig:
     """
     Settings of :class:`PosturePlanner` (SI units; gains in 1/s^2 and 1/s).
 
-    Default gains: omega_n = 4 rad/s, zeta = 0.9 (K_P = omega_n^2, K_D = 2 zeta omega_n),
-    see docs/posture_planner.md.
+    Default gains: omega_n = 20 rad/s, zeta = 0.8 (K_P = omega_n^2, K_D = 2 zeta omega_n),
+    chosen from a sweep against the mock robot; see docs/posture_planner.md.
     """
 
     law: str = 'virtual_model'
-    kp_roll: float = 16.0
-    kd_roll: float = 7.2
-    kp_pitch: float = 16.0
-    kd_pitch: float = 7.2
+    kp_roll: float = 400.0
+    kd_roll: float = 32.0
+    kp_pitch: float = 400.0
+    kd_pitch: float = 32.0
     kd_heave: float = 2.0
     heave_leak_time_s: float = 1.0
     mass_kg: float = robot.BODY_MASS_KG
@@ -296,6 +296,13 @@ class PlannerConfig:
     force_min_n: float = 100.0
     force_max_n: float = 3000.0
     force_rate_limit_n_per_s: float = 2000.0
+    # Rod centring: the heave row steers the mean rod extension back to the working
+    # extension (omega_c^2 and 2 zeta omega_c), so the rods keep stroke for the next
+    # obstacle; force control alone leaves the body height (and so the rods) to drift.
+    rod_centering_gain_per_s2: float = 4.0
+    rod_centering_damping_per_s: float = 2.8
+    working_extension_m: float = robot.WORKING_EXTENSION_M
+    rod_timeout_s: float = 0.25
     filter_time_constant_s: float = 0.0              # 0: no first-order filter
     imu_timeout_s: float = 0.25
     wrench_weights: Tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -311,7 +318,8 @@ class PlannerConfig:
         if not self.force_min_n <= share <= self.force_max_n:
             raise ValueError(f'the static share {share:.1f} N must lie in '
                              f'[force_min_n, force_max_n]')
-        for name in ('kp_roll', 'kd_roll', 'kp_pitch', 'kd_pitch', 'kd_heave'):
+        for name in ('kp_roll', 'kd_roll', 'kp_pitch', 'kd_pitch', 'kd_heave',
+                     'rod_centering_gain_per_s2', 'rod_centering_damping_per_s'):
             if getattr(self, name) < 0.0:
                 raise ValueError(f'{name} must be >= 0')
         if self.force_rate_limit_n_per_s <= 0.0 or self.imu_timeout_s <= 0.0:
@@ -320,6 +328,8 @@ class PlannerConfig:
             raise ValueError('mass_kg and heave_leak_time_s must be > 0')
         if self.filter_time_constant_s < 0.0:
             raise ValueError('filter_time_constant_s must be >= 0')
+        if self.rod_timeout_s <= 0.0 or self.working_extension_m < 0.0:
+            raise ValueError('rod_timeout_s must be > 0 and working_extension_m >= 0')
 
 
 @dataclass(frozen=True)
@@ -354,6 +364,9 @@ class PosturePlanner:
         self._q = np.zeros(3)
         self._qd = np.zeros(3)
         self._heave_velocity = 0.0
+        self._rod_t: Optional[float] = None
+        self._rod_mean_m = 0.0
+        self._rod_mean_rate_m_per_s = 0.0
         self._last_allocation: Optional[AllocationResult] = None
         self._wrench = np.zeros(6)
         self._output: Optional[np.ndarray] = None
@@ -450,6 +463,35 @@ class PosturePlanner:
                             dtype=float)
         self._refresh_target()
 
+    def update_rods(self, t_s: float, extension_m: Sequence[float],
+                    velocity_m_per_s: Sequence[float]) -> None:
+        """
+        Take the rod extensions [m] and velocities [m/s] of the legs (for rod centring).
+
+        :raises ValueError: for non-finite values (the previous sample is kept)
+        """
+        ext = np.asarray(extension_m, dtype=float)
+        vel = np.asarray(velocity_m_per_s, dtype=float)
+        if ext.size == 0 or ext.shape != vel.shape or not math.isfinite(float(t_s)) \
+                or not (np.all(np.isfinite(ext)) and np.all(np.isfinite(vel))):
+            raise ValueError('rod state must be finite, one extension and velocity per leg')
+        self._rod_t = float(t_s)
+        self._rod_mean_m = float(ext.mean())
+        self._rod_mean_rate_m_per_s = float(vel.mean())
+
+    def rods_fresh(self, t_s: float) -> bool:
+        """Return whether a rod state newer than ``rod_timeout_s`` exists at ``t_s``."""
+        return self._rod_t is not None and t_s - self._rod_t <= self._config.rod_timeout_s
+
+    def rod_centering_accel_m_per_s2(self) -> float:
+        """Return the heave acceleration that re-centres the rods (0 without rod data)."""
+        c = self._config
+        if self._rod_t is None or (self._imu_t is not None
+                                   and self._imu_t - self._rod_t > c.rod_timeout_s):
+            return 0.0
+        return (c.rod_centering_gain_per_s2 * (c.working_extension_m - self._rod_mean_m)
+                - c.rod_centering_damping_per_s * self._rod_mean_rate_m_per_s)
+
     # -- law -----------------------------------------------------------------------------
     def generalised_force(self) -> np.ndarray:
         """Return tau* = [Q_z, Q_roll, Q_pitch] of the selected law at the last sample."""
@@ -467,7 +509,7 @@ class PosturePlanner:
         else:
             accel = self._reference_accel + kd * rate_error
             rot = m[1:, 1:] @ accel + cor[1:, 1:] @ rate_error
-        heave = g[0] - m[0, 0] * c.kd_heave * qd[0]
+        heave = g[0] + m[0, 0] * (self.rod_centering_accel_m_per_s2() - c.kd_heave * qd[0])
         return np.array([heave, rot[0], rot[1]]) + np.array([0.0, g[1], g[2]])
 
     def _refresh_target(self) -> None:

@@ -37,10 +37,10 @@ class PosturePlannerNode(Node):
         p.declare_string('law', 'virtual_model', 'posture law: virtual_model (erratum 10) '
                          'or paper (eq. (6), K_P = 0, drifts)', choices=list(LAWS))
         for axis in ('roll', 'pitch'):
-            p.declare_float(f'gains.kp_{axis}', 16.0, f'{axis} stiffness K_P (omega_n^2)',
-                            '1/s^2', 0.0, 400.0)
-            p.declare_float(f'gains.kd_{axis}', 7.2, f'{axis} damping K_D (2 zeta omega_n)',
-                            '1/s', 0.0, 60.0)
+            p.declare_float(f'gains.kp_{axis}', 400.0, f'{axis} stiffness K_P (omega_n^2)',
+                            '1/s^2', 0.0, 2500.0)
+            p.declare_float(f'gains.kd_{axis}', 32.0, f'{axis} damping K_D (2 zeta omega_n)',
+                            '1/s', 0.0, 200.0)
         p.declare_float('gains.kd_heave', 2.0, 'heave damping on the leaky vertical velocity',
                         '1/s', 0.0, 50.0)
         p.declare_float('heave.leak_time_s', 1.0, 'time constant of the leaky integral of '
@@ -66,7 +66,19 @@ class PosturePlannerNode(Node):
                         'timer publishes', 's', 0.001, 10.0)
         p.declare_float('diagnostics_period_s', 1.0, 'period of /diagnostics', 's', 0.05,
                         60.0)
+        p.declare_float('rod_centering.gain_per_s2', 4.0, 'heave stiffness that steers the '
+                        'mean rod extension back to the working extension (0 = off)',
+                        '1/s^2', 0.0, 100.0)
+        p.declare_float('rod_centering.damping_per_s', 2.8, 'damping on the mean rod velocity',
+                        '1/s', 0.0, 100.0)
+        p.declare_float('rod_centering.working_extension_m', robot.WORKING_EXTENSION_M,
+                        'rod extension to centre on', 'm', 0.0, 1.0)
+        p.declare_float('rod_centering.timeout_s', 0.25, 'rod state age beyond which the '
+                        'centring is off', 's', 0.01, 10.0)
         p.add_check(self._cross_check)
+        self._rod_sub = self.create_subscription(JointState, contract.LEGS_CYLINDER_STATE.name,
+                                                 self._on_cylinder_state,
+                                                 qos_for(contract.LEGS_CYLINDER_STATE))
         self._imu_sub = self.create_subscription(Imu, contract.IMU_DATA.name, self._on_imu,
                                                  qos_for(contract.IMU_DATA))
         self._force_sub = self.create_subscription(JointState, contract.LEGS_FORCE.name,
@@ -94,7 +106,11 @@ class PosturePlannerNode(Node):
             force_min_n=values['force_min_n'], force_max_n=values['force_max_n'],
             force_rate_limit_n_per_s=values['force_rate_limit_n_per_s'],
             filter_time_constant_s=values['filter_time_constant_s'],
-            imu_timeout_s=values['imu_timeout_s'])
+            imu_timeout_s=values['imu_timeout_s'],
+            rod_centering_gain_per_s2=values['rod_centering.gain_per_s2'],
+            rod_centering_damping_per_s=values['rod_centering.damping_per_s'],
+            working_extension_m=values['rod_centering.working_extension_m'],
+            rod_timeout_s=values['rod_centering.timeout_s'])
 
     def _cross_check(self, values: Dict[str, object]) -> Optional[str]:
         try:
@@ -125,6 +141,15 @@ class PosturePlannerNode(Node):
     # -- callbacks -----------------------------------------------------------------------
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_cylinder_state(self, msg: JointState) -> None:
+        try:
+            extension = messages.joint_values(msg, 'position')
+            velocity = messages.joint_values(msg, 'velocity')
+            self._planner.update_rods(self._now_s(), extension, velocity)
+        except ValueError as exc:     # ContractError is a ValueError
+            self.get_logger().warning(f'cylinder state ignored: {exc}',
+                                      throttle_duration_sec=5.0)
 
     def _on_imu(self, msg: Imu) -> None:
         try:

@@ -155,7 +155,7 @@ def test_restoring_moment_for_roll_and_pitch():
     # The gyro rate alone gives a damping moment against it.
     planner.update_imu(0.15, 0.0, 0.0, 0.2, 0.0)
     assert (J @ planner.target_forces(0.15))[3] == pytest.approx(
-        -robot.box_inertia_kg_m2()[0, 0] * 7.2 * 0.2, rel=1e-3)
+        -robot.box_inertia_kg_m2()[0, 0] * planner.config.kd_roll * 0.2, rel=1e-3)
 
 
 def test_reference_posture_is_regulated():
@@ -192,8 +192,13 @@ def test_paper_law_has_no_restoring_moment_and_drifts():
             assert phi == pytest.approx(math.radians(2.0), rel=1e-3)
 
 
+# The rate-limit and filter tests use soft gains (omega_n = 4 rad/s) so that their steps stay
+# inside the force limits; they test the smoothing, not the gains.
+SOFT_GAINS = dict(kp_roll=16.0, kd_roll=7.2, kp_pitch=16.0, kd_pitch=7.2)
+
+
 def test_rate_limit_bounds_the_change_per_call():
-    planner = _level_planner()
+    planner = _level_planner(**SOFT_GAINS)
     last = planner.desired_forces(0.05)
     planner.update_imu(0.05, math.radians(5.0), math.radians(5.0), 0.0, 0.0)
     assert np.abs(planner.target_forces(0.05) - last).max() > 100.0    # a big step
@@ -211,7 +216,7 @@ def test_rate_limit_bounds_the_change_per_call():
 
 
 def test_first_order_filter_smooths():
-    planner = _level_planner(filter_time_constant_s=0.1)
+    planner = _level_planner(filter_time_constant_s=0.1, **SOFT_GAINS)
     planner.desired_forces(0.0)
     planner.update_imu(0.0, math.radians(2.0), 0.0, 0.0, 0.0)
     target = planner.target_forces(0.0)
@@ -259,3 +264,20 @@ def test_config_validation():
         PosturePlanner(PlannerConfig(law='magic'))
     with pytest.raises(ValueError):
         PosturePlanner(PlannerConfig(force_min_n=800.0))        # above the static share
+
+
+def test_rod_centering_raises_the_body_when_rods_are_retracted():
+    planner = _level_planner()
+    cfg = planner.config
+    planner.update_rods(0.0, [cfg.working_extension_m - 0.04] * 6, [0.0] * 6)
+    planner.update_imu(0.05, 0.0, 0.0, 0.0, 0.0)
+    more = planner.target_forces(0.05).sum()
+    assert more == pytest.approx(436.0 * (9.81 + cfg.rod_centering_gain_per_s2 * 0.04),
+                                 rel=1e-6)
+    # extending rods (the body rising) are damped
+    planner.update_rods(0.06, [cfg.working_extension_m] * 6, [0.05] * 6)
+    planner.update_imu(0.1, 0.0, 0.0, 0.0, 0.0)
+    assert planner.target_forces(0.1).sum() == pytest.approx(
+        436.0 * (9.81 - cfg.rod_centering_damping_per_s * 0.05), rel=1e-6)
+    with pytest.raises(ValueError):
+        planner.update_rods(0.2, [float('nan')] * 6, [0.0] * 6)
