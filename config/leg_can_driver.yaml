@@ -17,7 +17,7 @@ leg_can_driver:
     force_timeout_s: 0.05
     stroke_min_m: 0.002
     stroke_max_m: 0.158
-    max_velocity_m_per_s: 0.1
+    max_velocity_m_per_s: 0.3   # [m/s] the cylinders' speed; the funnel law commands up to kp*U/K = 0.28
     quick_stop_delay_s: 0.02
     heartbeat_timeout_s: 0.5
     master_heartbeat_period_s: 0.1

@@ -212,6 +212,11 @@ class FootTrajectorySpec:
     body_raise_m: float = 0.0
     raise_start_x_m: float = 0.3
     raise_length_m: float = 0.6
+    # The terrain map the preset trajectory is planned on (vision, in the paper) is not the
+    # terrain: features placed ``map_x_error_m`` later along x and heights scaled by
+    # ``map_height_scale``. 0 and 1 give the exact terrain (an idealised baseline).
+    map_x_error_m: float = 0.0
+    map_height_scale: float = 1.0
 
     def raise_at(self, x_m: float) -> Tuple[float, float]:
         """Return (raise [m], d raise / dx [1]) at COG x ``x_m``."""
@@ -302,7 +307,8 @@ class Course:
 
         The extension that keeps the body level at its nominal height (start height plus
         the planned raise) given the ground under each leg's nominal position:
-        ``e_i = e_w + raise(x) - h(x + x_i, y_i)``, rate ``(raise'(x) - dh/dx) * v``,
+        ``e_i = e_w + raise(x) - s h(x + x_i - dx, y_i)``, rate ``(raise'(x) - s dh/dx) v``
+        (``dx = map_x_error_m``, ``s = map_height_scale``: the map's error),
         clipped to the stroke (rate 0 where clipped).
 
         :param x_m: COG x [m]
@@ -310,8 +316,12 @@ class Course:
         :param leg_xy_m: (n, 2) nominal leg x, y relative to the COG [m]
         """
         leg_xy_m = np.asarray(leg_xy_m, dtype=float)
-        height, slope_x = self.height_and_slope(x_m + leg_xy_m[:, 0], leg_xy_m[:, 1])
-        lift, lift_rate = self.foot_spec.raise_at(x_m)
+        spec = self.foot_spec
+        height, slope_x = self.height_and_slope(x_m + leg_xy_m[:, 0] - spec.map_x_error_m,
+                                                leg_xy_m[:, 1])
+        height = height * spec.map_height_scale
+        slope_x = slope_x * spec.map_height_scale
+        lift, lift_rate = spec.raise_at(x_m)
         extension = working_extension_m + lift - height
         rate = (lift_rate - slope_x) * speed_m_per_s
         low, high = stroke_m
@@ -408,7 +418,13 @@ def course_from_dict(data: dict, seed: Optional[int] = None) -> Course:
     spec = FootTrajectorySpec(
         body_raise_m=_number(spec_block, 'body_raise_m', 0.0),
         raise_start_x_m=_number(spec_block, 'raise_start_x_m', 0.3),
-        raise_length_m=_number(spec_block, 'raise_length_m', 0.6))
+        raise_length_m=_number(spec_block, 'raise_length_m', 0.6),
+        map_x_error_m=_number(spec_block, 'map_x_error_m', 0.0),
+        map_height_scale=_number(spec_block, 'map_height_scale', 1.0))
+    unknown_spec = set(spec_block) - {'body_raise_m', 'raise_start_x_m', 'raise_length_m',
+                                      'map_x_error_m', 'map_height_scale'}
+    if unknown_spec:
+        raise CourseError(f'foot_trajectory: unknown keys {sorted(unknown_spec)}')
     end = data.get('end_x_m')
     return Course(name=str(data.get('name', 'unnamed')), features=features,
                   start_x_m=_number(data, 'start_x_m', 0.0),

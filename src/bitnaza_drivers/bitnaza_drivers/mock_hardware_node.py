@@ -109,7 +109,7 @@ class MockHardwareNode(Node):
                         STROKE_M[0], STROKE_M[1])
         p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
                         STROKE_M[0], STROKE_M[1])
-        p.declare_float('max_velocity_m_per_s', 0.1, 'rod velocity clamp', 'm/s', 0.0, 1.0,
+        p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
                         open_low=True)
         p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
                         's', 0.0, 1.0)

@@ -1,4 +1,5 @@
 """Tests of the terrain courses and the preset foot trajectory (ROS-free)."""
+import dataclasses
 import os
 
 import numpy as np
@@ -62,8 +63,14 @@ def test_rough_ground_is_seeded_and_has_its_rms():
     assert np.median(np.abs(numeric - dh)) < 0.02 * np.abs(dh).max()
 
 
+def _perfect_map(course):
+    course.foot_spec = dataclasses.replace(course.foot_spec, map_x_error_m=0.0,
+                                           map_height_scale=1.0)
+    return course
+
+
 def test_foot_trajectory_keeps_the_body_level_over_the_terrain():
-    sim = RobotSimulator(course=load_course('parallel'))
+    sim = RobotSimulator(course=_perfect_map(load_course('parallel')))
     points = robot.LegGeometry().body_points_m
     times = np.arange(0.0, sim.course_duration_s(), 0.01)
     ext = np.array([sim.foot_trajectory(t)[0] for t in times])
@@ -81,6 +88,18 @@ def test_foot_trajectory_keeps_the_body_level_over_the_terrain():
     numeric = np.gradient(ext, times, axis=0)
     assert np.median(np.abs(numeric - rate)) < 1e-6
     assert np.abs(numeric - rate).max() < 0.06           # only at the ramp kinks
+
+
+def test_foot_trajectory_follows_the_terrain_map_with_its_error():
+    course = load_course('parallel')
+    spec = course.foot_spec
+    assert (spec.map_x_error_m, spec.map_height_scale) == (0.05, 1.10)
+    points = robot.LegGeometry().body_points_m
+    for x in (0.0, 1.0, 1.3, 1.8, 2.4, 3.0):
+        ext, _ = course.foot_trajectory(x, 0.3, points[:, :2])
+        mapped = 1.10 * course.height_m(x + points[:, 0] - 0.05, points[:, 1])
+        lift, _ = spec.raise_at(x)
+        np.testing.assert_allclose(ext, np.clip(0.080 + lift - mapped, 0.0, 0.160), atol=1e-12)
 
 
 def test_bad_course_descriptions_raise_course_error():
