@@ -47,7 +47,7 @@ CASES = [
     ('bitnaza_drivers', 'mti300_driver',
      ['--params-file', _share('bitnaza_drivers', 'mti300_driver.yaml'),
       '-p', 'port:=/nonexistent/tty_for_test'],
-     '/', 'mti300_driver', ('rate_hz', 40.0, 33.0)),
+     '/', 'mti300_driver', ('rate_hz', 40, 33)),
     ('bitnaza_drivers', 'leg_can_driver',
      ['--params-file', _share('bitnaza_drivers', 'leg_can_driver.yaml'),
       '-p', 'interface:=virtual', '-p', 'channel:=exec_test'],

@@ -62,6 +62,8 @@ class PostureMonitor:
         self.events = [0] * contract.LEG_COUNT
         self.violations = [0] * contract.LEG_COUNT
         self.funnel_ticks = [0] * contract.LEG_COUNT
+        # (time_s, error_n, funnel_n, event) per leg, for figures
+        self.funnel_series: List[List[tuple]] = [[] for _ in contract.LEG_NUMBERS]
         self.watchdog_stops: Dict[str, str] = {}
         self.force_samples = 0
         self.nonzero_commands_after_stop = 0
@@ -82,6 +84,8 @@ class PostureMonitor:
         if record['violation'] > 0.5:
             self.violations[i] += 1
         e = record['error_n']
+        self.funnel_series[i].append((record['time_s'], e, record['funnel_n'],
+                                      record['event'] > 0.5))
         if count_errors and math.isfinite(e):
             self.error_min_n[i] = min(self.error_min_n[i], e)
             self.error_max_n[i] = max(self.error_max_n[i], e)
@@ -322,6 +326,69 @@ def run_duration_s(bringup: BringupNode) -> float:
     return 2.0 + course.duration_s(v['speed_m_per_s'], v['start_delay_s'])
 
 
+class BringupSession:
+    """
+    The running graph: bringup's node, the nodes it started and one executor.
+
+    ``run()`` uses it to run to the end; tests use it to act mid-run (set a parameter,
+    inject a fault) between calls of :meth:`spin_for`.
+    """
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None) -> None:
+        self.context = context
+        self.bringup = BringupNode(context=context, cli_args=cli_args,
+                                   parameter_overrides=parameter_overrides or [])
+        self.nodes = build_graph(self.bringup, context)
+        self.executor = make_executor(self.bringup.value['executor'], context=context)
+        for node in [self.bringup, *self.nodes]:
+            self.executor.add_node(node)
+        self.duration_s = run_duration_s(self.bringup)
+        self.started_wall_s = time.monotonic()
+        self._cpu0 = time.process_time()
+        v = self.bringup.value
+        self.title = (f"{v['controller']} on {v['hardware']}, course {v['course']}"
+                      + (f", funnel [{v['funnel.a']:g}, {v['funnel.b']:g}, {v['funnel.xi']:g}]"
+                         if v['controller'] == 'funnel' else ''))
+
+    def node(self, name: str, namespace: str = '/') -> Node:
+        """Return a started node by name and namespace."""
+        for node in [self.bringup, *self.nodes]:
+            if node.get_name() == name and node.get_namespace() == namespace:
+                return node
+        raise KeyError(f'no node {namespace.rstrip("/")}/{name} in the graph')
+
+    def spin_for(self, seconds: float, until=None) -> bool:
+        """Spin for ``seconds`` or until ``until()`` is true; return whether it became true."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and self.context_ok():
+            if until is not None and until():
+                return True
+            self.executor.spin_once(timeout_sec=0.02)
+        return bool(until()) if until is not None else False
+
+    def context_ok(self) -> bool:
+        """Return whether the rclpy context is still up."""
+        return rclpy.ok(context=self.context)
+
+    def summary(self) -> Dict[str, object]:
+        """Return the posture report so far."""
+        v = self.bringup.value
+        wall = time.monotonic() - self.started_wall_s
+        summary = self.bringup.monitor.summary(skip_s=1.0)
+        summary.update(title=self.title, wall_time_s=wall,
+                       cpu_fraction_of_one_core=(time.process_time() - self._cpu0)
+                       / max(wall, 1e-9), legs_enabled=self.bringup.enabled,
+                       hardware=v['hardware'], controller=v['controller'], course=v['course'],
+                       funnel=[v['funnel.a'], v['funnel.b'], v['funnel.xi']])
+        return summary
+
+    def close(self) -> None:
+        """Stop the executor and destroy every node."""
+        self.executor.shutdown()
+        for node in [*self.nodes, self.bringup]:
+            node.destroy_node()
+
+
 def run(args=None, parameter_overrides=None, context=None,
         print_report: bool = True) -> Dict[str, object]:
     """
@@ -334,44 +401,27 @@ def run(args=None, parameter_overrides=None, context=None,
     own_context = context is None
     if own_context:
         rclpy.init(args=args)
-    bringup = BringupNode(context=context, parameter_overrides=parameter_overrides or [])
-    nodes = build_graph(bringup, context)
-    executor = make_executor(bringup.value['executor'], context=context)
-    for node in [bringup, *nodes]:
-        executor.add_node(node)
-    duration = run_duration_s(bringup)
-    v = bringup.value
-    title = (f"{v['controller']} on {v['hardware']}, course {v['course']}"
-             + (f", funnel [{v['funnel.a']:g}, {v['funnel.b']:g}, {v['funnel.xi']:g}]"
-                if v['controller'] == 'funnel' else ''))
-    print(f'[bringup] {title}: {len(nodes)} nodes, running '
+    session = BringupSession(context, parameter_overrides)
+    duration = session.duration_s
+    print(f'[bringup] {session.title}: {len(session.nodes)} nodes, running '
           f'{"until Ctrl-C" if math.isinf(duration) else f"{duration:.1f} s"}', flush=True)
-    cpu0 = time.process_time()
-    wall0 = time.monotonic()
     interrupted = False
     try:
-        deadline = wall0 + duration
-        while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+        session.spin_for(duration)
+        interrupted = not session.context_ok()
     except (KeyboardInterrupt, ExternalShutdownException):
         interrupted = True
-    wall = time.monotonic() - wall0
-    summary = bringup.monitor.summary(skip_s=1.0)
-    summary.update(title=title, wall_time_s=wall,
-                   cpu_fraction_of_one_core=(time.process_time() - cpu0) / max(wall, 1e-9),
-                   legs_enabled=bringup.enabled, interrupted=interrupted,
-                   hardware=v['hardware'], controller=v['controller'], course=v['course'],
-                   funnel=[v['funnel.a'], v['funnel.b'], v['funnel.xi']])
+    summary = session.summary()
+    summary['interrupted'] = interrupted
     if print_report:
-        print(format_report(summary, title), flush=True)
+        print(format_report(summary, session.title), flush=True)
         print(f"[bringup] CPU {summary['cpu_fraction_of_one_core'] * 100:.0f} % of one core "
-              f'over {wall:.1f} s', flush=True)
-    if v['report_json']:
-        with open(v['report_json'], 'w', encoding='utf-8') as handle:
+              f"over {summary['wall_time_s']:.1f} s", flush=True)
+    path = session.bringup.value['report_json']
+    if path:
+        with open(path, 'w', encoding='utf-8') as handle:
             json.dump(summary, handle, indent=2)
-    executor.shutdown()
-    for node in [*nodes, bringup]:
-        node.destroy_node()
+    session.close()
     if own_context:
         rclpy.try_shutdown()
     return summary
