@@ -54,6 +54,75 @@ def _imu_unit(key: str) -> str:
     return '1'
 
 
+def declare_mock_parameters(p: ParameterSet) -> None:
+    """
+    Declare the mock robot's parameters (both faces share ``mock_hardware.yaml``).
+
+    :param p: the node's parameter set (``finish()`` is left to the caller)
+    """
+    p.declare_string('course', 'flat', 'terrain course: a name (flat, parallel, '
+                     'separated, rough) or a YAML path', read_only=True)
+    p.declare_float('speed_m_per_s', 0.3, 'forward speed along the course', 'm/s',
+                    0.0, 3.0, read_only=True)
+    p.declare_float('start_delay_s', 0.0, 'stand still this long (simulated) before '
+                    'driving', 's', 0.0, 3600.0, read_only=True)
+    p.declare_int('seed', 0, 'seed of the sensor noise and of rough ground', 0,
+                  2 ** 31 - 1, read_only=True)
+    p.declare_float('force_rate_hz', 250.0, 'force loop and physics timer rate', 'Hz',
+                    10.0, 2000.0, read_only=True)
+    p.declare_float('imu_rate_hz', 20.0, 'IMU output rate', 'Hz', 1.0, 400.0,
+                    read_only=True)
+    p.declare_float('foot_trajectory_rate_hz', 50.0, 'preset foot trajectory rate', 'Hz',
+                    1.0, 1000.0, read_only=True)
+    p.declare_float('real_time_factor', 1.0, 'simulated seconds per wall second', '1',
+                    0.01, 100.0, read_only=True)
+    p.declare_bool('auto_enable', False, 'enable the legs as soon as every force sensor '
+                   'is fresh (otherwise wait for /legs/enable)', read_only=True)
+    p.declare_float('force_noise_stddev_n', 5.0, 'force sensor white noise', 'N',
+                    0.0, 1000.0, read_only=True)
+    p.declare_float('force_bias_stddev_n', 0.0, 'spread of the force sensor biases', 'N',
+                    0.0, 1000.0, read_only=True)
+    defaults = ImuNoiseParameters()
+    for key in IMU_KEYS:
+        p.declare_float(f'imu.{key}', getattr(defaults, key), f'IMU model {key}',
+                        _imu_unit(key), 1e-3 if key.endswith('constant_s') else 0.0,
+                        1e4, read_only=True)
+    p.declare_float('cylinder_time_constant_s', 0.02, 'rod velocity lag', 's',
+                    1e-4, 10.0, read_only=True)
+    p.declare_float('max_substep_s', 0.004, 'largest physics integration step', 's',
+                    1e-5, 0.05, read_only=True)
+    # The stop rules, with the CAN driver's names and defaults.
+    p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
+                    's', 0.001, 10.0)
+    p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
+                    's', 0.001, 10.0)
+    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
+                    STROKE_M[0], STROKE_M[1])
+    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
+                    STROKE_M[0], STROKE_M[1])
+    p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
+                    open_low=True)
+    p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
+                    's', 0.0, 1.0)
+    p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
+                    0.05, 60.0, read_only=True)
+    # Fault injection (live).
+    p.declare_int('fault.force_silent_leg', 0, 'leg whose force sensor is silent '
+                  '(0 = none)', 0, 6)
+    p.declare_int('fault.force_stuck_leg', 0, 'leg whose force sensor repeats its last '
+                  'value (0 = none)', 0, 6)
+    p.declare_bool('fault.imu_silent', False, 'the IMU publishes nothing (unplugged)')
+    p.declare_int('fault.drive_fault_leg', 0, 'leg whose drive is in fault: its cylinder '
+                  'freezes and every leg stops (0 = none)', 0, 6)
+    p.declare_int('fault.heartbeat_lost_leg', 0, 'leg whose drive heartbeat is lost: '
+                  'every leg stops (0 = none)', 0, 6)
+    p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
+                if v['stroke_min_m'] >= v['stroke_max_m'] else None)
+    p.add_check(lambda v: 'force_silent_leg and force_stuck_leg must differ'
+                if v['fault.force_silent_leg'] and
+                v['fault.force_silent_leg'] == v['fault.force_stuck_leg'] else None)
+
+
 class MockHardwareNode(Node):
     """The mock robot: publishes what the drivers publish, obeys what they obey."""
 
@@ -69,67 +138,7 @@ class MockHardwareNode(Node):
         super().__init__('mock_hardware', **kwargs)
         p = ParameterSet(self, on_change=self._apply)
         self.params = p
-        p.declare_string('course', 'flat', 'terrain course: a name (flat, parallel, '
-                         'separated, rough) or a YAML path', read_only=True)
-        p.declare_float('speed_m_per_s', 0.3, 'forward speed along the course', 'm/s',
-                        0.0, 3.0, read_only=True)
-        p.declare_float('start_delay_s', 0.0, 'stand still this long (simulated) before '
-                        'driving', 's', 0.0, 3600.0, read_only=True)
-        p.declare_int('seed', 0, 'seed of the sensor noise and of rough ground', 0,
-                      2 ** 31 - 1, read_only=True)
-        p.declare_float('force_rate_hz', 250.0, 'force loop and physics timer rate', 'Hz',
-                        10.0, 2000.0, read_only=True)
-        p.declare_float('imu_rate_hz', 20.0, 'IMU output rate', 'Hz', 1.0, 400.0,
-                        read_only=True)
-        p.declare_float('foot_trajectory_rate_hz', 50.0, 'preset foot trajectory rate', 'Hz',
-                        1.0, 1000.0, read_only=True)
-        p.declare_float('real_time_factor', 1.0, 'simulated seconds per wall second', '1',
-                        0.01, 100.0, read_only=True)
-        p.declare_bool('auto_enable', False, 'enable the legs as soon as every force sensor '
-                       'is fresh (otherwise wait for /legs/enable)', read_only=True)
-        p.declare_float('force_noise_stddev_n', 5.0, 'force sensor white noise', 'N',
-                        0.0, 1000.0, read_only=True)
-        p.declare_float('force_bias_stddev_n', 0.0, 'spread of the force sensor biases', 'N',
-                        0.0, 1000.0, read_only=True)
-        defaults = ImuNoiseParameters()
-        for key in IMU_KEYS:
-            p.declare_float(f'imu.{key}', getattr(defaults, key), f'IMU model {key}',
-                            _imu_unit(key), 1e-3 if key.endswith('constant_s') else 0.0,
-                            1e4, read_only=True)
-        p.declare_float('cylinder_time_constant_s', 0.02, 'rod velocity lag', 's',
-                        1e-4, 10.0, read_only=True)
-        p.declare_float('max_substep_s', 0.004, 'largest physics integration step', 's',
-                        1e-5, 0.05, read_only=True)
-        # The stop rules, with the CAN driver's names and defaults.
-        p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
-                        's', 0.001, 10.0)
-        p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
-                        's', 0.001, 10.0)
-        p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
-                        STROKE_M[0], STROKE_M[1])
-        p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
-                        STROKE_M[0], STROKE_M[1])
-        p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
-                        open_low=True)
-        p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
-                        's', 0.0, 1.0)
-        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
-                        0.05, 60.0, read_only=True)
-        # Fault injection (live).
-        p.declare_int('fault.force_silent_leg', 0, 'leg whose force sensor is silent '
-                      '(0 = none)', 0, 6)
-        p.declare_int('fault.force_stuck_leg', 0, 'leg whose force sensor repeats its last '
-                      'value (0 = none)', 0, 6)
-        p.declare_bool('fault.imu_silent', False, 'the IMU publishes nothing (unplugged)')
-        p.declare_int('fault.drive_fault_leg', 0, 'leg whose drive is in fault: its cylinder '
-                      'freezes and every leg stops (0 = none)', 0, 6)
-        p.declare_int('fault.heartbeat_lost_leg', 0, 'leg whose drive heartbeat is lost: '
-                      'every leg stops (0 = none)', 0, 6)
-        p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
-                    if v['stroke_min_m'] >= v['stroke_max_m'] else None)
-        p.add_check(lambda v: 'force_silent_leg and force_stuck_leg must differ'
-                    if v['fault.force_silent_leg'] and
-                    v['fault.force_silent_leg'] == v['fault.force_stuck_leg'] else None)
+        declare_mock_parameters(p)
         v = p.values
         self.supervisor = LegSafetySupervisor(self._safety_config(v))
         self.simulator = simulator if simulator is not None else self._build_simulator(v)

@@ -1,0 +1,350 @@
+"""
+The mock robot's wire face: the simulator behind the device emulators, real drivers in the loop.
+
+:class:`MockWireNode` (node ``mock_hardware``, parameters shared with the topic face through
+``config/mock_hardware.yaml``) owns the :class:`~bitnaza_drivers.physics.RobotSimulator`, an
+:class:`~bitnaza_drivers.mti300_emulator.Mti300Emulator` (a pty speaking Xbus, fed from the
+simulator's IMU model at the rate the driver configures) and a
+:class:`~bitnaza_drivers.can_emulator.LegCanEmulator` (six CiA 402 drives and six force
+sensors on a python-can ``virtual`` bus, fed with the simulator's measured forces). A timer at
+``force_rate_hz`` steps the physics with the drives' target velocities (what the real
+``leg_can_driver`` commanded over CAN) and tells the drives the rod state back. The node
+publishes only ``/legs/foot_trajectory`` (terrain knowledge no driver has) and
+``/diagnostics``: ``/imu/data``, ``/legs/force``, ``/legs/cylinder_state`` and the
+``/legs/*`` services are the drivers'.
+
+:func:`build_mock_wire_graph` returns the three nodes: the mock, ``mti300_driver`` on the
+emulator's pty symlink and ``leg_can_driver`` on the emulator's virtual channel, each with its
+own parameter file and the overrides the wire needs.
+"""
+import os
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from typing import Dict, List, Optional, Sequence
+
+import can
+import numpy as np
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+
+from bitnaza_drivers import xbus
+from bitnaza_drivers.can_emulator import LegCanEmulator
+from bitnaza_drivers.mock_hardware_node import declare_mock_parameters, MockHardwareNode
+from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
+from bitnaza_drivers.physics import RobotSimulator
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import build_diagnostic_status, build_foot_trajectory
+from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet
+from bitnaza_msgs_py.qos import qos_for
+
+FAULT_KEYS = ('fault.force_silent_leg', 'fault.force_stuck_leg', 'fault.imu_silent',
+              'fault.drive_fault_leg', 'fault.heartbeat_lost_leg')
+_IMU_STATUS_OK = xbus.STATUS_SELFTEST_OK | xbus.STATUS_ORIENTATION_VALID
+
+
+def config_file(package: str, name: str) -> str:
+    """Return a config file of ``package``: the installed share/ copy, else the source."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        path = os.path.join(get_package_share_directory(package), 'config', name)
+        if os.path.exists(path):
+            return path
+    except (ImportError, LookupError, ValueError):
+        pass
+    here = os.path.dirname(os.path.abspath(__file__))
+    return os.path.normpath(os.path.join(here, '..', '..', '..', 'config', name))
+
+
+class MockWireNode(Node):
+    """The mock robot behind the MTi-300 and leg CAN emulators (the drivers' wire face)."""
+
+    def __init__(self, simulator: Optional[RobotSimulator] = None,
+                 can_channel: Optional[str] = None, imu_link_path: Optional[str] = None,
+                 counts_per_metre: float = 1e6, **kwargs) -> None:
+        """
+        Create the node, the simulator and the two running emulators.
+
+        :param simulator: a ready simulator (tests); None builds one from the parameters
+        :param can_channel: python-can ``virtual`` channel of the legs' bus (None: a fresh
+            unique name); the node opens and owns its own Bus object on it
+        :param imu_link_path: pty symlink of the IMU (None: in a temporary directory the
+            node removes when destroyed)
+        :param counts_per_metre: drive units per metre (must match the CAN driver's; see
+            :meth:`match_driver`)
+        :param kwargs: forwarded to :class:`rclpy.node.Node`
+        """
+        super().__init__('mock_hardware', **kwargs)
+        self._lock = threading.Lock()      # the simulator: executor vs. IMU emulator thread
+        self._tmpdir: Optional[str] = None
+        self.can_emulator: Optional[LegCanEmulator] = None
+        self.imu_emulator: Optional[Mti300Emulator] = None
+        self._can_bus: Optional[can.BusABC] = None
+        self._applied: Dict[str, object] = {k: 0 for k in FAULT_KEYS}
+        self._applied['fault.imu_silent'] = False
+        p = ParameterSet(self, on_change=self._apply)
+        self.params = p
+        declare_mock_parameters(p)
+        p.finish()
+        v = p.values
+        self.simulator = simulator if simulator is not None \
+            else MockHardwareNode._build_simulator(v)
+        sim = self.simulator
+        self.stats: Dict[str, int] = dict(ticks=0, overruns=0, imu_samples=0)
+        self.last_imu: Optional[ImuState] = None
+        self._cmd = np.zeros(contract.LEG_COUNT)
+        self._forces = np.zeros(contract.LEG_COUNT)
+        self._period_s = 1.0 / v['force_rate_hz']
+        self._sim_dt_s = v['real_time_factor'] / v['force_rate_hz']
+
+        # The IMU: a pty whose stored configuration is already the driver's rate.
+        if imu_link_path is None:
+            self._tmpdir = tempfile.mkdtemp(prefix='mock_wire_')
+            imu_link_path = os.path.join(self._tmpdir, 'ttyMTi300')
+        rate = int(round(v['imu_rate_hz']))
+        stored = xbus.driver_output_configuration(rate) if not xbus.rate_error(rate) \
+            else xbus.driver_output_configuration(20)
+        self.imu_emulator = Mti300Emulator(imu_link_path, source=self._imu_source,
+                                           configuration=stored)
+        # The legs: drives as fast as the simulated cylinders, rods where the physics has them.
+        self.can_channel = can_channel or f'mock_wire_{uuid.uuid4().hex[:8]}'
+        self._can_bus = can.Bus(interface='virtual', channel=self.can_channel,
+                                receive_own_messages=False)
+        extension = sim.rod_extension_m()
+        self.can_emulator = LegCanEmulator(
+            self._can_bus, counts_per_metre=counts_per_metre, external_kinematics=True,
+            max_velocity_m_per_s=sim.params.max_rod_velocity_m_per_s,
+            extension_m=float(extension[0]))
+        self._publish_rod_state()
+        self._feed_forces(sim.force_sample(out=self._forces))
+        self._apply(v)
+        self.imu_emulator.start()
+        self.can_emulator.start()
+
+        self._foot_pub = self.create_publisher(JointState, contract.LEGS_FOOT_TRAJECTORY.name,
+                                               qos_for(contract.LEGS_FOOT_TRAJECTORY))
+        self._diag = DiagnosticsPublisher(self)
+        self._enable_client = self.create_client(SetBool, contract.LEGS_ENABLE.name)
+        self._enable_future = None
+        self._auto_enable_pending = bool(v['auto_enable'])
+        self._wall_start_s = time.monotonic()
+        self._last_tick_s: Optional[float] = None
+        self._timer = self.create_timer(self._period_s, self._tick)
+        self._foot_timer = self.create_timer(1.0 / v['foot_trajectory_rate_hz'],
+                                             self._publish_foot_trajectory)
+        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag)
+        self.get_logger().info(
+            f'mock robot (wire face) on course {sim.course.name!r}: IMU on '
+            f'{self.imu_port}, legs on virtual CAN channel {self.can_channel!r}, physics at '
+            f'{v["force_rate_hz"]} Hz')
+
+    # -- wiring ---------------------------------------------------------------------------
+    @property
+    def imu_port(self) -> str:
+        """Return the pty symlink the MTi-300 driver opens."""
+        return self.imu_emulator.link_path
+
+    def match_driver(self, counts_per_metre: float) -> None:
+        """Use the CAN driver's drive units per metre in the emulated drives."""
+        for drive in self.can_emulator.drives.values():
+            drive.counts_per_metre = float(counts_per_metre)
+
+    def _imu_source(self) -> ImuState:
+        # Called by the emulator thread at the rate the driver configured: one IMU-model
+        # sample per MTData2 frame, taken from the latest physics state.
+        with self._lock:
+            reading = self.simulator.imu_sample()
+        state = ImuState(reading.roll_rad, reading.pitch_rad, reading.yaw_rad,
+                         tuple(reading.angular_velocity_rad_per_s),
+                         tuple(reading.linear_acceleration_m_per_s2), _IMU_STATUS_OK)
+        self.last_imu = state
+        self.stats['imu_samples'] += 1
+        return state
+
+    def _apply(self, values: Dict[str, object]) -> None:
+        """Map the ``fault.*`` parameters onto the simulator and the emulators (edges only)."""
+        emu, imu = self.can_emulator, self.imu_emulator
+        if emu is None or imu is None:
+            return
+        old, new = self._applied, {k: values[k] for k in FAULT_KEYS}
+        sim = self.simulator
+        with self._lock:
+            sim.force_model.clear_faults()
+            if new['fault.force_silent_leg']:
+                sim.set_force_sensor_fault(int(new['fault.force_silent_leg']), 'silent')
+            if new['fault.force_stuck_leg']:
+                sim.set_force_sensor_fault(int(new['fault.force_stuck_leg']), 'stuck')
+        key = 'fault.force_silent_leg'
+        if new[key] != old[key]:
+            if old[key]:
+                emu.silence_sensor(int(old[key]), False)
+            if new[key]:
+                emu.silence_sensor(int(new[key]), True)
+        key = 'fault.force_stuck_leg'
+        if new[key] != old[key]:
+            if old[key]:
+                emu.freeze_counter(int(old[key]), False)
+            if new[key]:
+                emu.freeze_counter(int(new[key]), True)
+        key = 'fault.drive_fault_leg'
+        if new[key] != old[key]:
+            if old[key]:
+                emu.clear_drive_fault(int(old[key]))     # the driver still has to recover
+                sim.set_drive_fault(int(old[key]), False)
+            if new[key]:
+                emu.inject_drive_fault(int(new[key]))
+                sim.set_drive_fault(int(new[key]), True)
+        key = 'fault.heartbeat_lost_leg'
+        if new[key] != old[key]:
+            if old[key]:
+                emu.inject_heartbeat_loss(int(old[key]), False)
+            if new[key]:
+                emu.inject_heartbeat_loss(int(new[key]), True)
+        key = 'fault.imu_silent'
+        if bool(new[key]) != bool(old[key]):
+            if new[key]:
+                imu.unplug()
+            else:
+                imu.replug()
+        self._applied = new
+
+    # -- the cycle ------------------------------------------------------------------------
+    def _tick(self) -> None:
+        now = time.monotonic()
+        if self._last_tick_s is not None and now - self._last_tick_s > 1.5 * self._period_s:
+            self.stats['overruns'] += 1
+        self._last_tick_s = now
+        emu = self.can_emulator
+        cmd = self._cmd
+        for i, leg in enumerate(contract.LEG_NUMBERS):
+            cmd[i] = emu.target_velocity_m_per_s(leg)
+        with self._lock:
+            self.simulator.step(self._sim_dt_s, cmd)
+            forces = self.simulator.force_sample(out=self._forces)
+        self._publish_rod_state()
+        self._feed_forces(forces)
+        if self._auto_enable_pending:
+            self._try_auto_enable()
+        self.stats['ticks'] += 1
+
+    def _publish_rod_state(self) -> None:
+        sim, emu = self.simulator, self.can_emulator
+        for leg, ext, vel in zip(contract.LEG_NUMBERS, sim.rod_extension_m().tolist(),
+                                 sim.rod_velocity_m_per_s().tolist()):
+            emu.set_rod_state(leg, ext, vel)
+
+    def _feed_forces(self, forces: np.ndarray) -> None:
+        for leg, force in zip(contract.LEG_NUMBERS, forces.tolist()):
+            if force == force:          # NaN: a silent sensor, the emulator sends nothing
+                self.can_emulator.set_force(leg, force)
+
+    def _try_auto_enable(self) -> None:
+        future = self._enable_future
+        if future is not None and future.done():
+            result = future.result()
+            self._enable_future = None
+            if result is not None and result.success:
+                self._auto_enable_pending = False
+                self.get_logger().info('legs enabled automatically')
+                return
+        if self._enable_future is None and self._enable_client.service_is_ready():
+            self._enable_future = self._enable_client.call_async(SetBool.Request(data=True))
+
+    def _publish_foot_trajectory(self) -> None:
+        with self._lock:
+            extension, rate = self.simulator.foot_trajectory()
+        self._foot_pub.publish(build_foot_trajectory(self.get_clock().now().to_msg(),
+                                                     extension.tolist(), rate.tolist()))
+
+    def diagnostics(self) -> list:
+        """Return the node's DiagnosticStatus list."""
+        sim, emu, imu = self.simulator, self.can_emulator, self.imu_emulator
+        s = self.stats
+        v = self.params.values
+        faults = ','.join(f'{k}={v[k]}' for k in FAULT_KEYS if v[k])
+        states = ','.join(emu.drive_state(leg).name for leg in contract.LEG_NUMBERS)
+        wall_s = max(1e-9, time.monotonic() - self._wall_start_s)
+        level = 'WARN' if faults or not imu.plugged else 'OK'
+        return [build_diagnostic_status('mock_hardware', level, faults or 'wire face running', {
+            'face': 'wire', 'course': sim.course.name, 'sim_time_s': f'{sim.time_s:.3f}',
+            'x_m': f'{sim.x_m:.3f}', 'roll_rad': f'{sim.roll_rad:.5f}',
+            'pitch_rad': f'{sim.pitch_rad:.5f}', 'heave_m': f'{sim.heave_m:.4f}',
+            'in_contact': ','.join(str(int(c)) for c in sim.in_contact()),
+            'sim_per_wall': f'{sim.time_s / wall_s:.3f}', 'ticks': s['ticks'],
+            'overruns': s['overruns'], 'imu_samples': s['imu_samples'],
+            'imu_port': self.imu_port, 'imu_plugged': imu.plugged,
+            'imu_frames_sent': imu.frames_sent, 'imu_bytes_dropped': imu.bytes_dropped,
+            'can_channel': self.can_channel, 'can_syncs': emu.sync_count,
+            'drive_states': states, 'rejected_commands': sim.rejected_commands,
+            'faults': faults}, hardware_id='mock_wire')]
+
+    def _publish_diag(self) -> None:
+        self._diag.publish(self.diagnostics())
+
+    def destroy_node(self) -> None:
+        """Stop the emulator threads, close the pty and the bus, remove the temp dir."""
+        for timer in (getattr(self, '_timer', None), getattr(self, '_foot_timer', None),
+                      getattr(self, '_diag_timer', None)):
+            if timer is not None:
+                timer.cancel()
+        if self.can_emulator is not None:
+            self.can_emulator.stop()
+        if self.imu_emulator is not None:
+            self.imu_emulator.stop()
+        if self._can_bus is not None:
+            self._can_bus.shutdown()
+            self._can_bus = None
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+        super().destroy_node()
+
+
+def _params_file(name: str) -> List[str]:
+    return ['--ros-args', '--params-file', config_file('bitnaza_drivers', name)]
+
+
+def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
+                          ) -> List[Node]:
+    """
+    Create the wire face: the mock robot, the MTi-300 driver and the leg CAN driver.
+
+    The mock (with its emulators running) comes first so the CAN driver's NMT start reaches
+    every emulated device. Each node reads its own file from ``config/``; the drivers get
+    the emulator's pty symlink as ``port`` and the ``virtual`` interface on the emulator's
+    channel with one bus for all six legs.
+
+    :param context: the rclpy Context of the nodes (None: the default one)
+    :param mock_overrides: parameters (rclpy Parameter) applied to the mock
+    :returns: ``[mock, mti300_driver, leg_can_driver]``; destroy every one of them
+    """
+    mock = MockWireNode(context=context, cli_args=_params_file('mock_hardware.yaml'),
+                        parameter_overrides=list(mock_overrides))
+    nodes: List[Node] = [mock]
+    try:
+        from bitnaza_drivers.leg_can_node import LegCanDriverNode
+        from bitnaza_drivers.mti300_node import Mti300DriverNode
+        imu_rate = int(round(mock.params.values['imu_rate_hz']))
+        nodes.append(Mti300DriverNode(
+            context=context, cli_args=_params_file('mti300_driver.yaml'),
+            parameter_overrides=[Parameter('port', value=mock.imu_port),
+                                 Parameter('rate_hz', value=imu_rate)]))
+        # The driver opens (and owns) its own Bus object on the emulator's channel.
+        driver = LegCanDriverNode(
+            context=context, cli_args=_params_file('leg_can_driver.yaml'),
+            parameter_overrides=[
+                Parameter('interface', value='virtual'),
+                Parameter('channel', value=mock.can_channel),
+                Parameter('buses.channels', Parameter.Type.STRING_ARRAY, ['']),
+                Parameter('buses.legs', Parameter.Type.STRING_ARRAY, [''])])
+        nodes.append(driver)
+        mock.match_driver(driver.get_parameter('counts_per_metre').value)
+    except BaseException:
+        for node in reversed(nodes):
+            node.destroy_node()
+        raise
+    return nodes
