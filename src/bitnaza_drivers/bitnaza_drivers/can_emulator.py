@@ -1,9 +1,9 @@
-"""
+r"""
 An emulator of the legs' CAN devices: six CiA 402 drives and six force sensors.
 
 No ROS import. :class:`LegCanEmulator` runs on any python-can bus (``virtual`` in one
 process) or on :class:`SlcanPtyBus`, the adapter side of an slcan link over a pseudo-terminal
-(it acknowledges every frame with ``z\\r`` like a real adapter), so the driver can use
+(it acknowledges every frame with ``z\r`` like a real adapter), so the driver can use
 python-can's ``slcan`` interface on the pty's slave end from another thread or process.
 
 Drives (node = leg): NMT, boot-up and heartbeat producer, the 402 state machine driven by the
@@ -72,7 +72,7 @@ class EmulatedDrive:
 
     @property
     def statusword(self) -> int:
-        """Return the statusword (with bit 11 at a stroke end)."""
+        """Return the drive's statusword, bit 11 set at a stroke end."""
         sw = cia402.STATUSWORDS[self.state]
         if self.extension_m <= self.stroke_m[0] or self.extension_m >= self.stroke_m[1]:
             sw |= cia402.SW_INTERNAL_LIMIT
@@ -408,11 +408,11 @@ class LegCanEmulator:
 
 # -- slcan over a pseudo-terminal --------------------------------------------------------
 class SlcanPtyBus(can.BusABC):
-    """
+    r"""
     The adapter end of an slcan link over a pty: the other end uses ``interface='slcan'``.
 
-    Answers ``t...`` frames with ``z\\r`` and commands (``O``, ``C``, ``S8``, ...) with
-    ``\\r``, as a CANable/Lawicel adapter does.
+    Answers ``t...`` frames with ``z\r`` and commands (``O``, ``C``, ``S8``, ...) with
+    ``\r``, as a CANable/Lawicel adapter does.
     """
 
     def __init__(self, channel: Optional[str] = None, **kwargs) -> None:

@@ -131,7 +131,7 @@ def sync(counter: Optional[int] = None) -> Frame:
 
 
 def heartbeat(node: int, state: int = HB_OPERATIONAL) -> Frame:
-    """Return a heartbeat (or boot-up with ``HB_BOOTUP``) frame of ``node``."""
+    """Return the heartbeat frame of ``node`` (a boot-up frame with ``HB_BOOTUP``)."""
     _check_node(node)
     return HEARTBEAT_BASE + node, bytes((state & 0x7F,))
 

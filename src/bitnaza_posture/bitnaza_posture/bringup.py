@@ -366,6 +366,10 @@ class BringupSession:
             self.executor.spin_once(timeout_sec=0.02)
         return bool(until()) if until is not None else False
 
+    def elapsed_s(self) -> float:
+        """Return the wall time since the session started [s]."""
+        return time.monotonic() - self.started_wall_s
+
     def context_ok(self) -> bool:
         """Return whether the rclpy context is still up."""
         return rclpy.ok(context=self.context)

@@ -1,6 +1,7 @@
 """
-The paper's Tests 1-9 in simulation: ``make experiments`` / ``ros2 run bitnaza_posture
-experiments --out results``.
+The paper's Tests 1-9 in simulation.
+
+Run with ``make experiments`` or ``ros2 run bitnaza_posture experiments --out results``.
 
 Tests 1-3: the force tracking of one wheel-leg (leg 1) with the three funnel sets, the robot
 crossing seeded rough ground with the planner and six funnel controllers. Tests 4-9: the

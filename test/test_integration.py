@@ -1,0 +1,175 @@
+"""
+Launch-free integration tests: the full graph in one process on the mock robot.
+
+Bringup starts the mock robot (topic face), the posture planner and six funnel (or
+impedance) controllers on one executor, exactly as ``make demo`` does. Stated bounds, on
+the IMU's 20 Hz roll and pitch: standing level within +-0.3 deg; crossing the slope
+courses with the funnel controllers, every angle within +-1.5 deg and each range under
+2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are real time, 20-25 s each.
+"""
+import os
+
+import pytest
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.context import Context
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import joint_values, parse_funnel_state
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_posture.bringup import BringupSession, run
+
+pytestmark = pytest.mark.ros
+
+ANGLE_LIMIT_DEG = 1.5
+RANGE_LIMIT_DEG = 2.0
+LEVEL_LIMIT_DEG = 0.3
+
+
+def _context(domain_id):
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['ROS_DOMAIN_ID'] = str(domain_id)
+    context = Context()
+    rclpy.init(context=context)
+    return context
+
+
+def _overrides(**values):
+    return [Parameter(k.replace('__', '.'), value=v) for k, v in values.items()]
+
+
+@pytest.fixture(scope='module')
+def course_runs():
+    """Run the three crossings once: funnel on both courses, impedance on parallel."""
+    runs = {}
+    for domain, (key, controller, course) in enumerate((
+            ('funnel-parallel', 'funnel', 'parallel'),
+            ('funnel-separated', 'funnel', 'separated'),
+            ('impedance-parallel', 'impedance', 'parallel'))):
+        context = _context(200 + domain)
+        try:
+            runs[key] = run(context=context, print_report=False, parameter_overrides=_overrides(
+                controller=controller, course=course, progress_period_s=0.0, seed=3))
+        finally:
+            rclpy.try_shutdown(context=context)
+    return runs
+
+
+@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated'])
+def test_crossing_keeps_roll_and_pitch_inside_the_bound(course_runs, key):
+    s = course_runs[key]
+    assert s['legs_enabled']
+    assert s['imu_samples'] > 250, 'IMU stream did not run at 20 Hz for the crossing'
+    for axis in ('roll', 'pitch'):
+        assert abs(s[f'{axis}_min_deg']) < ANGLE_LIMIT_DEG, (axis, s)
+        assert abs(s[f'{axis}_max_deg']) < ANGLE_LIMIT_DEG, (axis, s)
+        assert s[f'{axis}_range_deg'] < RANGE_LIMIT_DEG, (axis, s)
+    # The slopes really excited the posture loop: the funnels fired events on every leg.
+    assert all(n > 0 for n in s['events']), s['events']
+
+
+@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated'])
+def test_no_funnel_violation_and_no_watchdog_stop(course_runs, key):
+    s = course_runs[key]
+    assert sum(s['violations']) == 0, s['violations']
+    assert not s['watchdog_stops'], s['watchdog_stops']
+    for lo, hi in zip(s['force_error_min_n'], s['force_error_max_n']):
+        assert lo is not None and -1000.0 < lo <= hi < 1000.0    # inside psi(0) = a + xi
+
+
+def test_funnel_beats_impedance_on_the_angle_range(course_runs):
+    funnel = course_runs['funnel-parallel']
+    impedance = course_runs['impedance-parallel']
+    assert impedance['legs_enabled'] and impedance['imu_samples'] > 250
+    assert funnel['angle_range_deg'] < impedance['angle_range_deg'], (funnel, impedance)
+
+
+class _Probe:
+    """Records commands, cylinder states and leg 2's funnel state in the session."""
+
+    def __init__(self, session):
+        self.node = rclpy.create_node('integration_probe', context=session.context)
+        session.executor.add_node(self.node)
+        self.commands = {leg: [] for leg in contract.LEG_NUMBERS}
+        self.rods = []
+        self.funnel_2 = []
+        for leg in contract.LEG_NUMBERS:
+            self.node.create_subscription(
+                JointState, contract.cylinder_command_topic(leg),
+                lambda msg, leg=leg: self.commands[leg].append(
+                    (session.elapsed_s(), msg.velocity[0])), qos_for(contract.CYLINDER_COMMAND))
+        self.node.create_subscription(
+            JointState, contract.LEGS_CYLINDER_STATE.name,
+            lambda msg: self.rods.append((session.elapsed_s(), joint_values(msg, 'position'),
+                                          joint_values(msg, 'velocity'))),
+            qos_for(contract.LEGS_CYLINDER_STATE))
+        self.node.create_subscription(
+            Float64MultiArray, contract.funnel_state_topic(2),
+            lambda msg: self.funnel_2.append((session.elapsed_s(), parse_funnel_state(msg))),
+            qos_for(contract.FUNNEL_STATE))
+
+    def set_parameter(self, session, node_name, name, value):
+        client = self.node.create_client(SetParameters, f'{node_name}/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        assert session.spin_for(10.0, until=future.done)
+        return future.result().results[0]
+
+
+def test_standing_tuning_and_a_dying_force_sensor(ros_domain):
+    """
+    Level standing, a live ``ros2 param set``, then a force sensor dies.
+
+    One session on flat ground (the robot stands still for the whole test).
+    """
+    context = _context(ros_domain)
+    session = BringupSession(context, _overrides(course='flat', speed_m_per_s=0.0,
+                                                 duration_s=60.0, progress_period_s=0.0))
+    try:
+        probe = _Probe(session)
+        bringup = session.bringup
+        assert session.spin_for(20.0, until=lambda: bringup.enabled), 'legs never enabled'
+        session.spin_for(4.0)
+        # 1. The robot stands level.
+        s = session.summary()
+        assert s['imu_samples'] >= 40
+        assert abs(s['roll_min_deg']) < LEVEL_LIMIT_DEG and abs(s['roll_max_deg']) < \
+            LEVEL_LIMIT_DEG, s
+        assert abs(s['pitch_min_deg']) < LEVEL_LIMIT_DEG and abs(s['pitch_max_deg']) < \
+            LEVEL_LIMIT_DEG, s
+        assert sum(s['violations']) == 0
+        # 2. `ros2 param set /leg_2/funnel_controller funnel.xi 350` takes effect next tick.
+        result = probe.set_parameter(session, '/leg_2/funnel_controller', 'funnel.xi', 350.0)
+        assert result.successful, result.reason
+        changed_at = session.elapsed_s()
+        result = probe.set_parameter(session, '/leg_2/funnel_controller', 'funnel.xi', -5.0)
+        assert not result.successful and 'funnel.xi' in result.reason
+        session.spin_for(2.0)
+        after = [rec for t, rec in probe.funnel_2 if t > changed_at + 0.05]
+        assert len(after) > 200, 'leg 2 funnel state not streaming'
+        assert min(rec['funnel_n'] for rec in after) >= 350.0 - 1e-6
+        assert after[-1]['funnel_n'] == pytest.approx(350.0, abs=5.0)
+        # 3. Leg 3's force sensor dies: every leg stops within the watchdog time and
+        #    nothing moves after it.
+        result = probe.set_parameter(session, '/mock_hardware', 'fault.force_silent_leg', 3)
+        assert result.successful, result.reason
+        died_at = session.elapsed_s()
+        session.spin_for(3.0)
+        watchdog_s = 0.1 + 0.05        # command/force timeouts of config/*.yaml
+        late = [c for c in probe.commands[3] if c[0] > died_at + watchdog_s + 0.1]
+        assert late and all(v == 0.0 for _, v in late), late[:5]
+        moving = [(t, vel) for t, _, vel in probe.rods if t > died_at + watchdog_s + 0.1]
+        assert len(moving) > 100
+        assert all(max(abs(v) for v in vel) < 1e-6 for _, vel in moving), moving[:3]
+        first = next(pos for t, pos, _ in probe.rods if t > died_at + watchdog_s + 0.1)
+        last = probe.rods[-1][1]
+        assert max(abs(a - b) for a, b in zip(first, last)) < 1e-6
+        stops = session.summary()['watchdog_stops']
+        assert 'funnel_controller: leg_3' in stops, stops
+    finally:
+        session.close()
+        rclpy.try_shutdown(context=context)
