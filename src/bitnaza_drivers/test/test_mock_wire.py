@@ -1,0 +1,170 @@
+"""The mock robot's wire face in one process: the real drivers over the device emulators."""
+import math
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+from std_srvs.srv import SetBool
+
+from bitnaza_drivers.mock_wire import build_mock_wire_graph, MockWireNode
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import build_cylinder_command, parse_imu, parse_leg_forces
+from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_msgs_py.testing import wait_for, wait_for_matched
+
+pytestmark = pytest.mark.ros
+
+WEIGHT_PER_LEG_N = 712.86          # m g / 6
+EMULATOR_THREADS = ('mti300_emulator', 'leg-can-emulator', 'can-rx-')
+
+
+class WireHarness:
+    """The wire graph, a probe node publishing commands, one executor."""
+
+    def __init__(self, context):
+        self.nodes = build_mock_wire_graph(
+            context=context, mock_overrides=[Parameter('course', value='flat')])
+        self.mock = self.nodes[0]
+        assert isinstance(self.mock, MockWireNode)
+        self.tmpdir = os.path.dirname(self.mock.imu_port)
+        self.probe = rclpy.create_node('wire_probe', context=context)
+        self.executor = make_executor('auto', context=context)
+        for node in [*self.nodes, self.probe]:
+            self.executor.add_node(node)
+        self.imu, self.force = [], []
+        p = self.probe
+        subs = [p.create_subscription(Imu, contract.IMU_DATA.name, self.imu.append,
+                                      qos_for(contract.IMU_DATA)),
+                p.create_subscription(JointState, contract.LEGS_FORCE.name, self.force.append,
+                                      qos_for(contract.LEGS_FORCE))]
+        self.command_pubs = [p.create_publisher(JointState, contract.cylinder_command_topic(i),
+                                                qos_for(contract.CYLINDER_COMMAND))
+                             for i in contract.LEG_NUMBERS]
+        assert wait_for_matched(self.executor, subs + self.command_pubs, 15.0)
+        self.enable = p.create_client(SetBool, contract.LEGS_ENABLE.name)
+        self.set_params = p.create_client(SetParameters, '/mock_hardware/set_parameters')
+        for client in (self.enable, self.set_params):
+            assert client.wait_for_service(timeout_sec=15.0)
+        self.velocities = None
+
+    def spin(self, duration_s):
+        """Spin ``duration_s``, publishing ``self.velocities`` (if set) at ~50 Hz."""
+        deadline = time.monotonic() + duration_s
+        next_command = 0.0
+        while time.monotonic() < deadline:
+            if self.velocities is not None and time.monotonic() >= next_command:
+                stamp = self.probe.get_clock().now().to_msg()
+                for leg, pub, v in zip(contract.LEG_NUMBERS, self.command_pubs,
+                                       self.velocities):
+                    pub.publish(build_cylinder_command(stamp, leg, v))
+                next_command = time.monotonic() + 0.02
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def call(self, client, request, timeout_s=10.0):
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout_s
+        while not future.done() and time.monotonic() < deadline:
+            self.spin(0.01)
+        assert future.done(), 'no service answer'
+        return future.result()
+
+    def targets(self):
+        emu = self.mock.can_emulator
+        return np.array([emu.target_velocity_m_per_s(leg) for leg in contract.LEG_NUMBERS])
+
+    def extension(self):
+        return self.mock.simulator.rod_extension_m()
+
+    def close(self):
+        self.executor.shutdown()
+        for node in [*self.nodes, self.probe]:
+            node.destroy_node()
+
+
+@pytest.fixture
+def wire(ros_context):
+    h = WireHarness(ros_context)
+    yield h
+    h.close()
+    # Every emulator and driver thread has ended, the pty and its directory are gone.
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and any(
+            t.name.startswith(EMULATOR_THREADS) for t in threading.enumerate()):
+        time.sleep(0.05)
+    assert not [t.name for t in threading.enumerate() if t.name.startswith(EMULATOR_THREADS)]
+    assert not os.path.exists(h.tmpdir)
+
+
+def test_drivers_publish_the_simulated_robot_and_commands_move_its_rods(wire):
+    h = wire
+    assert wait_for(h.executor, lambda: h.imu and h.force, 15.0), 'drivers publish nothing'
+    h.imu.clear()
+    h.force.clear()
+    start = time.monotonic()
+    h.spin(3.0)
+    elapsed = time.monotonic() - start
+    imu_rate = len(h.imu) / elapsed
+    force_rate = len(h.force) / elapsed
+    # Two shared cores: generous bounds around the nominal 20 Hz and 250 Hz.
+    assert 12.0 < imu_rate < 23.0, imu_rate
+    assert 120.0 < force_rate < 280.0, force_rate
+    imu = parse_imu(h.imu[-1])
+    assert imu.orientation_valid
+    sim = h.mock.simulator
+    # IMU model noise (0.1 deg bias + 0.1 deg Gauss-Markov + white): within 0.6 deg of truth.
+    assert abs(imu.roll_rad - sim.roll_rad) < math.radians(0.6)
+    assert abs(imu.pitch_rad - sim.pitch_rad) < math.radians(0.6)
+    fed = h.mock.last_imu                       # what went over the wire (float32)
+    assert imu.roll_rad == pytest.approx(fed.roll_rad, abs=1e-3)
+    assert imu.pitch_rad == pytest.approx(fed.pitch_rad, abs=1e-3)
+    assert imu.linear_acceleration_m_per_s2[2] == pytest.approx(9.81, abs=0.05)
+    forces = np.array(parse_leg_forces(h.force[-1]))
+    assert np.isfinite(forces).all()
+    assert forces == pytest.approx([WEIGHT_PER_LEG_N] * 6, abs=30.0)
+    # Nothing moves before /legs/enable; then leg 1 follows its command both ways.
+    h.velocities = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]
+    h.spin(0.3)
+    assert h.extension() == pytest.approx([0.080] * 6, abs=1e-6)
+    response = h.call(h.enable, SetBool.Request(data=True))
+    assert response.success, response.message
+    before = h.extension()
+    h.spin(1.0)
+    moved = h.extension() - before
+    assert 0.02 < moved[0] < 0.06, moved                  # ~0.05 m/s for ~1 s
+    assert np.abs(moved[1:]).max() < 2e-3, moved
+    assert h.targets()[0] == pytest.approx(0.05, abs=1e-6)
+    h.velocities = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0]
+    before = h.extension()
+    h.spin(0.6)
+    moved = h.extension() - before
+    assert -0.04 < moved[0] < -0.01, moved
+
+
+def test_silent_force_sensor_set_through_the_parameter_service_stops_every_leg(wire):
+    h = wire
+    assert wait_for(h.executor, lambda: h.force and np.isfinite(
+        parse_leg_forces(h.force[-1])).all(), 15.0)
+    h.velocities = [0.02] * 6
+    assert h.call(h.enable, SetBool.Request(data=True)).success
+    h.spin(0.5)
+    assert h.targets() == pytest.approx([0.02] * 6, abs=1e-6)
+    request = SetParameters.Request(
+        parameters=[Parameter('fault.force_silent_leg', value=3).to_parameter_msg()])
+    result = h.call(h.set_params, request).results[0]
+    assert result.successful, result.reason
+    h.force.clear()
+    h.spin(0.5)
+    efforts = np.array(parse_leg_forces(h.force[-1]))
+    assert math.isnan(efforts[2]) and np.isfinite(np.delete(efforts, 2)).all()
+    assert h.targets() == pytest.approx([0.0] * 6, abs=1e-9)      # every drive stopped
+    held = h.extension()
+    h.spin(0.3)
+    assert h.extension() == pytest.approx(held, abs=2e-4)
+    assert not h.call(h.enable, SetBool.Request(data=True)).success
