@@ -18,5 +18,5 @@ mti300_driver:
     configure_timeout_s: 2.0
     reconnect_backoff_min_s: 0.2
     reconnect_backoff_max_s: 5.0
-    poll_period_s: 0.005               # read-only
+    poll_period_s: 0.01                # read-only
     diagnostics_period_s: 1.0          # read-only

@@ -20,7 +20,7 @@ from bitnaza_drivers import xbus
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
-                                      ContractError)
+                                      ContractError, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
 
@@ -103,13 +103,15 @@ class Mti300DriverNode(Node):
         p.declare_float('reconnect_backoff_max_s', 5.0,
                         'reconnection delay limit (the delay doubles per failure)', 's',
                         0.0, 600.0)
-        p.declare_float('poll_period_s', 0.005, 'serial drain period', 's', 0.0005, 0.1,
-                        read_only=True)
+        p.declare_float('poll_period_s', 0.01,
+                        'serial drain period (adds up to this latency, not to the stamps)',
+                        's', 0.0005, 0.1, read_only=True)
         p.declare_float('diagnostics_period_s', 1.0, 'diagnostics period', 's', 0.1, 60.0,
                         read_only=True)
         p.add_check(lambda v: xbus.rate_error(v['rate_hz']))
         p.add_check(lambda v: 'reconnect_backoff_min_s must not exceed reconnect_backoff_max_s'
                     if v['reconnect_backoff_min_s'] > v['reconnect_backoff_max_s'] else None)
+        p.add_check(self._link_check)
         p.finish()
 
         self._imu_pub = self.create_publisher(Imu, _IMU_TOPIC, qos_for(contract.IMU_DATA))
@@ -119,11 +121,15 @@ class Mti300DriverNode(Node):
         self._poll_timer = self.create_timer(p.values['poll_period_s'], self._poll)
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
+        # imu/rpy is for people and plots: skip the second publish while nobody listens
+        # (checked once per diagnostics period, not per sample).
+        self._rpy_wanted = True
 
     # -- parameters ------------------------------------------------------------------------
     def _apply(self, values: Dict[str, object]) -> None:
         old = getattr(self, '_applied', None)
         self._applied = dict(values)
+        self._templates: Dict[tuple, Imu] = {}     # frame_id or stddevs may have changed
         if self._estimator is None or old is None:
             self._estimator = xbus.StampEstimator(values['baudrate'],
                                                   values['use_sample_time_fine'])
@@ -131,6 +137,19 @@ class Mti300DriverNode(Node):
         if old is not None and (old['rate_hz'], old['precision']) != (
                 values['rate_hz'], values['precision']):
             self._reconfigure = True
+
+    @staticmethod
+    def _link_check(values: Dict[str, object]) -> Optional[str]:
+        if xbus.rate_error(values['rate_hz']) or not values['configure_device']:
+            return None
+        config = xbus.driver_output_configuration(values['rate_hz'],
+                                                  xbus.PRECISION_NAMES[values['precision']])
+        load = xbus.link_load(config, values['baudrate'])
+        if load > 0.9:
+            return (f'rate_hz = {values["rate_hz"]} with {values["precision"]} needs '
+                    f'{100 * load:.0f} % of a {values["baudrate"]} baud link (data overflow); '
+                    'lower rate_hz or raise the device baud rate')
+        return None
 
     def output_configuration(self) -> xbus.OutputConfiguration:
         """Return the output configuration the driver asks the device for."""
@@ -155,9 +174,9 @@ class Mti300DriverNode(Node):
         except _PORT_ERRORS as exc:
             self._lost(f'read failed: {exc}', now)
             return
-        receive_s = self.get_clock().now().nanoseconds * 1e-9
         try:
             if data:
+                receive_s = self.get_clock().now().nanoseconds * 1e-9
                 for msg in self._parser.feed(data):
                     self._on_message(msg, receive_s, now)
                     if self._port is None:
@@ -269,7 +288,7 @@ class Mti300DriverNode(Node):
 
     # -- data ------------------------------------------------------------------------------
     def _publish(self, msg: xbus.Message, receive_s: float) -> None:
-        v = self.params.values
+        baudrate = self.params.values['baudrate']
         try:
             packet = xbus.decode_mtdata2(msg.payload)
             quaternion = packet.orientation_enu()
@@ -280,7 +299,7 @@ class Mti300DriverNode(Node):
         self._count_gap(packet.packet_counter)
         # The last byte we read arrived at receive_s; this frame ended earlier on the wire.
         trailing = self._parser.bytes_in - msg.end
-        end_s = receive_s - xbus.wire_time_s(trailing, v['baudrate'])
+        end_s = receive_s - xbus.wire_time_s(trailing, baudrate)
         stamp_s = self._estimator.stamp(end_s, msg.size, packet.sample_time_fine)
         valid = quaternion is not None and packet.orientation_valid
         if quaternion is not None and not valid:
@@ -289,22 +308,49 @@ class Mti300DriverNode(Node):
         rates = _finite_or_none(packet.rate_of_turn_rad_per_s)
         accel = _finite_or_none(packet.acceleration_m_per_s2)
         try:
-            imu = build_imu(stamp_s, quaternion if valid else None, rates, accel,
-                            frame_id=v['frame_id'],
+            stamp = time_from_seconds(stamp_s)
+        except ContractError as exc:
+            self.counters['decode_errors'] += 1
+            self.get_logger().warning(f'cannot stamp sample: {exc}', throttle_duration_sec=5.0)
+            return
+        # Filled-in templates built by build_imu: constructing an Imu (covariance arrays)
+        # per sample is most of the per-frame cost at 400 Hz.
+        imu = self._imu_template(valid, rates is not None, accel is not None)
+        imu.header.stamp = stamp
+        if valid:
+            o = imu.orientation
+            o.w, o.x, o.y, o.z = quaternion
+        if rates is not None:
+            w = imu.angular_velocity
+            w.x, w.y, w.z = rates
+        if accel is not None:
+            a = imu.linear_acceleration
+            a.x, a.y, a.z = accel
+        self._imu_pub.publish(imu)
+        self.counters['imu_published'] += 1
+        if valid and self._rpy_wanted:
+            rpy = self._rpy_msg
+            rpy.header.stamp = stamp
+            r = rpy.vector
+            r.x, r.y, r.z = quaternion_to_rpy(*quaternion)
+            self._rpy_pub.publish(rpy)
+
+    def _imu_template(self, orientation: bool, rates: bool, accel: bool) -> Imu:
+        key = (orientation, rates, accel)
+        imu = self._templates.get(key)
+        if imu is None:
+            v = self.params.values
+            imu = build_imu(0.0, (1.0, 0.0, 0.0, 0.0) if orientation else None,
+                            (0.0, 0.0, 0.0) if rates else None,
+                            (0.0, 0.0, 0.0) if accel else None, frame_id=v['frame_id'],
                             orientation_stddev_rad=v['orientation_stddev_rad'],
                             angular_velocity_stddev_rad_per_s=v[
                                 'angular_velocity_stddev_rad_per_s'],
                             linear_acceleration_stddev_m_per_s2=v[
                                 'linear_acceleration_stddev_m_per_s2'])
-        except ContractError as exc:
-            self.counters['decode_errors'] += 1
-            self.get_logger().warning(f'cannot stamp sample: {exc}', throttle_duration_sec=5.0)
-            return
-        self._imu_pub.publish(imu)
-        self.counters['imu_published'] += 1
-        if valid:
-            roll, pitch, yaw = quaternion_to_rpy(*quaternion)
-            self._rpy_pub.publish(build_rpy(imu.header.stamp, roll, pitch, yaw, v['frame_id']))
+            self._templates[key] = imu
+            self._rpy_msg = build_rpy(0.0, 0.0, 0.0, 0.0, v['frame_id'])
+        return imu
 
     def _count_gap(self, counter: Optional[int]) -> None:
         if counter is None:
@@ -338,6 +384,7 @@ class Mti300DriverNode(Node):
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticStatus on /diagnostics."""
+        self._rpy_wanted = self._rpy_pub.get_subscription_count() > 0
         values = self.diagnostics_values()
         if self._session == 'disconnected':
             level, message = 'ERROR', f'disconnected: {self.last_error}'

@@ -677,6 +677,31 @@ def rate_error(rate_hz) -> Optional[str]:
     return None
 
 
+_ITEM_VALUES = {XDI_QUATERNION: 4, XDI_ROTATION_MATRIX: 9, XDI_EULER_ANGLES: 3,
+                XDI_ACCELERATION: 3, XDI_FREE_ACCELERATION: 3, XDI_RATE_OF_TURN: 3,
+                XDI_MAGNETIC_FIELD: 3, XDI_TEMPERATURE: 1}
+_ITEM_BYTES = {XDI_PACKET_COUNTER: 2, XDI_SAMPLE_TIME_FINE: 4, XDI_STATUS_WORD: 4}
+
+
+def mtdata2_frame_bytes(config: Sequence[Tuple[int, int]]) -> int:
+    """Return the wire size of the MTData2 frame an output configuration produces."""
+    payload = 0
+    for xdi, _ in config:
+        kind = xdi & XDI_TYPE_MASK
+        if kind in _ITEM_VALUES:
+            payload += 3 + _ITEM_VALUES[kind] * PRECISION_BYTES[xdi & XDI_PRECISION_MASK]
+        else:
+            payload += 3 + _ITEM_BYTES.get(kind, 0)
+    return payload + (STANDARD_OVERHEAD if payload < EXTENDED_LENGTH else EXTENDED_OVERHEAD)
+
+
+def link_load(config: Sequence[Tuple[int, int]], baudrate: int) -> float:
+    """Return the fraction of an 8N1 link at ``baudrate`` the configuration's stream uses."""
+    rates = [r for _, r in config if r != RATE_EVERY_PACKET]
+    rate = max(rates) if rates else DEVICE_RATE_HZ
+    return rate * mtdata2_frame_bytes(config) * BITS_PER_BYTE_8N1 / float(baudrate)
+
+
 def decode_firmware_revision(payload: bytes) -> str:
     """Return 'major.minor.rev' (3 or 11 byte forms)."""
     if len(payload) < 3:

@@ -215,6 +215,15 @@ def test_bad_start_up_rate_is_refused(ros_context):
                          parameter_overrides=[Parameter('rate_hz', value=7)])
 
 
+def test_rate_too_high_for_the_baud_rate_is_refused(ros_context):
+    with pytest.raises(ValueError, match='baud'):
+        Mti300DriverNode(context=ros_context, port_factory=_no_port,
+                         parameter_overrides=[Parameter('rate_hz', value=400)])
+    node = Mti300DriverNode(context=ros_context, port_factory=_no_port, parameter_overrides=[
+        Parameter('rate_hz', value=400), Parameter('baudrate', value=921600)])
+    node.destroy_node()
+
+
 def test_config_file_keys_are_declared(ros_context, config_dir):
     with open(os.path.join(config_dir, 'mti300_driver.yaml')) as f:
         params = yaml.safe_load(f)['mti300_driver']['ros__parameters']

@@ -302,6 +302,16 @@ def test_output_configuration_round_trip_and_rates():
         xbus.driver_output_configuration(0)
 
 
+def test_frame_size_and_link_load():
+    config = xbus.driver_output_configuration(20)
+    payload = xbus.encode_mtdata2(packet_counter=1, sample_time_fine=2, quaternion=(1, 0, 0, 0),
+                                  acceleration_m_per_s2=(0, 0, 0),
+                                  rate_of_turn_rad_per_s=(0, 0, 0), status_word=3)
+    assert xbus.mtdata2_frame_bytes(config) == len(encode_frame(0x36, payload)) == 73
+    assert xbus.link_load(config, 115200) == pytest.approx(20 * 73 * 10 / 115200)
+    assert xbus.link_load(xbus.driver_output_configuration(400), 115200) > 1.0
+
+
 def test_device_error_names():
     err = xbus.DeviceError(0x04)
     assert err.name == 'invalid message' and '0x04' in str(err)
