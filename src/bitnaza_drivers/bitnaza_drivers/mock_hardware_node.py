@@ -123,6 +123,9 @@ def declare_mock_parameters(p: ParameterSet) -> None:
                 v['fault.force_silent_leg'] == v['fault.force_stuck_leg'] else None)
 
 
+MAX_TICK_STEPS = 12      # the longest physics step of one tick, in tick periods
+
+
 class MockHardwareNode(Node):
     """The mock robot: publishes what the drivers publish, obeys what they obey."""
 
@@ -251,8 +254,16 @@ class MockHardwareNode(Node):
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
         now = time.monotonic()
-        if self._last_tick_s is not None and now - self._last_tick_s > 1.5 * self._period_s:
-            self.stats['overruns'] += 1
+        # The world does not wait for the computer: step the physics by the wall time since
+        # the last tick (times real_time_factor), so a late tick sees the plant a late
+        # controller would see on the robot. A stall longer than MAX_TICK_STEPS periods is
+        # cut short (the simulated world pauses) to keep the integration accurate.
+        dt = self._sim_dt_s
+        if self._last_tick_s is not None:
+            elapsed = now - self._last_tick_s
+            if elapsed > 1.5 * self._period_s:
+                self.stats['overruns'] += 1
+            dt = min(elapsed, MAX_TICK_STEPS * self._period_s) * self._sim_dt_s / self._period_s
         self._last_tick_s = now
         sim = self.simulator
         v = self.params.values
@@ -265,7 +276,7 @@ class MockHardwareNode(Node):
             sup.rod_position(leg, extension)
         decision = sup.evaluate(now)
         self.last_decision = decision
-        sim.step(self._sim_dt_s, decision.velocities_m_per_s)
+        sim.step(dt, decision.velocities_m_per_s)
         forces = sim.force_sample(out=self._forces)
         silent = sim.force_model.silent
         for leg in contract.LEG_NUMBERS:

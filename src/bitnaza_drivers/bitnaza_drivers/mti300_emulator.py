@@ -114,7 +114,7 @@ class Mti300Emulator:
 
     # -- state -----------------------------------------------------------------------------
     def set_state(self, state: Optional[ImuState] = None, **fields) -> None:
-        """Replace the settable state, or change some fields: ``set_state(roll_rad=0.1)``."""
+        """Replace the settable state, or change some of its fields by keyword."""
         with self._lock:
             self._state = replace(state or self._state, **fields)
 

@@ -7,6 +7,7 @@ rate, without DDS. The IMU is sampled at its own rate (20 Hz) like the real MTi-
 posture report uses those samples, as the paper's tables do. Plain Python and numpy.
 """
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -138,6 +139,7 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
     commands = np.zeros(LEG_COUNT)
     fields = contract.FUNNEL_STATE_NAMES
     records = np.full((n, LEG_COUNT, len(fields)), np.nan) if funnels else None
+    record_of = operator.attrgetter(*fields)
     next_imu = 0.0
     started = False
     wall0 = _time.perf_counter()
@@ -145,6 +147,8 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
         t = sim.time_s
         forces = sim.force_sample()
         if t + 1e-9 >= next_imu:
+            # The planner refreshes its target on IMU samples: the rod state is needed then.
+            planner.update_rods(t, sim.rod_extension_m(), sim.rod_velocity_m_per_s())
             reading = sim.imu_sample()
             planner.update_imu(t, reading.roll_rad, reading.pitch_rad,
                                reading.angular_velocity_rad_per_s[0],
@@ -153,7 +157,6 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
             imu_roll.append(reading.roll_rad)
             imu_pitch.append(reading.pitch_rad)
             next_imu += imu_period
-        planner.update_rods(t, sim.rod_extension_m(), sim.rod_velocity_m_per_s())
         desired = planner.desired_forces(t)
         if controller == 'funnel':
             if not started:
@@ -164,7 +167,7 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
                 step = ctrl.step(t, float(desired[i]), float(forces[i]))
                 commands[i] = step.velocity_command_m_per_s
                 rec['psi'][k, i] = step.funnel_n
-                records[k, i] = [float(getattr(step, f)) for f in fields]
+                records[k, i] = record_of(step)
                 if step.event:
                     events[i] += 1
                     event_times[i].append(t)
