@@ -348,3 +348,34 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
             node.destroy_node()
         raise
     return nodes
+
+
+def main(args=None) -> int:
+    """Run the wire face alone (``python -m bitnaza_drivers.mock_wire``) until Ctrl-C."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from bitnaza_msgs_py.node_tools import make_executor, spin_until_shutdown
+    rclpy.init(args=args)
+    nodes: List[Node] = []
+    code = 0
+    try:
+        nodes = build_mock_wire_graph()
+        executor = make_executor('auto')
+        for node in nodes:
+            executor.add_node(node)
+        spin_until_shutdown(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f'[mock_wire] {exc}', flush=True)
+        code = 2
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
