@@ -34,7 +34,8 @@ from std_srvs.srv import SetBool
 
 from bitnaza_drivers import xbus
 from bitnaza_drivers.can_emulator import LegCanEmulator
-from bitnaza_drivers.mock_hardware_node import declare_mock_parameters, MockHardwareNode
+from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, MAX_TICK_STEPS,
+                                                MockHardwareNode)
 from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.physics import RobotSimulator
 from bitnaza_msgs_py import contract
@@ -215,15 +216,21 @@ class MockWireNode(Node):
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
         now = time.monotonic()
-        if self._last_tick_s is not None and now - self._last_tick_s > 1.5 * self._period_s:
-            self.stats['overruns'] += 1
+        # As in the topic face: step by the wall time since the last tick (the drivers'
+        # timeouts and the emulators run on the wall clock), stalls cut at MAX_TICK_STEPS.
+        dt = self._sim_dt_s
+        if self._last_tick_s is not None:
+            elapsed = now - self._last_tick_s
+            if elapsed > 1.5 * self._period_s:
+                self.stats['overruns'] += 1
+            dt = min(elapsed, MAX_TICK_STEPS * self._period_s) * self._sim_dt_s / self._period_s
         self._last_tick_s = now
         emu = self.can_emulator
         cmd = self._cmd
         for i, leg in enumerate(contract.LEG_NUMBERS):
             cmd[i] = emu.target_velocity_m_per_s(leg)
         with self._lock:
-            self.simulator.step(self._sim_dt_s, cmd)
+            self.simulator.step(dt, cmd)
             forces = self.simulator.force_sample(out=self._forces)
         self._publish_rod_state()
         self._feed_forces(forces)
