@@ -1,11 +1,13 @@
 """
 Launch-free integration tests: the full graph in one process on the mock robot.
 
-Bringup starts the mock robot (topic face), the posture planner and six funnel (or
-impedance) controllers on one executor, exactly as ``make demo`` does. Stated bounds, on
-the IMU's 20 Hz roll and pitch: standing level within +-0.3 deg; crossing the slope
-courses with the funnel controllers, every angle within +-1.5 deg and each range under
-2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are real time, 20-25 s each.
+Bringup starts the mock robot, the posture planner and six funnel (or impedance)
+controllers on one executor, exactly as ``make demo`` does: on the topic face, and once on
+the wire face (the real ``mti300_driver`` and ``leg_can_driver`` over the device
+emulators). Stated bounds, on the IMU's 20 Hz roll and pitch: standing level within
++-0.3 deg; crossing the slope courses with the funnel controllers, every angle within
++-1.5 deg and each range under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are
+real time, 20-25 s each.
 """
 import os
 
@@ -48,17 +50,20 @@ def course_runs():
     for domain, (key, controller, course) in enumerate((
             ('funnel-parallel', 'funnel', 'parallel'),
             ('funnel-separated', 'funnel', 'separated'),
-            ('impedance-parallel', 'impedance', 'parallel'))):
+            ('impedance-parallel', 'impedance', 'parallel'),
+            ('wire-parallel', 'funnel', 'parallel'))):
         context = _context(200 + domain)
         try:
+            hardware = 'mock_wire' if key.startswith('wire') else 'mock'
             runs[key] = run(context=context, print_report=False, parameter_overrides=_overrides(
-                controller=controller, course=course, progress_period_s=0.0, seed=3))
+                controller=controller, course=course, progress_period_s=0.0, seed=3,
+                hardware=hardware))
         finally:
             rclpy.try_shutdown(context=context)
     return runs
 
 
-@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated'])
+@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated', 'wire-parallel'])
 def test_crossing_keeps_roll_and_pitch_inside_the_bound(course_runs, key):
     s = course_runs[key]
     assert s['legs_enabled']
@@ -71,7 +76,7 @@ def test_crossing_keeps_roll_and_pitch_inside_the_bound(course_runs, key):
     assert all(n > 0 for n in s['events']), s['events']
 
 
-@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated'])
+@pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated', 'wire-parallel'])
 def test_no_funnel_violation_and_no_watchdog_stop(course_runs, key):
     s = course_runs[key]
     assert sum(s['violations']) == 0, s['violations']

@@ -17,7 +17,7 @@ PACKAGES = ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers')
 EXECUTABLES = {
     'bitnaza_posture': ['funnel_controller', 'impedance_controller', 'posture_planner',
                         'bringup', 'experiments'],
-    'bitnaza_drivers': ['mti300_driver', 'leg_can_driver', 'mock_hardware',
+    'bitnaza_drivers': ['mti300_driver', 'leg_can_driver', 'mock_hardware', 'mock_wire',
                         'mti300_emulator', 'leg_can_emulator'],
 }
 CONFIG_OWNER = {
