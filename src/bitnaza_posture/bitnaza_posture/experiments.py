@@ -161,7 +161,14 @@ def findings(runs: Dict[int, PostureRun], realtime: Dict[int, Dict[str, object]]
         if all(t in realtime and 'angle_range_deg' in realtime[t] for t in tests):
             rt = {t: realtime[t]['angle_range_deg'] for t in tests}
             out[f'{course}_realtime_order'] = ordering(rt, tests)
-            out[f'{course}_paths_agree_on_order'] = ordering(rt, tests) == order
+            rt_funnel_below = all(rt[t] < rt[tests[0]] for t in tests[1:])
+            out[f'{course}_realtime_funnel_below_impedance'] = rt_funnel_below
+            # The controllers' ordering: funnel (either set) against the impedance baseline.
+            out[f'{course}_paths_agree_on_controller_ordering'] = \
+                rt_funnel_below == out[f'{course}_funnel_below_impedance']
+            # The two funnel sets are within a few hundredths of a degree of each other:
+            # their order is reported, not required to agree.
+            out[f'{course}_paths_agree_on_full_order'] = ordering(rt, tests) == order
     force = {t: force_test_numbers(runs[t])['range_n'] for t in FUNNEL_SETS}
     out['force_range_n'] = force
     out['force_test1_smallest_range'] = min(force, key=force.get) == 1
