@@ -13,6 +13,9 @@ import os
 import sys
 import time
 
+# No ROS here, but keep the rule of every benchmark: DDS on loopback, a domain of its own.
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ['ROS_DOMAIN_ID'] = '67'
 TOP = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
     sys.path.insert(0, os.path.join(TOP, 'src', _pkg))
