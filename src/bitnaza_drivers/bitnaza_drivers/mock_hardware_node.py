@@ -16,7 +16,7 @@ drive heartbeat (the supervisor stops every leg).
 """
 import time
 from dataclasses import fields
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
@@ -124,6 +124,23 @@ def declare_mock_parameters(p: ParameterSet) -> None:
 
 
 MAX_TICK_STEPS = 12      # the longest physics step of one tick, in tick periods
+
+
+def tick_step_s(now_s: float, last_tick_s: Optional[float], period_s: float,
+                sim_dt_s: float) -> Tuple[float, bool]:
+    """
+    Return the physics step of a tick [s] and whether the tick came late.
+
+    The world does not wait for the computer: the step is the wall time since the last tick
+    (scaled by sim_dt_s / period_s, the real-time factor), so a late tick sees the plant a
+    late controller would see on the robot; a stall longer than MAX_TICK_STEPS periods is
+    cut short (the simulated world pauses) to keep the integration accurate.
+    """
+    if last_tick_s is None:
+        return sim_dt_s, False
+    elapsed = now_s - last_tick_s
+    return (min(elapsed, MAX_TICK_STEPS * period_s) * sim_dt_s / period_s,
+            elapsed > 1.5 * period_s)
 
 
 class MockHardwareNode(Node):
@@ -254,16 +271,8 @@ class MockHardwareNode(Node):
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
         now = time.monotonic()
-        # The world does not wait for the computer: step the physics by the wall time since
-        # the last tick (times real_time_factor), so a late tick sees the plant a late
-        # controller would see on the robot. A stall longer than MAX_TICK_STEPS periods is
-        # cut short (the simulated world pauses) to keep the integration accurate.
-        dt = self._sim_dt_s
-        if self._last_tick_s is not None:
-            elapsed = now - self._last_tick_s
-            if elapsed > 1.5 * self._period_s:
-                self.stats['overruns'] += 1
-            dt = min(elapsed, MAX_TICK_STEPS * self._period_s) * self._sim_dt_s / self._period_s
+        dt, late = tick_step_s(now, self._last_tick_s, self._period_s, self._sim_dt_s)
+        self.stats['overruns'] += int(late)
         self._last_tick_s = now
         sim = self.simulator
         v = self.params.values

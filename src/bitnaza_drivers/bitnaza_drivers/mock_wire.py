@@ -34,11 +34,12 @@ from std_srvs.srv import SetBool
 
 from bitnaza_drivers import xbus
 from bitnaza_drivers.can_emulator import LegCanEmulator
-from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, MAX_TICK_STEPS,
+from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, tick_step_s,
                                                 MockHardwareNode)
 from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.physics import RobotSimulator
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.messages import build_diagnostic_status, build_foot_trajectory
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet
 from bitnaza_msgs_py.qos import qos_for
@@ -46,19 +47,6 @@ from bitnaza_msgs_py.qos import qos_for
 FAULT_KEYS = ('fault.force_silent_leg', 'fault.force_stuck_leg', 'fault.imu_silent',
               'fault.drive_fault_leg', 'fault.heartbeat_lost_leg')
 _IMU_STATUS_OK = xbus.STATUS_SELFTEST_OK | xbus.STATUS_ORIENTATION_VALID
-
-
-def config_file(package: str, name: str) -> str:
-    """Return a config file of ``package``: the installed share/ copy, else the source."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory(package), 'config', name)
-        if os.path.exists(path):
-            return path
-    except (ImportError, LookupError, ValueError):
-        pass
-    here = os.path.dirname(os.path.abspath(__file__))
-    return os.path.normpath(os.path.join(here, '..', '..', '..', 'config', name))
 
 
 class MockWireNode(Node):
@@ -216,14 +204,9 @@ class MockWireNode(Node):
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
         now = time.monotonic()
-        # As in the topic face: step by the wall time since the last tick (the drivers'
-        # timeouts and the emulators run on the wall clock), stalls cut at MAX_TICK_STEPS.
-        dt = self._sim_dt_s
-        if self._last_tick_s is not None:
-            elapsed = now - self._last_tick_s
-            if elapsed > 1.5 * self._period_s:
-                self.stats['overruns'] += 1
-            dt = min(elapsed, MAX_TICK_STEPS * self._period_s) * self._sim_dt_s / self._period_s
+        # As in the topic face (the drivers' timeouts and the emulators run on wall time).
+        dt, late = tick_step_s(now, self._last_tick_s, self._period_s, self._sim_dt_s)
+        self.stats['overruns'] += int(late)
         self._last_tick_s = now
         emu = self.can_emulator
         cmd = self._cmd

@@ -13,7 +13,6 @@ violations, watchdog stops).
 """
 import json
 import math
-import os
 import sys
 import time
 from typing import Dict, List, Optional
@@ -28,6 +27,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_state,
                                       parse_imu)
 from bitnaza_msgs_py.node_tools import make_executor, ParameterSet
@@ -35,19 +35,6 @@ from bitnaza_msgs_py.qos import qos_for
 
 HARDWARE = ('mock', 'mock_wire', 'robot')
 CONTROLLERS = ('funnel', 'impedance')
-
-
-def config_file(package: str, name: str) -> str:
-    """Return a config file of ``package``: the installed share/ copy, else the source."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory(package), 'config', name)
-        if os.path.exists(path):
-            return path
-    except (ImportError, LookupError, ValueError):
-        pass
-    here = os.path.dirname(os.path.abspath(__file__))
-    return os.path.normpath(os.path.join(here, '..', '..', '..', 'config', name))
 
 
 class PostureMonitor:
