@@ -9,13 +9,16 @@ top=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$top"
 venv="$top/.venv"
 stamp="$venv/.requirements.sha"
-req_files=(requirements/python.txt requirements/test.txt)
 if [ -f /opt/ros/jazzy/setup.bash ]; then
+  # The robot: ROS and the libraries with rosdep keys come from apt (rosdep install);
+  # the venv sees them and adds only what apt has not got.
   set +u; source /opt/ros/jazzy/setup.bash; set -u
   venv_flags=(--system-site-packages)
+  req_files=(requirements/extras.txt requirements/test.txt)
 else
-  req_files=(requirements/jazzy-pypi.txt "${req_files[@]}")
   venv_flags=()
+  req_files=(requirements/jazzy-pypi.txt requirements/python.txt requirements/extras.txt
+             requirements/test.txt)
 fi
 want=$(cat "${req_files[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
@@ -26,13 +29,16 @@ if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; 
   for f in "${req_files[@]}"; do args+=(-r "$f"); done
   "$venv/bin/python" -m pip install -q --disable-pip-version-check "${args[@]}" 2>&1 \
     | grep -v -E "^WARNING: Location .* is ignored" || true
-  "$venv/bin/python" -c 'import rclpy, numpy, can, serial, cantools' \
-    || { echo "[setup] dependency install failed" >&2; exit 1; }
+  "$venv/bin/python" -c 'import rclpy, numpy, can, serial, cantools, yaml, matplotlib' \
+    || { echo "[setup] a dependency is missing; on the robot run first:" \
+              "rosdep install --from-paths src --ignore-src -y" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
 # shellcheck disable=SC1091
 set +u; source "$venv/bin/activate"; set -u
 mkdir -p "$top/log"
+command -v colcon >/dev/null || { echo "[setup] colcon not found (on the robot:" \
+  "apt install python3-colcon-common-extensions)" >&2; exit 1; }
 echo "[setup] colcon build"
 colcon --log-base "$top/log" build --base-paths src --build-base "$top/build" \
   --install-base "$top/install" --event-handlers console_start_end- console_direct- >"$top/log/build.out" 2>&1 \

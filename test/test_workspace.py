@@ -116,6 +116,12 @@ def test_requirements_are_pinned():
 def test_setup_script_uses_opt_ros_when_present():
     text = open(os.path.join(TOP, 'scripts', 'setup.sh'), encoding='utf-8').read()
     assert '/opt/ros/jazzy/setup.bash' in text and '--system-site-packages' in text
+    robot_branch = re.search(r'if \[ -f /opt/ros/jazzy/setup.bash \]; then(.*?)\nelse', text,
+                             re.S).group(1)
+    # On the robot apt provides ROS, numpy & co.: a pip numpy would shadow the apt one.
+    assert 'requirements/python.txt' not in robot_branch
+    assert 'requirements/jazzy-pypi.txt' not in robot_branch
+    assert 'requirements/extras.txt' in robot_branch
     ci = open(os.path.join(TOP, '.ci', 'run'), encoding='utf-8').read()
     assert 'make test' in ci
     readme = open(os.path.join(TOP, 'README.md'), encoding='utf-8').read()
