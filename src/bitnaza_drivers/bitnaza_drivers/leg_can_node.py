@@ -292,8 +292,8 @@ class LegCanDriverNode(Node):
 
 
 def main(args=None) -> int:
-    """Run the leg CAN driver (SingleThreadedExecutor: the EventsExecutor ignores SIGINT here)."""
-    return run_node(LegCanDriverNode, args=args, executor_kind='single')
+    """Run the leg CAN driver (node_tools spins its EventsExecutor with spin_once)."""
+    return run_node(LegCanDriverNode, args=args, executor_kind='auto')
 
 
 if __name__ == '__main__':

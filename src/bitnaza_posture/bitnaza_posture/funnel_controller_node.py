@@ -335,9 +335,8 @@ def main(args=None) -> int:
     """
     Run the node (``ros2 run bitnaza_posture funnel_controller``).
 
-    ``run_node``'s ``auto`` executor: ``EventsExecutor.spin()`` of older rclpy (ros2/rclpy#1613)
-    idled at ~40 % of a core and ignored SIGINT here, so it falls back to the
-    SingleThreadedExecutor there (one callback per sample: cheap for one leg per process).
+    ``run_node`` spins the EventsExecutor with ``spin_once`` in a loop: its ``spin()`` in the
+    PyPI rclpy 7.1.6 never answers parameter services and ignores SIGINT (ros2/rclpy#1613).
     """
     return run_node(lambda: FunnelControllerNode(), args=args)
 

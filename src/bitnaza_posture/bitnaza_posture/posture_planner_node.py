@@ -249,8 +249,8 @@ class PosturePlannerNode(Node):
 
 def main(args=None) -> int:
     """Run the posture planner."""
-    # 'single': measured here, rclpy's EventsExecutor.spin() never answered the
-    # parameter services (ros2 param set timed out) and ignored Ctrl-C.
+    # run_node spins the EventsExecutor with spin_once: its spin() in the PyPI rclpy 7.1.6
+    # never answers the parameter services (ros2 param set) and ignores Ctrl-C.
     return run_node(PosturePlannerNode, args=args, executor_kind='auto')
 
 
