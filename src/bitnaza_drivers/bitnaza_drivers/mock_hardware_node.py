@@ -3,8 +3,9 @@ The ``mock_hardware`` node: the simulated BITNAZA behind the drivers' topic face
 
 Thin: the physics is :class:`bitnaza_drivers.physics.RobotSimulator`, the stop rules are the
 CAN driver's :class:`bitnaza_drivers.leg_safety.LegSafetySupervisor`. A timer at
-``force_rate_hz`` feeds the supervisor, steps the physics by ``real_time_factor /
-force_rate_hz`` simulated seconds with the velocities it allows, and publishes
+``force_rate_hz`` feeds the supervisor, steps the physics by the wall time since the last tick
+times ``real_time_factor`` (``tick_step_s``: the world does not wait for a late computer)
+with the velocities it allows, and publishes
 ``/legs/force`` (NaN effort for an invalid sensor) and ``/legs/cylinder_state``; a timer at
 ``imu_rate_hz`` publishes ``/imu/data`` and ``/imu/rpy`` (MTi-300 model); another publishes
 ``/legs/foot_trajectory`` (terrain knowledge). It consumes ``/leg_<i>/cylinder_command`` and
