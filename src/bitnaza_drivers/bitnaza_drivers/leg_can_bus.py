@@ -145,9 +145,19 @@ class BusLink:
         self.down_since_s: Optional[float] = None
         self._next_open_s = 0.0
         self._backoff_s = 0.0
-        self.bus = bus if bus is not None else (factory() if factory else None)
-        if self.bus is None:
+        if bus is None and factory is None:
             raise LegCanError(f'bus {name}: neither a bus nor a factory given')
+        self.bus = bus
+        if bus is None:
+            try:
+                self.bus = factory()
+            except (can.CanError, OSError, ValueError) as exc:
+                # No bus yet (adapter unplugged, no SocketCAN): start down, reported in
+                # diagnostics, reopened by check() with back-off; never a crash at start-up.
+                self.stats.reopen_failures += 1
+                self.stats.last_error = f'open failed: {exc}'
+                self.down_since_s = time.monotonic()
+                return
         self._start_reader()
 
     @property
@@ -214,7 +224,8 @@ class BusLink:
             except (can.CanError, OSError, ValueError) as exc:
                 self.stats.reopen_failures += 1
                 self.stats.last_error = f'reopen failed: {exc}'
-                self._backoff_s = min(self._backoff_s * 2.0, config.reopen_backoff_s[1])
+                self._backoff_s = min(max(self._backoff_s * 2.0, config.reopen_backoff_s[0]),
+                                      config.reopen_backoff_s[1])
                 self._next_open_s = now_s + self._backoff_s
                 return None
             self.stats.reopens += 1

@@ -135,3 +135,31 @@ def test_bad_bus_layout(no_leaked_buses):  # noqa: F811
             LegCanMaster([link], ForceSensorBank(default_dbc_path()), LegSafetySupervisor())
     finally:
         link.close(shutdown=True)
+
+
+def test_a_bus_that_cannot_open_starts_down_and_reopens_with_backoff(no_leaked_buses):  # noqa
+    from bitnaza_drivers.leg_can_bus import MasterConfig
+    channel = unique_channel()
+    attempts = []
+
+    def factory():
+        attempts.append(time.monotonic())
+        if len(attempts) < 3:
+            raise OSError(97, 'Address family not supported by protocol')
+        return can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+    link = BusLink(None, (1, 2, 3), 'can0', factory=factory)     # no exception at start-up
+    try:
+        assert not link.up and link.bus is None
+        assert 'open failed' in link.stats.last_error
+        config = MasterConfig(reopen_backoff_s=(0.05, 0.2))
+        assert not link.send(0x080, b'', 0.01)                    # down: nothing is sent
+        now = time.monotonic()
+        assert link.check(now, config) is None                    # second attempt fails
+        assert len(attempts) == 2 and not link.up
+        assert link.check(now + 0.01, config) is None             # inside the back-off
+        assert len(attempts) == 2
+        event = link.check(now + 0.06, config)                     # back-off over: opens
+        assert event == 'bus can0 reopened' and link.up and len(attempts) == 3
+        assert link.send(0x080, b'', 0.01)
+    finally:
+        link.close(shutdown=True)
