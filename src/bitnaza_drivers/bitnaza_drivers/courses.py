@@ -19,7 +19,7 @@ the height profile: the profile is not filtered by the wheel radius.
 import math
 import os
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -97,6 +97,7 @@ class Slope:
             eps = 1e-6
             xs, _ = self._height_table
             grad = self.height_m / self.ramp_length_m
+            table: Tuple[Tuple[float, ...], Tuple[float, ...]]
             if self.plateau_length_m < 4.0 * eps:
                 table = ((xs[0] - eps, xs[0] + eps, xs[1] - eps, xs[3] - eps, xs[3] + eps),
                          (0.0, grad, grad, -grad, 0.0))
@@ -389,7 +390,7 @@ def course_from_dict(data: dict, seed: Optional[int] = None) -> Course:
     """
     if not isinstance(data, dict):
         raise CourseError('a course file holds a mapping under "course:"')
-    features = []
+    features: List[Union[Slope, RoughGround]] = []
     for i, block in enumerate(data.get('features') or []):
         if not isinstance(block, dict):
             raise CourseError(f'feature {i} is not a mapping')
@@ -399,8 +400,9 @@ def course_from_dict(data: dict, seed: Optional[int] = None) -> Course:
             raise CourseError(f'feature {i}: unknown keys {sorted(unknown_keys)}')
         try:
             if kind == 'slope':
-                defaults = Slope(height_m=0.0, start_x_m=0.0)
-                features.append(Slope(**{k: _number(block, k, getattr(defaults, k, None))
+                slope_defaults = Slope(height_m=0.0, start_x_m=0.0)
+                features.append(Slope(**{k: _number(block, k,
+                                                    getattr(slope_defaults, k, None))
                                          for k in _SLOPE_KEYS}))
             elif kind == 'rough':
                 defaults = RoughGround()

@@ -84,7 +84,9 @@ class ForceSensorBank:
         for leg in legs:
             name = f'leg_{leg}_force'
             try:
-                message = db.get_message_by_name(name)
+                # cantools' stubs type load_file as CAN or diagnostics database; a .dbc
+                # file always loads as a CAN database.
+                message = db.get_message_by_name(name)  # type: ignore[union-attr]
             except KeyError as exc:
                 raise ForceSensorError(f'DBC {dbc_path!r} has no message {name!r}') from exc
             names = {s.name for s in message.signals}
@@ -170,7 +172,7 @@ class ForceSensorBank:
     def encode(self, leg: int, force_n: float, counter: int = 0, **status: int) -> bytes:
         """Encode leg ``leg``'s frame (for emulators and tests); unknown keys are refused."""
         channel = self._by_leg[leg]
-        values = {s.name: 0 for s in channel.message.signals}
+        values: Dict[str, float] = {s.name: 0 for s in channel.message.signals}
         values['force'] = force_n
         if channel.has_counter:
             values['counter'] = counter & 0xF

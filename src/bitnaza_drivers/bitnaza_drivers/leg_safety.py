@@ -233,14 +233,15 @@ class LegSafetySupervisor:
                 self._enabled = False
                 self._latch_stop(trips, now_s, immediate=False)
         if self._stop_reasons:
+            stop_time_s = self._stop_time_s    # set with the first stop reason
             quick = self._quick_stop_now or (
-                self._stop_cycles >= 1
-                and now_s - self._stop_time_s >= self.config.quick_stop_delay_s)
+                self._stop_cycles >= 1 and stop_time_s is not None
+                and now_s - stop_time_s >= self.config.quick_stop_delay_s)
             self._quick_stop_now = self._quick_stop_now or quick
             self._stop_cycles += 1
-            reasons = list(self._stop_reasons)
-            reasons += [r for r in self._fault_reasons() if r not in reasons]
-            return SafetyDecision(_ZERO, True, quick, reasons)
+            latched = list(self._stop_reasons)
+            latched += [r for r in self._fault_reasons() if r not in latched]
+            return SafetyDecision(_ZERO, True, quick, latched)
         if not self._enabled:
             return SafetyDecision(_ZERO, True, False, ['not enabled'] + self._fault_reasons())
         velocities = []

@@ -134,7 +134,8 @@ class ImuModel:
         accel = np.asarray(specific_force_m_per_s2, dtype=float) + self._accel_bias \
             + self._accel_white * white[6:9]
         return ImuReading(float(time_s), float(angles[0]), float(angles[1]), yaw,
-                          tuple(float(v) for v in rates), tuple(float(v) for v in accel))
+                          (float(rates[0]), float(rates[1]), float(rates[2])),
+                          (float(accel[0]), float(accel[1]), float(accel[2])))
 
 
 class ForceSensorModel:

@@ -540,16 +540,17 @@ def decode_mtdata2(payload: bytes) -> MtData2:
                 raise PayloadError(f'StatusWord of {len(data)} bytes')
             out.status_word = struct.unpack('>I', data)[0]
         elif kind == XDI_QUATERNION:
-            out.quaternion = decode_reals(data, precision, 4)
+            qw, qx, qy, qz = decode_reals(data, precision, 4)
+            out.quaternion = (qw, qx, qy, qz)
             out.orientation_frame = _frame_of(xdi)
         elif kind == XDI_ROTATION_MATRIX:
             v = decode_reals(data, precision, 9)
             # Column-major on the wire: element (row i, column j) is v[3 * j + i].
-            out.rotation_matrix = tuple(tuple(v[3 * j + i] for j in range(3))
-                                        for i in range(3))
+            out.rotation_matrix = tuple((v[i], v[3 + i], v[6 + i]) for i in range(3))
             out.orientation_frame = _frame_of(xdi)
         elif kind == XDI_EULER_ANGLES:
-            out.euler_deg = decode_reals(data, precision, 3)
+            roll, pitch, yaw = decode_reals(data, precision, 3)
+            out.euler_deg = (roll, pitch, yaw)
             out.orientation_frame = _frame_of(xdi)
         elif kind in _VECTOR_ITEMS:
             setattr(out, _VECTOR_ITEMS[kind], decode_reals(data, precision, 3))
@@ -745,7 +746,8 @@ class Handshake:
 
     def __init__(self, output_configuration: Sequence[Tuple[int, int]],
                  resend_s: float = 0.1, step_timeout_s: float = 2.0):
-        self.output_configuration = [tuple(item) for item in output_configuration]
+        self.output_configuration: OutputConfiguration = [
+            (xdi, rate) for xdi, rate in output_configuration]
         self.resend_s = float(resend_s)
         self.step_timeout_s = float(step_timeout_s)
         self.step: Optional[str] = None
@@ -762,10 +764,10 @@ class Handshake:
         self.done = False
         return self._enter('goto_config', now_s)
 
-    def _request(self) -> bytes:
-        mid = self._REQUESTS[self.step][0]
+    def _request(self, step: str) -> bytes:
+        mid = self._REQUESTS[step][0]
         payload = encode_output_configuration(self.output_configuration) \
-            if self.step == 'set_output' else b''
+            if step == 'set_output' else b''
         self.frames_sent += 1
         return encode_frame(mid, payload)
 
@@ -775,7 +777,7 @@ class Handshake:
             self.done = True
             return b''
         self._step_start = self._last_send = now_s
-        return self._request()
+        return self._request(step)
 
     def _next(self, now_s: float) -> bytes:
         index = self.STEPS.index(self.step) + 1
@@ -806,7 +808,8 @@ class Handshake:
         elif self.step == 'req_fw_rev':
             self.firmware = decode_firmware_revision(msg.payload)
         elif self.step == 'set_output':
-            applied = [tuple(x) for x in decode_output_configuration(msg.payload)]
+            applied: OutputConfiguration = [
+                (xdi, rate) for xdi, rate in decode_output_configuration(msg.payload)]
             self.applied_configuration = applied
             if applied != self.output_configuration:
                 raise HandshakeError(
@@ -826,7 +829,7 @@ class Handshake:
             raise HandshakeError(f'no answer to {self.step} within {self.step_timeout_s} s')
         if now_s - self._last_send >= self.resend_s:
             self._last_send = now_s
-            return self._request()
+            return self._request(self.step)
         return b''
 
 

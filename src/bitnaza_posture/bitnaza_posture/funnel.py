@@ -436,6 +436,7 @@ class FunnelController:
         state = self._state
         if state.event_time_s is None:
             self.reset(t_s, force_desired_n, force_measured_n)
+        assert state.event_time_s is not None     # reset() sets it
         p = self._params
         u_max = p.u_max
         psi0 = p.a_n + p.xi_n

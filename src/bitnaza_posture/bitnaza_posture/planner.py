@@ -30,13 +30,16 @@ check assumes for sup|dF*/dt|).
 """
 import math
 from dataclasses import dataclass, field, replace
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from bitnaza_msgs_py import robot
 
 LAWS = ('virtual_model', 'paper')
+
+# A vector argument: a sequence of floats or a 1-D numpy array.
+Vector = Union[Sequence[float], np.ndarray]
 
 # Allocation results with a residual norm below this are "reachable" [N, N m].
 RESIDUAL_TOLERANCE = 1e-3
@@ -93,7 +96,7 @@ class BodyModel:
         d = np.diag(np.asarray(self.inertia_kg_m2, dtype=float))
         return float(d[0]), float(d[1]), float(d[2])
 
-    def mass_matrix(self, q: Sequence[float]) -> np.ndarray:
+    def mass_matrix(self, q: Vector) -> np.ndarray:
         """
         Return M(q) (3x3) for q = [z, roll, pitch].
 
@@ -104,7 +107,7 @@ class BodyModel:
         c, s = math.cos(q[1]), math.sin(q[1])
         return np.diag([self.mass_kg, ixx, iyy * c * c + izz * s * s])
 
-    def coriolis_matrix(self, q: Sequence[float], qd: Sequence[float]) -> np.ndarray:
+    def coriolis_matrix(self, q: Vector, qd: Vector) -> np.ndarray:
         """Return C(q, q') (3x3, Christoffel form: M' - 2C is skew-symmetric)."""
         _, iyy, izz = self._principal()
         k = (izz - iyy) * math.sin(q[1]) * math.cos(q[1])
@@ -113,12 +116,12 @@ class BodyModel:
                          [0.0, 0.0, -k * pitch_rate],
                          [0.0, k * pitch_rate, k * roll_rate]])
 
-    def gravity_vector(self, q: Sequence[float]) -> np.ndarray:
+    def gravity_vector(self, q: Vector) -> np.ndarray:
         """Return G(q): the weight m*g in z; no moment about the COG."""
         return np.array([self.mass_kg * self.gravity_m_per_s2, 0.0, 0.0])
 
 
-def generalised_to_body_wrench(tau_q: Sequence[float], roll_rad: float,
+def generalised_to_body_wrench(tau_q: Vector, roll_rad: float,
                                pitch_rad: float) -> np.ndarray:
     """
     Return the body-frame wrench [Fx, Fy, Fz, Mx, My, Mz] producing generalised force tau_q.
@@ -214,7 +217,7 @@ def _bounded_lstsq(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
             else:
                 continue
             if t < alpha:
-                alpha, block = t, i
+                alpha, block = t, int(i)
         x = np.clip(x + max(alpha, 0.0) * step, lo, hi)
         if block >= 0:
             x[block] = lo[block] if step[block] < 0.0 else hi[block]
@@ -222,9 +225,9 @@ def _bounded_lstsq(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     return x
 
 
-def allocate_forces(wrench: Sequence[float], jacobian: np.ndarray, f_min_n: float,
-                    f_max_n: float, f_ref_n: Sequence[float],
-                    weights: Optional[Sequence[float]] = None,
+def allocate_forces(wrench: Vector, jacobian: np.ndarray, f_min_n: float,
+                    f_max_n: float, f_ref_n: Union[float, Vector],
+                    weights: Optional[Vector] = None,
                     regularisation: float = 1e-6) -> AllocationResult:
     """
     Allocate the leg forces for a demanded wrench by bounded weighted least squares.
@@ -550,8 +553,9 @@ class PosturePlanner:
             self._output = np.full(6, self.static_share_n)
             self._filtered = self._output.copy()
             self._out_t = t_s
-        dt = max(0.0, t_s - self._out_t)
-        self._out_t = max(self._out_t, t_s)
+        out_t = t_s if self._out_t is None else self._out_t    # set with _output
+        dt = max(0.0, t_s - out_t)
+        self._out_t = max(out_t, t_s)
         if c.filter_time_constant_s > 0.0:
             self._filtered = self._filtered + (target - self._filtered) * (
                 1.0 - math.exp(-dt / c.filter_time_constant_s))

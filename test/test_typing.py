@@ -1,0 +1,30 @@
+"""Typing gate: mypy over the ROS-free core modules (plain Python and numpy)."""
+import os
+import subprocess
+import sys
+
+SRC = os.path.abspath(os.path.join(os.path.dirname(__file__), '..', 'src'))
+# The modules that import no ROS package; paths relative to src/.
+CORE_MODULES = [
+    'bitnaza_msgs_py/bitnaza_msgs_py/contract.py',
+    'bitnaza_msgs_py/bitnaza_msgs_py/robot.py',
+    'bitnaza_msgs_py/bitnaza_msgs_py/geometry.py',
+    'bitnaza_posture/bitnaza_posture/funnel.py',
+    'bitnaza_posture/bitnaza_posture/planner.py',
+    'bitnaza_posture/bitnaza_posture/impedance.py',
+    'bitnaza_drivers/bitnaza_drivers/xbus.py',
+    'bitnaza_drivers/bitnaza_drivers/cia402.py',
+    'bitnaza_drivers/bitnaza_drivers/leg_safety.py',
+    'bitnaza_drivers/bitnaza_drivers/physics.py',
+    'bitnaza_drivers/bitnaza_drivers/courses.py',
+    'bitnaza_drivers/bitnaza_drivers/sensors.py',
+    'bitnaza_drivers/bitnaza_drivers/force_sensor.py',
+]
+
+
+def test_mypy_core_modules():
+    result = subprocess.run(
+        [sys.executable, '-m', 'mypy', '--ignore-missing-imports', '--follow-imports=silent',
+         *CORE_MODULES],
+        cwd=SRC, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
