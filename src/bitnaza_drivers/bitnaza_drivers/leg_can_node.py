@@ -15,12 +15,12 @@ import can
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_srvs.srv import SetBool, Trigger
 
 from bitnaza_drivers.can_emulator import default_dbc_path
 from bitnaza_drivers.force_sensor import ForceSensorBank
 from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
+from bitnaza_drivers.leg_services import create_leg_services
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, ContractError,
@@ -130,9 +130,8 @@ class LegCanDriverNode(Node):
                 JointState, contract.cylinder_command_topic(leg),
                 lambda msg, leg=leg: self._on_command(leg, msg),
                 qos_for(contract.CYLINDER_COMMAND))
-        self.create_service(SetBool, contract.LEGS_ENABLE.name, self._on_enable)
-        self.create_service(Trigger, contract.LEGS_STOP.name, self._on_stop)
-        self.create_service(Trigger, contract.LEGS_RECOVER.name, self._on_recover)
+        create_leg_services(self, self.master.enable, self.master.quick_stop,
+                            self.master.recover)
         self._diag = DiagnosticsPublisher(self)
         self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
                                             cycle_time_sum_s=0.0, bad_commands=0)
@@ -196,24 +195,6 @@ class LegCanDriverNode(Node):
             self.stats['bad_commands'] += 1
             self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
                                       throttle_duration_sec=1.0)
-
-    def _on_enable(self, request: SetBool.Request, response: SetBool.Response):
-        ok, message = self.master.enable(bool(request.data), time.monotonic())
-        response.success, response.message = ok, message
-        self.get_logger().info(f'/legs/enable {request.data}: {message}')
-        return response
-
-    def _on_stop(self, request: Trigger.Request, response: Trigger.Response):
-        self.master.quick_stop(time.monotonic())
-        response.success, response.message = True, 'quick stop'
-        self.get_logger().warning('/legs/stop: quick stop of every cylinder')
-        return response
-
-    def _on_recover(self, request: Trigger.Request, response: Trigger.Response):
-        self.master.recover(time.monotonic())
-        response.success = True
-        response.message = 'faults reset; legs stay disabled until /legs/enable'
-        return response
 
     def _tick(self) -> None:
         start = time.monotonic()

@@ -23,10 +23,10 @@ import numpy as np
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
-from std_srvs.srv import SetBool, Trigger
 
 from bitnaza_drivers.courses import CourseError, load_course
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
+from bitnaza_drivers.leg_services import create_leg_services
 from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
 from bitnaza_drivers.sensors import ImuNoiseParameters
 from bitnaza_msgs_py import contract
@@ -186,9 +186,8 @@ class MockHardwareNode(Node):
                 JointState, contract.cylinder_command_topic(leg),
                 lambda msg, leg=leg: self._on_command(leg, msg),
                 qos_for(contract.CYLINDER_COMMAND))
-        self.create_service(SetBool, contract.LEGS_ENABLE.name, self._on_enable)
-        self.create_service(Trigger, contract.LEGS_STOP.name, self._on_stop)
-        self.create_service(Trigger, contract.LEGS_RECOVER.name, self._on_recover)
+        create_leg_services(self, self._enable, self.supervisor.quick_stop,
+                            self.supervisor.recover)
         self._diag = DiagnosticsPublisher(self)
         self._wall_start_s = time.monotonic()
         self._last_tick_s: Optional[float] = None
@@ -250,24 +249,9 @@ class MockHardwareNode(Node):
             self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
                                       throttle_duration_sec=1.0)
 
-    def _on_enable(self, request: SetBool.Request, response: SetBool.Response):
+    def _enable(self, on: bool, now_s: float) -> Tuple[bool, str]:
         self.stats['enable_requests'] += 1
-        ok, message = self.supervisor.set_enabled(bool(request.data), time.monotonic())
-        response.success, response.message = ok, message
-        self.get_logger().info(f'/legs/enable {request.data}: {message}')
-        return response
-
-    def _on_stop(self, request: Trigger.Request, response: Trigger.Response):
-        self.supervisor.quick_stop(time.monotonic())
-        response.success, response.message = True, 'quick stop'
-        self.get_logger().warning('/legs/stop: quick stop of every cylinder')
-        return response
-
-    def _on_recover(self, request: Trigger.Request, response: Trigger.Response):
-        self.supervisor.recover(time.monotonic())
-        response.success = True
-        response.message = 'faults reset; legs stay disabled until /legs/enable'
-        return response
+        return self.supervisor.set_enabled(on, now_s)
 
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
