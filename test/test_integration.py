@@ -1,15 +1,18 @@
 """
-Launch-free integration tests: the full graph in one process on the mock robot.
+Launch-free integration tests: the full graph on the mock robot.
 
 Bringup starts the mock robot, the posture planner and six funnel (or impedance)
-controllers on one executor, exactly as ``make demo`` does: on the topic face, and once on
-the wire face (the real ``mti300_driver`` and ``leg_can_driver`` over the device
-emulators). Stated bounds, on the IMU's 20 Hz roll and pitch: standing level within
-+-0.3 deg; crossing the slope courses with the funnel controllers, every angle within
-+-1.5 deg and each range under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are
-real time, 20-25 s each.
+controllers in one process on one executor, exactly as ``make demo`` does; each crossing
+runs in a bringup process of its own, as on the robot: on the topic face, and once on the
+wire face (the real ``mti300_driver`` and ``leg_can_driver`` over the device emulators).
+Stated bounds, on the IMU's 20 Hz roll and pitch: standing level within +-0.3 deg; crossing
+the slope courses with the funnel controllers, every angle within +-1.5 deg and each range
+under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are real time, 20-25 s each.
 """
+import json
 import os
+import subprocess
+import sys
 
 import pytest
 import rclpy
@@ -22,10 +25,11 @@ from std_msgs.msg import Float64MultiArray
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import joint_values, parse_funnel_state
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_posture.bringup import BringupSession, run
+from bitnaza_posture.bringup import BringupSession
 
 pytestmark = pytest.mark.ros
 
+TOP = os.path.abspath(os.path.join(os.path.dirname(__file__), '..'))
 ANGLE_LIMIT_DEG = 1.5
 RANGE_LIMIT_DEG = 2.0
 LEVEL_LIMIT_DEG = 0.3
@@ -43,23 +47,37 @@ def _overrides(**values):
     return [Parameter(k.replace('__', '.'), value=v) for k, v in values.items()]
 
 
+def _bringup_process(domain_id, report_path, **params):
+    """Run bringup as its own process, as on the robot; return its posture report."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(domain_id))
+    sources = [os.path.join(TOP, 'src', pkg) for pkg in
+               ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers')]
+    env['PYTHONPATH'] = os.pathsep.join(sources + [env.get('PYTHONPATH', '')])
+    args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
+            os.path.join(TOP, 'config', 'bringup.yaml'), '-p', f'report_json:={report_path}']
+    for key, value in params.items():
+        args += ['-p', f'{key}:={value}']
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=240)
+    assert os.path.exists(report_path), f'bringup wrote no report: {done.stdout[-3000:]}' \
+        f'{done.stderr[-3000:]}'
+    with open(report_path, encoding='utf-8') as handle:
+        return json.load(handle)
+
+
 @pytest.fixture(scope='module')
-def course_runs():
-    """Run the three crossings once: funnel on both courses, impedance on parallel."""
+def course_runs(tmp_path_factory):
+    """Run the crossings once: funnel on both courses and on the wire face, impedance."""
+    folder = tmp_path_factory.mktemp('bringup')
     runs = {}
-    for domain, (key, controller, course) in enumerate((
-            ('funnel-parallel', 'funnel', 'parallel'),
-            ('funnel-separated', 'funnel', 'separated'),
-            ('impedance-parallel', 'impedance', 'parallel'),
-            ('wire-parallel', 'funnel', 'parallel'))):
-        context = _context(200 + domain)
-        try:
-            hardware = 'mock_wire' if key.startswith('wire') else 'mock'
-            runs[key] = run(context=context, print_report=False, parameter_overrides=_overrides(
-                controller=controller, course=course, progress_period_s=0.0, seed=3,
-                hardware=hardware))
-        finally:
-            rclpy.try_shutdown(context=context)
+    for domain, (key, controller, course, hardware) in enumerate((
+            ('funnel-parallel', 'funnel', 'parallel', 'mock'),
+            ('funnel-separated', 'funnel', 'separated', 'mock'),
+            ('impedance-parallel', 'impedance', 'parallel', 'mock'),
+            ('wire-parallel', 'funnel', 'parallel', 'mock_wire'))):
+        runs[key] = _bringup_process(200 + domain, str(folder / f'{key}.json'),
+                                     controller=controller, course=course, hardware=hardware,
+                                     progress_period_s=0.0, seed=3)
     return runs
 
 

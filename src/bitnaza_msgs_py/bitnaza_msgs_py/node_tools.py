@@ -17,6 +17,7 @@ Validation (range, type, cross-parameter checks) runs in the
 prints. Accepted changes are applied by ``on_change(values)`` after they are stored,
 i.e. on the next tick of the node.
 """
+import gc
 import math
 import sys
 from typing import Callable, Dict, List, Optional
@@ -266,6 +267,9 @@ def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 
         node = node_factory()
         executor = make_executor(executor_kind)
         executor.add_node(node)
+        # Keep the start-up objects out of the collector's way (no long pauses mid-run).
+        gc.collect()
+        gc.freeze()
         spin_until_shutdown(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -11,6 +11,7 @@ legs once every force sensor reports, prints a progress line while running and t
 report at the end (roll and pitch variation and range, force errors per leg, events,
 violations, watchdog stops).
 """
+import gc
 import json
 import math
 import sys
@@ -330,6 +331,11 @@ class BringupSession:
         for node in [self.bringup, *self.nodes]:
             self.executor.add_node(node)
         self.duration_s = run_duration_s(self.bringup)
+        # Real-time habit: the graph is built, move every object alive now out of the
+        # collector's reach, so a full collection never walks them mid-run (a 100 ms pause
+        # stalls the 250 Hz loop past its watchdogs).
+        gc.collect()
+        gc.freeze()
         self.started_wall_s = time.monotonic()
         self._cpu0 = time.process_time()
         v = self.bringup.value
