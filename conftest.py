@@ -20,8 +20,10 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', '90')
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
-# Domain ids 100..199 for tests, a different one per test (the demo uses 61, experiments 62).
-_domains = itertools.cycle(range(100, 200))
+# Domain ids 70..101 for tests, a different one per test; on Linux ROS recommends 0..101
+# (higher ids reach the ephemeral port range). The demo uses 61, experiments 62,
+# benchmarks 63-67, the integration crossings 20-23, scripts/env.sh 42.
+_domains = itertools.cycle(range(70, 102))
 
 
 @pytest.fixture

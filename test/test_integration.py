@@ -75,7 +75,7 @@ def course_runs(tmp_path_factory):
             ('funnel-separated', 'funnel', 'separated', 'mock'),
             ('impedance-parallel', 'impedance', 'parallel', 'mock'),
             ('wire-parallel', 'funnel', 'parallel', 'mock_wire'))):
-        runs[key] = _bringup_process(200 + domain, str(folder / f'{key}.json'),
+        runs[key] = _bringup_process(20 + domain, str(folder / f'{key}.json'),
                                      controller=controller, course=course, hardware=hardware,
                                      progress_period_s=0.0, seed=3)
     return runs
@@ -99,6 +99,7 @@ def test_no_funnel_violation_and_no_watchdog_stop(course_runs, key):
     s = course_runs[key]
     assert sum(s['violations']) == 0, s['violations']
     assert not s['watchdog_stops'], s['watchdog_stops']
+    assert not s['hardware_stops'], (s['hardware_stops'], s['hardware_overruns'])
     for lo, hi in zip(s['force_error_min_n'], s['force_error_max_n']):
         assert lo is not None and -1000.0 < lo <= hi < 1000.0    # inside psi(0) = a + xi
 

@@ -53,6 +53,8 @@ class PostureMonitor:
         # (time_s, error_n, funnel_n, event) per leg, for figures
         self.funnel_series: List[List[tuple]] = [[] for _ in contract.LEG_NUMBERS]
         self.watchdog_stops: Dict[str, str] = {}
+        self.hardware_stops: Dict[str, str] = {}     # drivers' or mock's ERROR, first one
+        self.hardware_overruns = 0
         self.force_samples = 0
         self.nonzero_commands_after_stop = 0
         self.commands = 0
@@ -96,7 +98,9 @@ class PostureMonitor:
                    force_error_max_n=[None if math.isinf(v) else v for v in self.error_max_n],
                    events=list(self.events), violations=list(self.violations),
                    funnel_ticks=list(self.funnel_ticks),
-                   watchdog_stops=dict(self.watchdog_stops))
+                   watchdog_stops=dict(self.watchdog_stops),
+                   hardware_stops=dict(self.hardware_stops),
+                   hardware_overruns=self.hardware_overruns)
         return out
 
 
@@ -122,6 +126,9 @@ def format_report(summary: Dict[str, object], title: str) -> str:
     stops = summary['watchdog_stops']
     lines.append('watchdog stops: ' + (', '.join(f'{k}: {v}' for k, v in stops.items())
                                        if stops else 'none'))
+    hardware = summary.get('hardware_stops') or {}
+    lines.append('hardware stops: ' + (', '.join(f'{k}: {v}' for k, v in hardware.items())
+                                       if hardware else 'none'))
     return '\n'.join(lines)
 
 
@@ -166,6 +173,7 @@ class BringupNode(Node):
         self._enable_future = None
         self._start_wall_s = time.monotonic()
         self._enable_wall_s: Optional[float] = None
+        self.enabled_wall_s: Optional[float] = None
         self._enable_client = self.create_client(SetBool, contract.LEGS_ENABLE.name)
         self.create_subscription(Imu, contract.IMU_DATA.name, self._on_imu,
                                  qos_for(contract.IMU_DATA))
@@ -213,6 +221,7 @@ class BringupNode(Node):
         if result is not None and result.success:
             self.enabled = True
             self._enable_wall_s = time.monotonic()
+            self.enabled_wall_s = self._enable_wall_s
             self.get_logger().info(f'legs enabled: {result.message}')
         else:
             self._enable_future = None     # try again on the next force sample
@@ -230,12 +239,20 @@ class BringupNode(Node):
         return self._enable_wall_s is not None and time.monotonic() - self._enable_wall_s > 1.0
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        error = int.from_bytes(DiagnosticStatus.ERROR, 'little')
         for status in msg.status:
             level = status.level if isinstance(status.level, int) else \
                 int.from_bytes(status.level, 'little')
-            if level == int.from_bytes(DiagnosticStatus.ERROR, 'little') \
-                    and 'controller' in status.name and self._settled():
+            if status.name == 'mock_hardware':
+                for item in status.values:
+                    if item.key == 'overruns':
+                        self.monitor.hardware_overruns = int(item.value)
+            if level != error or not self._settled():
+                continue
+            if 'controller' in status.name:
                 self.monitor.watchdog_stops.setdefault(status.name, status.message)
+            elif 'planner' not in status.name:
+                self.monitor.hardware_stops.setdefault(status.name, status.message)
 
     def _progress(self) -> None:
         m = self.monitor
@@ -375,6 +392,8 @@ class BringupSession:
         summary.update(title=self.title, wall_time_s=wall,
                        cpu_fraction_of_one_core=(time.process_time() - self._cpu0)
                        / max(wall, 1e-9), legs_enabled=self.bringup.enabled,
+                       enable_delay_s=(None if self.bringup.enabled_wall_s is None else
+                                       self.bringup.enabled_wall_s - self.started_wall_s),
                        hardware=v['hardware'], controller=v['controller'], course=v['course'],
                        funnel=[v['funnel.a'], v['funnel.b'], v['funnel.xi']])
         return summary
