@@ -5,6 +5,7 @@ mock_hardware:
     course: parallel            # flat, parallel, separated, rough, or a YAML path
     speed_m_per_s: 0.3
     start_delay_s: 5.0          # stand still (controllers settle), then drive
+    drive_after_enable: true    # wait for /legs/enable, then stand start_delay_s and drive
     seed: 0
     force_rate_hz: 250.0
     imu_rate_hz: 20.0           # MTi-300 in the paper's tests

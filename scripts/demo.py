@@ -70,7 +70,7 @@ def main() -> int:
     print(f'[demo] {session.title}: {len(session.nodes)} nodes in one process; '
           f'{session.duration_s:.0f} s on the mock robot', flush=True)
     try:
-        session.spin_for(session.duration_s)
+        session.run_to_end()
     except KeyboardInterrupt:
         print('[demo] interrupted', flush=True)
     summary = session.summary()

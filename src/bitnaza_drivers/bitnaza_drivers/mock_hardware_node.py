@@ -67,6 +67,8 @@ def declare_mock_parameters(p: ParameterSet) -> None:
                     0.0, 3.0, read_only=True)
     p.declare_float('start_delay_s', 0.0, 'stand still this long (simulated) before '
                     'driving', 's', 0.0, 3600.0, read_only=True)
+    p.declare_bool('drive_after_enable', False, 'hold the robot until the legs are first '
+                   'enabled, then stand start_delay_s and drive', read_only=True)
     p.declare_int('seed', 0, 'seed of the sensor noise and of rough ground', 0,
                   2 ** 31 - 1, read_only=True)
     p.declare_float('force_rate_hz', 250.0, 'force loop and physics timer rate', 'Hz',
@@ -125,6 +127,16 @@ def declare_mock_parameters(p: ParameterSet) -> None:
 
 
 MAX_TICK_STEPS = 12      # the longest physics step of one tick, in tick periods
+HOLD_S = 1e9             # start delay while the robot waits for its legs to be enabled
+
+
+def start_when_enabled(node, enabled: bool) -> None:
+    """With ``drive_after_enable``: start the course clock the first time ``enabled``."""
+    if enabled and node.params.values['drive_after_enable'] and not node.driving_scheduled:
+        node.simulator.schedule_start(float(node.params.values['start_delay_s']))
+        node.driving_scheduled = True
+        node.get_logger().info('legs enabled: driving in '
+                               f"{node.params.values['start_delay_s']:.1f} s")
 
 
 def tick_step_s(now_s: float, last_tick_s: Optional[float], period_s: float,
@@ -171,6 +183,8 @@ class MockHardwareNode(Node):
         self._period_s = 1.0 / v['force_rate_hz']
         self._sim_dt_s = v['real_time_factor'] / v['force_rate_hz']
         self._forces = np.zeros(contract.LEG_COUNT)
+        self.driving_scheduled = False
+        self._allowed_velocities: Tuple[float, ...] = (0.0,) * contract.LEG_COUNT
         self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
                                                 qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
@@ -214,7 +228,8 @@ class MockHardwareNode(Node):
                                  **{k: float(v[f'imu.{k}']) for k in IMU_KEYS
                                     if k in imu_fields})
         params = SimulationParameters(
-            speed_m_per_s=float(v['speed_m_per_s']), start_delay_s=float(v['start_delay_s']),
+            speed_m_per_s=float(v['speed_m_per_s']),
+            start_delay_s=HOLD_S if v['drive_after_enable'] else float(v['start_delay_s']),
             cylinder_time_constant_s=float(v['cylinder_time_constant_s']),
             max_substep_s=float(v['max_substep_s']),
             force_noise_stddev_n=float(v['force_noise_stddev_n']),
@@ -266,16 +281,21 @@ class MockHardwareNode(Node):
             sup.drive_fault(int(v['fault.drive_fault_leg']), 'injected (fault.drive_fault_leg)')
         if v['fault.heartbeat_lost_leg']:
             sup.heartbeat_lost(int(v['fault.heartbeat_lost_leg']))
-        for leg, extension in zip(contract.LEG_NUMBERS, sim.rod_extension_m().tolist()):
-            sup.rod_position(leg, extension)
-        decision = sup.evaluate(now)
-        self.last_decision = decision
-        sim.step(dt, decision.velocities_m_per_s)
+        # As a CAN cycle does: the drives ran the last decision's velocities over the elapsed
+        # interval; then the sensors answer; then the supervisor decides the next interval
+        # (sense before decide: a late tick does not make this tick's samples look stale).
+        sim.step(dt, self._allowed_velocities)
         forces = sim.force_sample(out=self._forces)
         silent = sim.force_model.silent
         for leg in contract.LEG_NUMBERS:
             if not silent[leg - 1]:       # a silent sensor sends nothing: it goes stale
                 sup.force_sample(leg, bool(np.isfinite(forces[leg - 1])), now)
+        for leg, extension in zip(contract.LEG_NUMBERS, sim.rod_extension_m().tolist()):
+            sup.rod_position(leg, extension)
+        decision = sup.evaluate(now)
+        self.last_decision = decision
+        self._allowed_velocities = decision.velocities_m_per_s
+        start_when_enabled(self, sup.enabled)
         if self._auto_enable_pending:
             ok, _ = sup.set_enabled(True, now)
             self._auto_enable_pending = not ok

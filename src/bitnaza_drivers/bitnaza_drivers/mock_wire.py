@@ -34,8 +34,9 @@ from std_srvs.srv import SetBool
 
 from bitnaza_drivers import xbus
 from bitnaza_drivers.can_emulator import LegCanEmulator
-from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, tick_step_s,
-                                                MockHardwareNode)
+from bitnaza_drivers.cia402 import State
+from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, MockHardwareNode,
+                                                start_when_enabled, tick_step_s)
 from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.physics import RobotSimulator
 from bitnaza_msgs_py import contract
@@ -85,6 +86,7 @@ class MockWireNode(Node):
         sim = self.simulator
         self.stats: Dict[str, int] = dict(ticks=0, overruns=0, imu_samples=0)
         self.last_imu: Optional[ImuState] = None
+        self.driving_scheduled = False
         self._cmd = np.zeros(contract.LEG_COUNT)
         self._forces = np.zeros(contract.LEG_COUNT)
         self._period_s = 1.0 / v['force_rate_hz']
@@ -219,6 +221,10 @@ class MockWireNode(Node):
         self._feed_forces(forces)
         if self._auto_enable_pending:
             self._try_auto_enable()
+        # The drives are enabled when all six are in CiA 402 'operation enabled'.
+        if not self.driving_scheduled:
+            start_when_enabled(self, all(emu.drive_state(leg) == State.OPERATION_ENABLED
+                                         for leg in contract.LEG_NUMBERS))
         self.stats['ticks'] += 1
 
     def _publish_rod_state(self) -> None:

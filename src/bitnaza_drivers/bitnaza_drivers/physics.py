@@ -429,6 +429,12 @@ class RobotSimulator:
         p = self.params
         return self.course.start_x_m + p.speed_m_per_s * max(0.0, t_s - p.start_delay_s)
 
+    def schedule_start(self, delay_s: float) -> None:
+        """Start driving ``delay_s`` [s] from now (replaces the configured start delay)."""
+        if not (math.isfinite(delay_s) and delay_s >= 0.0):
+            raise ValueError(f'delay_s must be finite and >= 0, got {delay_s!r}')
+        self.params = replace(self.params, start_delay_s=self._t + delay_s)
+
     def course_duration_s(self) -> float:
         """Return the time to the end of the course [s] (inf when the speed is 0)."""
         if self.params.speed_m_per_s <= 0.0:

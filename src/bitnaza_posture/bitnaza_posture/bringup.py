@@ -35,6 +35,7 @@ from bitnaza_msgs_py.node_tools import make_executor, ParameterSet
 from bitnaza_msgs_py.qos import qos_for
 
 HARDWARE = ('mock', 'mock_wire', 'robot')
+ENABLE_TIMEOUT_S = 30.0
 CONTROLLERS = ('funnel', 'impedance')
 
 
@@ -280,6 +281,7 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
         return ['--ros-args', '--params-file', config_file(package, name)]
 
     mock_overrides = [Parameter('course', value=v['course']),
+                      Parameter('drive_after_enable', value=True),
                       Parameter('start_delay_s', value=v['start_delay_s']),
                       Parameter('speed_m_per_s', value=v['speed_m_per_s']),
                       Parameter('seed', value=v['seed'])]
@@ -327,8 +329,9 @@ def run_duration_s(bringup: BringupNode) -> float:
         return math.inf
     from bitnaza_drivers.courses import load_course
     course = load_course(v['course'], seed=v['seed'])
-    # Start-up (enable) plus the stand-still delay plus the crossing.
-    return 2.0 + course.duration_s(v['speed_m_per_s'], v['start_delay_s'])
+    # From the legs' enable (the mock waits for it): the stand-still delay, the crossing and
+    # a second to come to rest.
+    return 1.0 + course.duration_s(v['speed_m_per_s'], v['start_delay_s'])
 
 
 class BringupSession:
@@ -376,6 +379,15 @@ class BringupSession:
             self.executor.spin_once(timeout_sec=0.02)
         return bool(until()) if until is not None else False
 
+    def run_to_end(self) -> None:
+        """Wait for the legs' enable (if bringup enables them), then run the duration."""
+        if self.bringup.value['enable_legs'] and not math.isinf(self.duration_s):
+            if not self.spin_for(ENABLE_TIMEOUT_S, until=lambda: self.bringup.enabled):
+                print(f'[bringup] legs not enabled after {ENABLE_TIMEOUT_S:.0f} s: stopping',
+                      flush=True)
+                return
+        self.spin_for(self.duration_s)
+
     def elapsed_s(self) -> float:
         """Return the wall time since the session started [s]."""
         return time.monotonic() - self.started_wall_s
@@ -419,11 +431,13 @@ def run(args=None, parameter_overrides=None, context=None,
         rclpy.init(args=args)
     session = BringupSession(context, parameter_overrides)
     duration = session.duration_s
-    print(f'[bringup] {session.title}: {len(session.nodes)} nodes, running '
-          f'{"until Ctrl-C" if math.isinf(duration) else f"{duration:.1f} s"}', flush=True)
+    how_long = 'until Ctrl-C' if math.isinf(duration) else \
+        f'{duration:.1f} s after the legs are enabled'
+    print(f'[bringup] {session.title}: {len(session.nodes)} nodes, running {how_long}',
+          flush=True)
     interrupted = False
     try:
-        session.spin_for(duration)
+        session.run_to_end()
         interrupted = not session.context_ok()
     except (KeyboardInterrupt, ExternalShutdownException):
         interrupted = True
