@@ -81,15 +81,23 @@ def course_runs(tmp_path_factory):
     return runs
 
 
+def _why(s):
+    """Return the report's fields that explain a failed crossing."""
+    keys = ('roll_min_deg', 'roll_max_deg', 'pitch_min_deg', 'pitch_max_deg', 'violations',
+            'events', 'enable_delay_s', 'watchdog_stops', 'hardware_stops', 'hardware_overruns',
+            'force_samples', 'imu_samples', 'cpu_fraction_of_one_core')
+    return json.dumps({k: s.get(k) for k in keys}, default=str)
+
+
 @pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated', 'wire-parallel'])
 def test_crossing_keeps_roll_and_pitch_inside_the_bound(course_runs, key):
     s = course_runs[key]
     assert s['legs_enabled']
     assert s['imu_samples'] > 250, 'IMU stream did not run at 20 Hz for the crossing'
     for axis in ('roll', 'pitch'):
-        assert abs(s[f'{axis}_min_deg']) < ANGLE_LIMIT_DEG, (axis, s)
-        assert abs(s[f'{axis}_max_deg']) < ANGLE_LIMIT_DEG, (axis, s)
-        assert s[f'{axis}_range_deg'] < RANGE_LIMIT_DEG, (axis, s)
+        assert abs(s[f'{axis}_min_deg']) < ANGLE_LIMIT_DEG, _why(s)
+        assert abs(s[f'{axis}_max_deg']) < ANGLE_LIMIT_DEG, _why(s)
+        assert s[f'{axis}_range_deg'] < RANGE_LIMIT_DEG, _why(s)
     # The slopes really excited the posture loop: the funnels fired events on every leg.
     assert all(n > 0 for n in s['events']), s['events']
 
@@ -97,9 +105,9 @@ def test_crossing_keeps_roll_and_pitch_inside_the_bound(course_runs, key):
 @pytest.mark.parametrize('key', ['funnel-parallel', 'funnel-separated', 'wire-parallel'])
 def test_no_funnel_violation_and_no_watchdog_stop(course_runs, key):
     s = course_runs[key]
-    assert sum(s['violations']) == 0, s['violations']
-    assert not s['watchdog_stops'], s['watchdog_stops']
-    assert not s['hardware_stops'], (s['hardware_stops'], s['hardware_overruns'])
+    assert sum(s['violations']) == 0, _why(s)
+    assert not s['watchdog_stops'], _why(s)
+    assert not s['hardware_stops'], _why(s)
     for lo, hi in zip(s['force_error_min_n'], s['force_error_max_n']):
         assert lo is not None and -1000.0 < lo <= hi < 1000.0    # inside psi(0) = a + xi
 
@@ -108,7 +116,8 @@ def test_funnel_beats_impedance_on_the_angle_range(course_runs):
     funnel = course_runs['funnel-parallel']
     impedance = course_runs['impedance-parallel']
     assert impedance['legs_enabled'] and impedance['imu_samples'] > 250
-    assert funnel['angle_range_deg'] < impedance['angle_range_deg'], (funnel, impedance)
+    assert funnel['angle_range_deg'] < impedance['angle_range_deg'], \
+        (_why(funnel), _why(impedance))
 
 
 class _Probe:
