@@ -20,18 +20,16 @@ from bitnaza_drivers.can_emulator import default_dbc_path
 from bitnaza_drivers.force_sensor import ForceSensorBank
 from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
-from bitnaza_drivers.leg_services import create_leg_services
+from bitnaza_drivers.leg_services import (create_leg_services, declare_safety_parameters,
+                                          safety_config)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, ContractError,
                                       parse_cylinder_command)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_msgs_py.robot import STROKE_M
 
 BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
-SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
-               'max_velocity_m_per_s', 'quick_stop_delay_s')
 
 
 def parse_leg_groups(groups: Sequence[str]) -> List[Tuple[int, ...]]:
@@ -78,18 +76,7 @@ class LegCanDriverNode(Node):
                         1.0, 1e9, read_only=True)
         p.declare_string('mode', 'csv', 'drive mode of operation', choices=['csv', 'pv'],
                          read_only=True)
-        p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
-                        's', 0.001, 10.0)
-        p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
-                        's', 0.001, 10.0)
-        p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
-                        STROKE_M[0], STROKE_M[1])
-        p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
-                        STROKE_M[0], STROKE_M[1])
-        p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
-                        open_low=True)
-        p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
-                        's', 0.0, 1.0)
+        declare_safety_parameters(p)
         p.declare_float('heartbeat_timeout_s', 0.5, 'a drive heartbeat silent this long is a '
                         'fault', 's', 0.01, 10.0, read_only=True)
         p.declare_float('master_heartbeat_period_s', 0.1, 'period of our own heartbeat', 's',
@@ -151,7 +138,7 @@ class LegCanDriverNode(Node):
 
     @staticmethod
     def _safety_config(v: Dict[str, object]) -> SafetyConfig:
-        return SafetyConfig(**{k: float(v[k]) for k in SAFETY_KEYS})
+        return safety_config(v)
 
     def _apply(self, values: Dict[str, object]) -> None:
         if hasattr(self, 'supervisor'):

@@ -6,14 +6,40 @@ answer and log the same way on the robot and on the mock, so that nothing above 
 can tell them apart.
 """
 import time
-from typing import Callable, Tuple
+from typing import Callable, Dict, Tuple
 
 from rclpy.node import Node
 from std_srvs.srv import SetBool, Trigger
 
+from bitnaza_drivers.leg_safety import SafetyConfig
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.node_tools import ParameterSet
+from bitnaza_msgs_py.robot import STROKE_M
 
 RECOVER_MESSAGE = 'faults reset; legs stay disabled until /legs/enable'
+SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
+               'max_velocity_m_per_s', 'quick_stop_delay_s')
+
+
+def declare_safety_parameters(p: ParameterSet) -> None:
+    """Declare the stop-rule parameters (the same names, ranges and defaults everywhere)."""
+    p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
+                    's', 0.001, 10.0)
+    p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
+                    's', 0.001, 10.0)
+    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
+                    STROKE_M[0], STROKE_M[1])
+    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
+                    STROKE_M[0], STROKE_M[1])
+    p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
+                    open_low=True)
+    p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
+                    's', 0.0, 1.0)
+
+
+def safety_config(values: Dict[str, object]) -> SafetyConfig:
+    """Return the supervisor's settings from the stop-rule parameter values."""
+    return SafetyConfig(**{k: float(values[k]) for k in SAFETY_KEYS})
 
 
 def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, str]],

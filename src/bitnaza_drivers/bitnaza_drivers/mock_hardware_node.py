@@ -26,7 +26,8 @@ from sensor_msgs.msg import Imu, JointState
 
 from bitnaza_drivers.courses import CourseError, load_course
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
-from bitnaza_drivers.leg_services import create_leg_services
+from bitnaza_drivers.leg_services import (create_leg_services, declare_safety_parameters,
+                                          safety_config)
 from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
 from bitnaza_drivers.sensors import ImuNoiseParameters
 from bitnaza_msgs_py import contract
@@ -36,10 +37,7 @@ from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_sta
                                       parse_cylinder_command)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_msgs_py.robot import STROKE_M
 
-SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
-               'max_velocity_m_per_s', 'quick_stop_delay_s')
 IMU_KEYS = ('angle_white_stddev_rad', 'angle_bias_stddev_rad', 'angle_markov_stddev_rad',
             'angle_markov_time_constant_s', 'yaw_bias_stddev_rad',
             'gyro_noise_density_rad_per_s_sqrt_hz', 'gyro_bias_stddev_rad_per_s',
@@ -95,18 +93,7 @@ def declare_mock_parameters(p: ParameterSet) -> None:
     p.declare_float('max_substep_s', 0.004, 'largest physics integration step', 's',
                     1e-5, 0.05, read_only=True)
     # The stop rules, with the CAN driver's names and defaults.
-    p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
-                    's', 0.001, 10.0)
-    p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
-                    's', 0.001, 10.0)
-    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
-                    STROKE_M[0], STROKE_M[1])
-    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
-                    STROKE_M[0], STROKE_M[1])
-    p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
-                    open_low=True)
-    p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
-                    's', 0.0, 1.0)
+    declare_safety_parameters(p)
     p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
                     0.05, 60.0, read_only=True)
     # Fault injection (live).
@@ -219,7 +206,7 @@ class MockHardwareNode(Node):
     # -- set-up ---------------------------------------------------------------------------
     @staticmethod
     def _safety_config(v: Dict[str, object]) -> SafetyConfig:
-        return SafetyConfig(**{k: float(v[k]) for k in SAFETY_KEYS})
+        return safety_config(v)
 
     @staticmethod
     def _build_simulator(v: Dict[str, object]) -> RobotSimulator:
