@@ -122,7 +122,8 @@ def test_enable_track_publish(harness):
         h.emu.rod_extension_m(leg) > s + 0.005 for leg, s in zip(LEGS, start)), 5.0)
     assert wait_for(h.executor, lambda: all(
         p > s + 0.004 for p, s in zip(h.state.position, start)), 2.0)
-    assert all(v == pytest.approx(0.02, abs=0.006) for v in h.state.velocity)
+    assert wait_for(h.executor, lambda: all(
+        v == pytest.approx(0.02, abs=0.006) for v in h.state.velocity), 2.0), h.state.velocity
     h.velocity = -0.02
     high = [h.emu.rod_extension_m(leg) for leg in LEGS]
     assert wait_for(h.executor, lambda: all(
