@@ -19,13 +19,12 @@ from sensor_msgs.msg import JointState
 from bitnaza_drivers.can_emulator import default_dbc_path
 from bitnaza_drivers.force_sensor import ForceSensorBank
 from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
-from bitnaza_drivers.leg_services import (create_leg_services, declare_safety_parameters,
-                                          safety_config)
+from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.leg_services import (create_command_subscriptions, create_leg_services,
+                                          declare_safety_parameters, safety_config)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
-                                      build_leg_forces, ContractError,
-                                      parse_cylinder_command)
+                                      build_leg_forces)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
 
@@ -112,11 +111,7 @@ class LegCanDriverNode(Node):
                                                 qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                 qos_for(contract.LEGS_CYLINDER_STATE))
-        for leg in contract.LEG_NUMBERS:
-            self.create_subscription(
-                JointState, contract.cylinder_command_topic(leg),
-                lambda msg, leg=leg: self._on_command(leg, msg),
-                qos_for(contract.CYLINDER_COMMAND))
+        create_command_subscriptions(self, self.master.command, self._count_bad_command)
         create_leg_services(self, self.master.enable, self.master.quick_stop,
                             self.master.recover)
         self._diag = DiagnosticsPublisher(self)
@@ -174,14 +169,8 @@ class LegCanDriverNode(Node):
         return lambda: can.Bus(**kwargs)
 
     # -- callbacks ------------------------------------------------------------------------
-    def _on_command(self, leg: int, msg: JointState) -> None:
-        try:
-            velocity = parse_cylinder_command(msg, leg)
-            self.master.command(leg, velocity, time.monotonic())
-        except (ContractError, SafetyInputError) as exc:
-            self.stats['bad_commands'] += 1
-            self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
-                                      throttle_duration_sec=1.0)
+    def _count_bad_command(self) -> None:
+        self.stats['bad_commands'] += 1
 
     def _tick(self) -> None:
         start = time.monotonic()

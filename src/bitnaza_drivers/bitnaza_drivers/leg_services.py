@@ -9,11 +9,14 @@ import time
 from typing import Callable, Dict, Tuple
 
 from rclpy.node import Node
+from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-from bitnaza_drivers.leg_safety import SafetyConfig
+from bitnaza_drivers.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
 from bitnaza_msgs_py.node_tools import ParameterSet
+from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.robot import STROKE_M
 
 RECOVER_MESSAGE = 'faults reset; legs stay disabled until /legs/enable'
@@ -72,3 +75,26 @@ def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, 
     node.create_service(SetBool, contract.LEGS_ENABLE.name, on_enable)
     node.create_service(Trigger, contract.LEGS_STOP.name, on_stop)
     node.create_service(Trigger, contract.LEGS_RECOVER.name, on_recover)
+
+
+def create_command_subscriptions(node: Node, command: Callable[[int, float, float], None],
+                                 on_rejected: Callable[[], None]) -> None:
+    """
+    Subscribe ``/leg_<i>/cylinder_command`` of the six legs on ``node``.
+
+    :param command: ``command(leg, velocity_m_per_s, now_s)``, the supervisor's intake
+    :param on_rejected: called for each message refused (wrong name, NaN, out of range);
+        the refusal is also logged (throttled)
+    """
+    def on_command(leg: int, msg: JointState) -> None:
+        try:
+            command(leg, parse_cylinder_command(msg, leg), time.monotonic())
+        except (ContractError, SafetyInputError) as exc:
+            on_rejected()
+            node.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+
+    for leg in contract.LEG_NUMBERS:
+        node.create_subscription(JointState, contract.cylinder_command_topic(leg),
+                                 lambda msg, leg=leg: on_command(leg, msg),
+                                 qos_for(contract.CYLINDER_COMMAND))

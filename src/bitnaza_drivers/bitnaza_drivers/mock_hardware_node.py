@@ -25,16 +25,15 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from bitnaza_drivers.courses import CourseError, load_course
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyInputError
-from bitnaza_drivers.leg_services import (create_leg_services, declare_safety_parameters,
-                                          safety_config)
+from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.leg_services import (create_command_subscriptions, create_leg_services,
+                                          declare_safety_parameters, safety_config)
 from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
 from bitnaza_drivers.sensors import ImuNoiseParameters
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_foot_trajectory, build_imu_from_rpy,
-                                      build_leg_forces, build_rpy, ContractError,
-                                      parse_cylinder_command)
+                                      build_leg_forces, build_rpy)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
 
@@ -182,11 +181,7 @@ class MockHardwareNode(Node):
                                               qos_for(contract.IMU_DATA))
         self._rpy_pub = self.create_publisher(Vector3Stamped, contract.IMU_RPY.name,
                                               qos_for(contract.IMU_RPY))
-        for leg in contract.LEG_NUMBERS:
-            self.create_subscription(
-                JointState, contract.cylinder_command_topic(leg),
-                lambda msg, leg=leg: self._on_command(leg, msg),
-                qos_for(contract.CYLINDER_COMMAND))
+        create_command_subscriptions(self, self.supervisor.command, self._count_bad_command)
         create_leg_services(self, self._enable, self.supervisor.quick_stop,
                             self.supervisor.recover)
         self._diag = DiagnosticsPublisher(self)
@@ -242,14 +237,8 @@ class MockHardwareNode(Node):
             sim.set_drive_fault(leg, leg == faulted)
 
     # -- callbacks ------------------------------------------------------------------------
-    def _on_command(self, leg: int, msg: JointState) -> None:
-        try:
-            velocity = parse_cylinder_command(msg, leg)
-            self.supervisor.command(leg, velocity, time.monotonic())
-        except (ContractError, SafetyInputError) as exc:
-            self.stats['bad_commands'] += 1
-            self.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
-                                      throttle_duration_sec=1.0)
+    def _count_bad_command(self) -> None:
+        self.stats['bad_commands'] += 1
 
     def _enable(self, on: bool, now_s: float) -> Tuple[bool, str]:
         self.stats['enable_requests'] += 1
