@@ -31,6 +31,13 @@ SPRING_DAMPING_N_S_PER_M = 1000.0
 PLANT_KP_N_PER_S = 5000.0                # force rate per unit u
 STATIC_LEG_FORCE_N = BODY_MASS_KG * GRAVITY_M_PER_S2 / 6.0   # 712.86 N
 
+# Hardware limits that no parameter may exceed (plausibility checks and hard bounds).
+CYLINDER_TOP_SPEED_M_PER_S = 0.3         # the electric cylinders' top rod speed
+FORCE_SENSOR_RANGE_N = (-10000.0, 10000.0)  # rated range of the leg load cells (1 t class)
+# Xsens MTi-300 measuring ranges (data sheet: accelerometer +-20 g, gyroscope +-450 deg/s).
+IMU_ACCELERATION_RANGE_M_PER_S2 = 200.0
+IMU_ANGULAR_RATE_RANGE_RAD_PER_S = math.radians(450.0)
+
 
 def box_inertia_kg_m2(mass_kg: float = BODY_MASS_KG,
                       size_m: Tuple[float, float, float] = BODY_SIZE_M) -> np.ndarray:
