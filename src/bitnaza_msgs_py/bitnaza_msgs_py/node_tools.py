@@ -16,11 +16,19 @@ Validation (range, type, cross-parameter checks) runs in the
 ``SetParametersResult(successful=False, reason=...)``, exactly what ``ros2 param set``
 prints. Accepted changes are applied by ``on_change(values)`` after they are stored,
 i.e. on the next tick of the node.
+
+Every process ends the same way (:class:`StopSignals`, :func:`run_node`): SIGINT, SIGTERM,
+SIGHUP and SIGQUIT only ask the spin loop to end; the loop returns, every node's
+``destroy_node`` runs (a driver sends zero velocity and a quick stop there), and the process
+exits 0. An exception escaping a callback ends the spin the same way, with exit code 1.
 """
 import gc
 import math
+import signal
 import sys
-from typing import Callable, Dict, List, Optional
+import threading
+import traceback
+from typing import Callable, Dict, Iterable, List, Optional
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,6 +37,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.qos import qos_for
@@ -188,7 +197,10 @@ class ParameterSet:
                 value = float(value)
             proposed[p.name] = value
         # While declaring, only per-parameter checks: cross checks need every value.
-        reason = self._check_all(proposed, cross=self._ready)
+        try:
+            reason = self._check_all(proposed, cross=self._ready)
+        except Exception as exc:  # a check that fails must reject, not crash
+            reason = f'the values cannot be checked ({type(exc).__name__}: {exc})'
         if reason:
             self._node.get_logger().warning(f'parameter change rejected: {reason}')
             return SetParametersResult(successful=False, reason=reason)
@@ -202,7 +214,11 @@ class ParameterSet:
                     else float(p.value)
                 changed = True
         if changed and self._ready and self._on_change:
-            self._on_change(dict(self.values))
+            try:
+                self._on_change(dict(self.values))
+            except Exception as exc:  # never let a bad apply end the node
+                self._node.get_logger().error(
+                    f'accepted parameters could not be applied: {type(exc).__name__}: {exc}')
 
 
 class DiagnosticsPublisher:
@@ -238,29 +254,109 @@ def make_executor(kind: str = 'auto', context=None):
     raise ValueError(f'unknown executor {kind!r} (auto, events or single)')
 
 
-def spin_until_shutdown(executor, context=None, step_s: float = 0.1) -> None:
+class StopSignals:
     """
-    Spin ``executor`` until its context shuts down (Ctrl-C, ``rclpy.shutdown``).
+    SIGINT, SIGTERM, SIGHUP and SIGQUIT as one request to stop the process.
+
+    rclpy's own handlers shut the context down at once, possibly in the middle of a
+    callback (a publish then raises, a traceback is printed) and SIGHUP or SIGQUIT (a
+    closed SSH session) kill the process without any clean-up, so a driver would leave the
+    drives moving. These handlers only record the request; the spin loop sees it within
+    one spin step and returns, and the ``finally`` blocks destroy the nodes. A second
+    signal while the process is still stopping raises KeyboardInterrupt, so that a callback
+    stuck for good can be interrupted (the ``finally`` blocks still run).
+    """
+
+    SIGNALS = tuple(getattr(signal, name) for name in ('SIGINT', 'SIGTERM', 'SIGHUP', 'SIGQUIT')
+                    if hasattr(signal, name))
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal_name: Optional[str] = None
+        self._previous: Dict[int, object] = {}
+
+    def install(self) -> 'StopSignals':
+        """Install the handlers (main thread only); return self."""
+        for signum in self.SIGNALS:
+            self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def restore(self) -> None:
+        """Put back the handlers that were there before :meth:`install`."""
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def request(self, name: str = 'request') -> None:
+        """Ask the process to stop (what a signal does)."""
+        if self.signal_name is None:
+            self.signal_name = name
+        self._event.set()
+
+    @property
+    def requested(self) -> bool:
+        """Return whether a stop was asked for."""
+        return self._event.is_set()
+
+    def _handle(self, signum, frame) -> None:
+        if self._event.is_set():
+            raise KeyboardInterrupt(f'{signal.Signals(signum).name} while stopping')
+        self.request(signal.Signals(signum).name)
+
+
+def init_process(args=None, context=None) -> StopSignals:
+    """
+    ``rclpy.init`` for a process of the suite; return its installed :class:`StopSignals`.
+
+    rclpy's signal handlers are left out (see :class:`StopSignals`).
+    """
+    signals = StopSignals().install()
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    return signals
+
+
+def spin_until_shutdown(executor, context=None, step_s: float = 0.1,
+                        stop: Optional[StopSignals] = None) -> None:
+    """
+    Spin ``executor`` until its context shuts down or ``stop`` is requested.
 
     ``EventsExecutor.spin()`` of the Jazzy rclpy on PyPI (7.1.6) never answers the
     parameter services that ``ros2 param set`` calls, ignores Ctrl-C and burns a core
     idle (measured here; ros2/rclpy#1613 fixed async service callbacks in 7.1.11);
-    ``spin_once`` in a loop has none of these problems, with either executor.
+    ``spin_once`` in a loop has none of these problems, with either executor. A stop
+    request is seen within ``step_s``.
     """
     context = context or rclpy.get_default_context()
-    while context.ok():
+    while context.ok() and not (stop is not None and stop.requested):
         executor.spin_once(timeout_sec=step_s)
+
+
+def destroy_nodes(nodes: Iterable[Node]) -> None:
+    """
+    Destroy every node, each even when another one's ``destroy_node`` raises.
+
+    A driver's ``destroy_node`` stops the drives: one failing node must not skip it.
+    """
+    for node in nodes:
+        try:
+            node.destroy_node()
+        except Exception:  # the next node must still be destroyed
+            _print_stderr(f'[{_node_name(node)}] destroy_node failed:\n'
+                          f'{traceback.format_exc()}')
 
 
 def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 'auto') -> int:
     """
     Run one node the Jazzy way; return the process exit code.
 
-    ``rclpy.init``; build the node; spin; on Ctrl-C or external shutdown end quietly;
-    always destroy the node and ``try_shutdown``. A node whose start-up parameters are
-    invalid (ValueError, ParameterException) exits with code 2 and the reason, not a traceback.
+    ``rclpy.init`` with :class:`StopSignals`; build the node; spin; on a stop signal or an
+    external shutdown end quietly (exit code 0); always destroy the node and
+    ``try_shutdown``. A node whose start-up parameters are invalid (ValueError,
+    ParameterException) exits with code 2 and the reason, not a traceback. An exception
+    escaping a callback is printed and ends the process with exit code 1, after
+    ``destroy_node`` (so a driver still stops its drives).
     """
-    rclpy.init(args=args)
+    stop = init_process(args=args)
     node = None
     code = 0
     try:
@@ -270,14 +366,39 @@ def run_node(node_factory: Callable[..., Node], args=None, executor_kind: str = 
         # Keep the start-up objects out of the collector's way (no long pauses mid-run).
         gc.collect()
         gc.freeze()
-        spin_until_shutdown(executor)
+        spin_until_shutdown(executor, stop=stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, ParameterException) as exc:
-        print(f'[{getattr(node, "get_name", lambda: "node")()}] {exc}', file=sys.stderr)
-        code = 2
+        if node is None:
+            _print_stderr(f'[{_node_name(node)}] {exc}')
+            code = 2
+        else:
+            _print_stderr(f'[{_node_name(node)}] stopping after an error:\n'
+                          f'{traceback.format_exc()}')
+            code = 1
+    except Exception:  # any callback error: stop the hardware, then exit 1
+        _print_stderr(f'[{_node_name(node)}] stopping after an error:\n'
+                      f'{traceback.format_exc()}')
+        code = 1
     finally:
         if node is not None:
-            node.destroy_node()
+            destroy_nodes([node])
         rclpy.try_shutdown()
+        stop.restore()
     return code
+
+
+def _node_name(node) -> str:
+    try:
+        return node.get_name()
+    except Exception:  # no name yet, or the node is gone
+        return 'node'
+
+
+def _print_stderr(text: str) -> None:
+    # After SIGHUP the terminal may be gone: a failed write must not skip the clean-up.
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
