@@ -64,3 +64,82 @@ def test_invalid_startup_value_raises(ros_context):
     with pytest.raises(Exception, match='gain'):
         _Tunable(context=ros_context,
                  parameter_overrides=[Parameter('gain', value=50.0)])
+
+
+class _Fragile(Node):
+    """A node whose cross check divides by a product that underflows to zero."""
+
+    def __init__(self, **kwargs):
+        super().__init__('fragile', **kwargs)
+        self.params = ParameterSet(self)
+        self.params.declare_float('a', 1.0, 'a', '1', 0.0, 10.0, open_low=True)
+        self.params.declare_float('b', 1.0, 'b', '1', 0.0, 10.0, open_low=True)
+        self.params.add_check(lambda v: None if 1.0 / (v['a'] * v['b']) < 1e300 else 'big')
+        self.params.finish()
+
+
+class _RawCallbackRaises(Node):
+    """A node with a raw parameter callback that raises: what the fuzzer must catch."""
+
+    def __init__(self, **kwargs):
+        super().__init__('raw_raises', **kwargs)
+        self.declare_parameter('x', 1.0)
+        self.add_on_set_parameters_callback(self._validate)
+
+    def _validate(self, parameters):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in parameters:
+            if p.name == 'x' and 1.0 / p.value > 0.0:
+                pass
+        return SetParametersResult(successful=True)
+
+
+def test_a_check_that_raises_rejects_instead_of_crashing(ros_context):
+    node = _Fragile(context=ros_context)
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    try:
+        client = probe.create_client(SetParameters, '/fragile/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+        assert _set(executor, client, node, 'a', 1e-300).successful
+        result = _set(executor, client, node, 'b', 1e-300)     # a*b underflows to 0
+        assert not result.successful
+        assert 'ZeroDivisionError' in result.reason and 'cannot be checked' in result.reason
+        assert node.params.values['b'] == 1.0
+        assert _set(executor, client, node, 'b', 2.0).successful   # still alive and answering
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
+
+
+def test_fuzz_parameters_survives_a_validated_node_and_counts(ros_context):
+    from bitnaza_msgs_py.param_fuzz import fuzz_parameters
+    node = _Tunable(context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+    try:
+        report = fuzz_parameters(executor, node, cases=120, seed=3,
+                                 check=lambda: None if 0.0 < node.params.values['gain']
+                                 <= node.params.values['limit'] else 'gain out of bounds')
+        assert report.exceptions == [] and report.failures == [], str(report)
+        assert report.unanswered == 0 and report.cases == 120
+        assert report.accepted > 5 and report.rejected > 20, str(report)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_fuzz_parameters_reports_a_callback_that_raises(ros_context):
+    from bitnaza_msgs_py.param_fuzz import fuzz_parameters
+    node = _RawCallbackRaises(context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+    try:
+        report = fuzz_parameters(executor, node, cases=80, seed=5, answer_timeout_s=1.0)
+        assert any('ZeroDivisionError' in e for e in report.exceptions), str(report)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
