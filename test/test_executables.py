@@ -1,6 +1,7 @@
 """
 Each installed executable starts the way ``ros2 run`` starts it, shows up in the ROS graph,
-takes ``ros2 param set`` calls over the parameter services and ends cleanly on Ctrl-C.
+takes ``ros2 param set`` calls over the parameter services and ends cleanly (exit code 0, no
+traceback) on each of SIGINT (Ctrl-C), SIGTERM, SIGHUP (a closed SSH session) and SIGQUIT.
 
 (``ros2 run PKG EXE ARGS`` runs ``install/PKG/lib/PKG/EXE ARGS``; the ros2 CLI itself is not
 on PyPI, so the test runs that file directly with the same arguments.)
@@ -65,8 +66,12 @@ def _set(executor, node, target, name, value):
     return future.result().results[0]
 
 
+STOP_SIGNALS = [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT]
+
+
+@pytest.mark.parametrize('signum', STOP_SIGNALS, ids=lambda s: signal.Signals(s).name)
 @pytest.mark.parametrize('case', CASES, ids=[c[1] for c in CASES])
-def test_executable_runs_like_ros2_run(case, ros_context):
+def test_executable_runs_like_ros2_run(case, signum, ros_context):
     package, exe, args, namespace, name, param = case
     path = os.path.join(INSTALL, package, 'lib', package, exe)
     assert os.path.isfile(path), f'{path} missing: run make setup'
@@ -94,13 +99,15 @@ def test_executable_runs_like_ros2_run(case, ros_context):
         executor.shutdown()
         probe.destroy_node()
         if process.poll() is None:
-            process.send_signal(signal.SIGINT)
+            process.send_signal(signum)
         try:
             code = process.wait(timeout=15.0)
         except subprocess.TimeoutExpired:
             process.kill()
             code = process.wait()
-    assert code == 0, f'{exe} exit code {code} after Ctrl-C: {_output(process)}'
+    output = _output(process)
+    assert code == 0, f'{exe} exit code {code} after {signal.Signals(signum).name}: {output}'
+    assert 'Traceback' not in output and 'FATAL' not in output, output
 
 
 def _output(process):

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.ros
 TOP = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(
     os.path.abspath(__file__)))))
 
-NODE_SCRIPT = textwrap.dedent('''
+NODE_SCRIPT = textwrap.dedent("""
     import sys, time
     from rclpy.node import Node
     from bitnaza_msgs_py.node_tools import run_node
@@ -48,7 +48,7 @@ NODE_SCRIPT = textwrap.dedent('''
             super().destroy_node()
 
     sys.exit(run_node(Probe, args=['--ros-args', '--log-level', 'warn']))
-''')
+""")
 
 
 def _start(mode, domain):
