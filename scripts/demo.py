@@ -29,10 +29,11 @@ def write_posture_figure(monitor, title: str, path: str) -> None:
     import numpy as np
     fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True,
                              gridspec_kw={'height_ratios': [1.2, 1, 1, 1]})
-    t0 = monitor.imu_time_s[0] if monitor.imu_time_s else 0.0
-    t = np.array(monitor.imu_time_s) - t0
-    axes[0].plot(t, np.degrees(monitor.roll_rad), label='roll')
-    axes[0].plot(t, np.degrees(monitor.pitch_rad), label='pitch')
+    imu = monitor.imu_record.array()          # (time_s, roll_rad, pitch_rad), decimated
+    t0 = monitor.imu_t0_s if monitor.imu_t0_s is not None else 0.0
+    t = imu[:, 0] - t0
+    axes[0].plot(t, np.degrees(imu[:, 1]), label='roll')
+    axes[0].plot(t, np.degrees(imu[:, 2]), label='pitch')
     axes[0].set_ylabel('deg')
     axes[0].set_title(f'{title}: IMU roll and pitch (20 Hz)')
     axes[0].legend()
@@ -40,10 +41,9 @@ def write_posture_figure(monitor, title: str, path: str) -> None:
     for k, legs in enumerate(((1, 2), (3, 4), (5, 6))):
         ax = axes[k + 1]
         for leg in legs:
-            series = monitor.funnel_series[leg - 1]
-            if not series:
+            arr = monitor.funnel_records[leg - 1].array()   # (t, e, psi, event), decimated
+            if not len(arr):
                 continue
-            arr = np.array([(a, b, c, d) for a, b, c, d in series], dtype=float)
             ts = arr[:, 0] - t0
             line, = ax.plot(ts, arr[:, 1], lw=0.7, label=f'leg {leg}: e = F* - y')
             ax.plot(ts, arr[:, 2], lw=0.6, color=line.get_color(), alpha=0.5,

@@ -6,18 +6,23 @@ one executor, the hardware (``mock``: the mock robot's topic face; ``mock_wire``
 robot behind the device emulators with the real ``mti300_driver`` and ``leg_can_driver`` in
 the loop; ``robot``: the two drivers on the real devices), the posture planner and six
 funnel controllers (or six impedance controllers). Each node keeps its own parameter file
-from ``share/<pkg>/config`` and stays runnable alone with ``ros2 run``. Bringup enables the
-legs once every force sensor reports, prints a progress line while running and the posture
-report at the end (roll and pitch variation and range, force errors per leg, events,
-violations, watchdog stops).
+from ``share/<pkg>/config`` and stays runnable alone with ``ros2 run``. On the mock, bringup
+enables the legs once every force sensor reports (``enable_legs``); with ``hardware: robot``
+it never does unless ``auto_enable_on_robot`` (read-only, default false) is set on purpose:
+the real legs move only after an operator's ``/legs/enable``. Bringup enables at most once
+per process, never again after a stop, recover or bus return. It prints a progress line
+while running and the posture report at the end (roll and pitch variation and range, force
+errors per leg, events, violations, watchdog stops). Every buffer it keeps is bounded
+(streaming statistics, decimated records for figures). ``bringup --help`` prints the usage.
 """
 import gc
 import json
 import math
 import sys
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException
@@ -37,22 +42,197 @@ from bitnaza_msgs_py.qos import qos_for
 HARDWARE = ('mock', 'mock_wire', 'robot')
 ENABLE_TIMEOUT_S = 30.0
 CONTROLLERS = ('funnel', 'impedance')
+RO = dict(read_only=True)
+# Bringup's parameters: (name, kind, default, description, declaration options); the node
+# declares them from this table and ``bringup --help`` prints it.
+PARAMETERS = [
+    ('hardware', 'string', 'mock', 'what stands for the robot',
+     dict(choices=list(HARDWARE), **RO)),
+    ('controller', 'string', 'funnel', 'leg force controller',
+     dict(choices=list(CONTROLLERS), **RO)),
+    ('course', 'string', 'parallel', 'mock robot course (flat, parallel, separated, rough '
+     'or a YAML path)', RO),
+    ('funnel.a', 'float', 750.0, 'funnel a of all six legs',
+     dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
+    ('funnel.b', 'float', 7.20, 'funnel b of all six legs',
+     dict(unit='1/s', low=0.0, high=1e3, open_low=True, **RO)),
+    ('funnel.xi', 'float', 250.0, 'funnel xi of all six legs',
+     dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
+    ('duration_s', 'float', 0.0, 'run time; 0: the mock course duration plus settle time, '
+     'or until Ctrl-C on the robot', dict(unit='s', low=0.0, high=3600.0, **RO)),
+    ('start_delay_s', 'float', 3.0, 'mock robot stands this long before driving',
+     dict(unit='s', low=0.0, high=60.0, **RO)),
+    ('speed_m_per_s', 'float', 0.3, 'mock robot forward speed',
+     dict(unit='m/s', low=0.0, high=3.0, **RO)),
+    ('seed', 'int', 1, 'mock robot noise seed', dict(low=0, high=2 ** 31 - 1, **RO)),
+    ('enable_legs', 'bool', True, 'call /legs/enable once every force sensor reports (mock '
+     'hardware; with hardware robot only if auto_enable_on_robot is also set)', {}),
+    ('auto_enable_on_robot', 'bool', False, 'with hardware robot: let enable_legs enable '
+     'the real legs by itself, once per start of bringup (false: the legs move only after '
+     'an operator calls /legs/enable)', RO),
+    ('progress_period_s', 'float', 1.0, 'progress line period (0: none)',
+     dict(unit='s', low=0.0, high=60.0)),
+    ('executor', 'string', 'auto', 'rclpy executor (auto: the EventsExecutor)',
+     dict(choices=['auto', 'events', 'single'], **RO)),
+    ('report_json', 'string', '', 'write the posture report here (empty: no file)', {}),
+]
+
+
+def usage() -> str:
+    """Return ``bringup --help``: how to start it and every parameter with its default."""
+    lines = [
+        'usage: ros2 run bitnaza_posture bringup [-h] --ros-args '
+        '[--params-file config/bringup.yaml] [-p name:=value ...]',
+        '',
+        'The whole BITNAZA graph in one process: hardware (mock, mock_wire or robot), the',
+        'posture planner and six leg controllers; prints progress and the posture report.',
+        'With hardware robot the legs stay disabled until an operator calls /legs/enable',
+        '(unless auto_enable_on_robot is set on purpose). Ctrl-C (or SIGTERM, SIGHUP,',
+        'SIGQUIT) stops the legs and ends the run.',
+        '',
+        'parameters (default):']
+    for name, kind, default, description, options in PARAMETERS:
+        unit = f" [{options['unit']}]" if 'unit' in options else ''
+        extra = f", one of {options['choices']}" if 'choices' in options else ''
+        ro = ', read-only' if options.get('read_only') else ''
+        lines.append(f'  {name} ({kind}, {default!r}){unit}: {description}{extra}{ro}')
+    return '\n'.join(lines)
+
+
+def wants_help(args: Sequence[str]) -> bool:
+    """Return whether the command line (before ``--ros-args``) asks for ``-h``/``--help``."""
+    own = list(args[1:])
+    if '--ros-args' in own:
+        own = own[:own.index('--ros-args')]
+    return '-h' in own or '--help' in own
+
+
+class RunningStats:
+    """Streaming statistics of one signal: count, min, max, mean and variance (Welford)."""
+
+    __slots__ = ('count', 'min', 'max', 'mean', '_m2')
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.min = math.inf
+        self.max = -math.inf
+        self.mean = 0.0
+        self._m2 = 0.0
+
+    def add(self, value: float) -> None:
+        """Add one finite sample."""
+        self.count += 1
+        if value < self.min:
+            self.min = value
+        if value > self.max:
+            self.max = value
+        delta = value - self.mean
+        self.mean += delta / self.count
+        self._m2 += delta * (value - self.mean)
+
+    @property
+    def range(self) -> float:
+        """Return max - min (nan without samples)."""
+        return self.max - self.min if self.count else math.nan
+
+    @property
+    def std(self) -> float:
+        """Return the population standard deviation (nan without samples)."""
+        return math.sqrt(self._m2 / self.count) if self.count else math.nan
+
+
+class DecimatedRecord:
+    """
+    A bounded record of a whole run for figures: at most ``capacity`` rows, evenly decimated.
+
+    Rows are kept every ``stride``-th sample; when the record fills up every second row is
+    dropped and the stride doubles, so the record always spans the run from its start with
+    between ``capacity / 2`` and ``capacity`` rows. A column named in ``sticky`` keeps the
+    maximum of the samples a kept row stands for (an event between two kept rows is not lost).
+    Memory is allocated once (numpy), nothing grows with the run's length.
+    """
+
+    def __init__(self, columns: int, capacity: int = 4096, sticky: Optional[int] = None):
+        if capacity < 2 or capacity % 2:
+            raise ValueError(f'capacity must be even and >= 2, got {capacity}')
+        self._rows = np.zeros((capacity, columns))
+        self._capacity = capacity
+        self._sticky = sticky
+        self._length = 0
+        self._stride = 1
+        self._seen = 0
+        self._pending = 0.0
+
+    def __len__(self) -> int:
+        """Return the number of rows kept."""
+        return self._length
+
+    @property
+    def stride(self) -> int:
+        """Return how many samples one kept row stands for."""
+        return self._stride
+
+    def append(self, *row: float) -> None:
+        """Offer one sample; it is kept when it falls on the stride."""
+        sticky = self._sticky
+        if sticky is not None:
+            self._pending = max(self._pending, row[sticky])
+        self._seen += 1
+        if (self._seen - 1) % self._stride:
+            return
+        if self._length == self._capacity:
+            rows = self._rows
+            if sticky is not None:
+                np.maximum(rows[0::2, sticky], rows[1::2, sticky], out=rows[0::2, sticky])
+            half = self._capacity // 2
+            rows[:half] = rows[0::2]
+            self._length = half
+            self._stride *= 2
+            # The sample seen now lies on the old stride; keep it only on the new one.
+            if (self._seen - 1) % self._stride:
+                return
+        self._rows[self._length] = row
+        if sticky is not None:
+            self._rows[self._length, sticky] = self._pending
+            self._pending = 0.0
+        self._length += 1
+
+    def array(self) -> np.ndarray:
+        """Return the kept rows (a copy), one row per kept sample."""
+        return self._rows[:self._length].copy()
 
 
 class PostureMonitor:
-    """Collects the posture report from the graph's topics (ROS-free bookkeeping)."""
+    """
+    Collects the posture report from the graph's topics (ROS-free bookkeeping).
 
-    def __init__(self) -> None:
-        self.imu_time_s: List[float] = []
-        self.roll_rad: List[float] = []
-        self.pitch_rad: List[float] = []
+    Every buffer is bounded, so bringup can run for hours: the report's figures are streaming
+    statistics (min, max, mean and variance of roll and pitch; force-error min and max; counts)
+    and the figures' samples a :class:`DecimatedRecord` per stream.
+    """
+
+    def __init__(self, skip_s: Sequence[float] = (0.0, 1.0), record_rows: int = 4096) -> None:
+        """
+        Create an empty monitor.
+
+        :param skip_s: the windows the angle statistics are kept for, each starting this
+            long after the first IMU sample [s]; :meth:`summary` accepts these
+        :param record_rows: rows of each bounded record for figures
+        """
+        self.imu_t0_s: Optional[float] = None
+        self.last_roll_rad: Optional[float] = None
+        self.last_pitch_rad: Optional[float] = None
+        self._angle_stats: Dict[float, Tuple[RunningStats, RunningStats]] = {
+            float(s): (RunningStats(), RunningStats()) for s in skip_s}
         self.error_min_n = [math.inf] * contract.LEG_COUNT
         self.error_max_n = [-math.inf] * contract.LEG_COUNT
         self.events = [0] * contract.LEG_COUNT
         self.violations = [0] * contract.LEG_COUNT
         self.funnel_ticks = [0] * contract.LEG_COUNT
-        # (time_s, error_n, funnel_n, event) per leg, for figures
-        self.funnel_series: List[List[tuple]] = [[] for _ in contract.LEG_NUMBERS]
+        # (time_s, roll_rad, pitch_rad) and per leg (time_s, error_n, funnel_n, event)
+        self.imu_record = DecimatedRecord(3, record_rows)
+        self.funnel_records = [DecimatedRecord(4, record_rows, sticky=3)
+                               for _ in contract.LEG_NUMBERS]
         self.watchdog_stops: Dict[str, str] = {}
         self.hardware_stops: Dict[str, str] = {}     # drivers' or mock's ERROR, first one
         self.hardware_overruns = 0
@@ -63,9 +243,15 @@ class PostureMonitor:
 
     def add_imu(self, t_s: float, roll_rad: float, pitch_rad: float) -> None:
         """Record one IMU sample."""
-        self.imu_time_s.append(t_s)
-        self.roll_rad.append(roll_rad)
-        self.pitch_rad.append(pitch_rad)
+        if self.imu_t0_s is None:
+            self.imu_t0_s = t_s
+        self.last_roll_rad, self.last_pitch_rad = roll_rad, pitch_rad
+        roll_deg, pitch_deg = math.degrees(roll_rad), math.degrees(pitch_rad)
+        for skip, (roll, pitch) in self._angle_stats.items():
+            if t_s >= self.imu_t0_s + skip:
+                roll.add(roll_deg)
+                pitch.add(pitch_deg)
+        self.imu_record.append(t_s, roll_rad, pitch_rad)
 
     def add_funnel_state(self, leg: int, record: Dict[str, float], count_errors: bool) -> None:
         """Record one funnel-state message of ``leg``."""
@@ -75,26 +261,34 @@ class PostureMonitor:
         if record['violation'] > 0.5:
             self.violations[i] += 1
         e = record['error_n']
-        self.funnel_series[i].append((record['time_s'], e, record['funnel_n'],
-                                      record['event'] > 0.5))
+        self.funnel_records[i].append(record['time_s'], e, record['funnel_n'],
+                                      1.0 if record['event'] > 0.5 else 0.0)
         if count_errors and math.isfinite(e):
             self.error_min_n[i] = min(self.error_min_n[i], e)
             self.error_max_n[i] = max(self.error_max_n[i], e)
 
+    def worst_error_n(self) -> Optional[float]:
+        """Return the largest |force error| counted so far [N] (None before any)."""
+        return max((max(abs(lo), abs(hi)) for lo, hi in zip(self.error_min_n, self.error_max_n)
+                    if math.isfinite(lo)), default=None)
+
     def summary(self, skip_s: float = 0.0) -> Dict[str, object]:
         """Return the posture report; angles from IMU samples later than ``skip_s``."""
-        pairs = [(r, p) for t, r, p in zip(self.imu_time_s, self.roll_rad, self.pitch_rad)
-                 if t >= (self.imu_time_s[0] + skip_s if self.imu_time_s else 0.0)]
-        out: Dict[str, object] = {'imu_samples': len(pairs), 'force_samples':
+        try:
+            roll, pitch = self._angle_stats[float(skip_s)]
+        except KeyError:
+            raise ValueError(f'skip_s {skip_s} is not one of the kept windows '
+                             f'{sorted(self._angle_stats)}') from None
+        out: Dict[str, object] = {'imu_samples': roll.count, 'force_samples':
                                   self.force_samples}
-        if pairs:
-            roll = [math.degrees(r) for r, _ in pairs]
-            pitch = [math.degrees(p) for _, p in pairs]
-            out.update(roll_min_deg=min(roll), roll_max_deg=max(roll),
-                       roll_range_deg=max(roll) - min(roll), pitch_min_deg=min(pitch),
-                       pitch_max_deg=max(pitch), pitch_range_deg=max(pitch) - min(pitch))
+        if roll.count:
+            out.update(roll_min_deg=roll.min, roll_max_deg=roll.max,
+                       roll_range_deg=roll.max - roll.min, pitch_min_deg=pitch.min,
+                       pitch_max_deg=pitch.max, pitch_range_deg=pitch.max - pitch.min)
             which = 'roll' if out['roll_range_deg'] >= out['pitch_range_deg'] else 'pitch'
-            out.update(angle=which, angle_range_deg=out[f'{which}_range_deg'])
+            out.update(angle=which, angle_range_deg=out[f'{which}_range_deg'],
+                       roll_mean_deg=roll.mean, roll_std_deg=roll.std,
+                       pitch_mean_deg=pitch.mean, pitch_std_deg=pitch.std)
         out.update(force_error_min_n=[None if math.isinf(v) else v for v in self.error_min_n],
                    force_error_max_n=[None if math.isinf(v) else v for v in self.error_max_n],
                    events=list(self.events), violations=list(self.violations),
@@ -140,34 +334,10 @@ class BringupNode(Node):
         super().__init__('bringup', **kwargs)
         p = ParameterSet(self)
         self.params = p
-        p.declare_string('hardware', 'mock', 'what stands for the robot', list(HARDWARE),
-                         read_only=True)
-        p.declare_string('controller', 'funnel', 'leg force controller', list(CONTROLLERS),
-                         read_only=True)
-        p.declare_string('course', 'parallel', 'mock robot course (flat, parallel, '
-                         'separated, rough or a YAML path)', read_only=True)
-        p.declare_float('funnel.a', 750.0, 'funnel a of all six legs', 'N', 0.0, 1e5,
-                        read_only=True, open_low=True)
-        p.declare_float('funnel.b', 7.20, 'funnel b of all six legs', '1/s', 0.0, 1e3,
-                        read_only=True, open_low=True)
-        p.declare_float('funnel.xi', 250.0, 'funnel xi of all six legs', 'N', 0.0, 1e5,
-                        read_only=True, open_low=True)
-        p.declare_float('duration_s', 0.0, 'run time; 0: the mock course duration plus '
-                        'settle time, or until Ctrl-C on the robot', 's', 0.0, 3600.0,
-                        read_only=True)
-        p.declare_float('start_delay_s', 3.0, 'mock robot stands this long before driving',
-                        's', 0.0, 60.0, read_only=True)
-        p.declare_float('speed_m_per_s', 0.3, 'mock robot forward speed', 'm/s', 0.0, 3.0,
-                        read_only=True)
-        p.declare_int('seed', 1, 'mock robot noise seed', 0, 2 ** 31 - 1, read_only=True)
-        p.declare_bool('enable_legs', True, 'call /legs/enable once every force sensor '
-                       'reports')
-        p.declare_float('progress_period_s', 1.0, 'progress line period (0: none)', 's',
-                        0.0, 60.0)
-        p.declare_string('executor', 'auto', 'rclpy executor (auto: the EventsExecutor)',
-                         ['auto', 'events', 'single'],
-                         read_only=True)
-        p.declare_string('report_json', '', 'write the posture report here (empty: no file)')
+        declarers = {'float': p.declare_float, 'int': p.declare_int, 'bool': p.declare_bool,
+                     'string': p.declare_string}
+        for name, kind, default, description, options in PARAMETERS:
+            declarers[kind](name, default, description, **options)
         p.finish()
         self.monitor = PostureMonitor()
         self.enabled = False
@@ -188,6 +358,16 @@ class BringupNode(Node):
                 lambda msg, leg=leg: self._on_funnel_state(leg, msg),
                 qos_for(contract.FUNNEL_STATE))
         self._last_force = None
+        self._enable_attempts = 0
+        self._first_attempt_wall_s: Optional[float] = None
+        self.enable_given_up = False
+        if p.values['hardware'] == 'robot':
+            self.get_logger().info(
+                'legs stay disabled until an operator enables them: ros2 service call '
+                f'{contract.LEGS_ENABLE.name} std_srvs/srv/SetBool "{{data: true}}"'
+                if not p.values['auto_enable_on_robot'] else
+                'auto_enable_on_robot is set: bringup enables the real legs once, as soon '
+                'as every force sensor reports')
         period = p.values['progress_period_s']
         if period > 0.0:
             self.create_timer(period, self._progress)
@@ -196,6 +376,11 @@ class BringupNode(Node):
     def value(self):
         """Return the parameter values."""
         return self.params.values
+
+    @property
+    def auto_enables(self) -> bool:
+        """Return whether bringup itself calls /legs/enable (see :func:`auto_enable_allowed`)."""
+        return auto_enable_allowed(self.value)
 
     def _on_imu(self, msg: Imu) -> None:
         try:
@@ -211,11 +396,27 @@ class BringupNode(Node):
             return
         self.monitor.force_samples += 1
         self._last_force = forces
-        if self.value['enable_legs'] and not self.enabled and self._enable_future is None \
-                and all(math.isfinite(f) for f in forces):
-            if self._enable_client.service_is_ready():
-                self._enable_future = self._enable_client.call_async(SetBool.Request(data=True))
-                self._enable_future.add_done_callback(self._on_enabled)
+        # Bringup enables the legs at most once per process: never again after a stop,
+        # recover or bus return (the drivers keep the legs disabled until enabled again).
+        if self.enabled or self.enable_given_up or self._enable_future is not None \
+                or not self.auto_enables or not all(math.isfinite(f) for f in forces):
+            return
+        now = time.monotonic()
+        if self._first_attempt_wall_s is None:
+            self._first_attempt_wall_s = now
+        elif self.value['hardware'] == 'robot' \
+                and now - self._first_attempt_wall_s > ENABLE_TIMEOUT_S:
+            # On the robot a refused enable is not retried for ever: a drive that becomes
+            # ready much later must not start moving without an operator.
+            self.enable_given_up = True
+            self.get_logger().warning(
+                f'legs not enabled after {ENABLE_TIMEOUT_S:.0f} s of attempts: bringup stops '
+                'trying; enable them by hand')
+            return
+        if self._enable_client.service_is_ready():
+            self._enable_attempts += 1
+            self._enable_future = self._enable_client.call_async(SetBool.Request(data=True))
+            self._enable_future.add_done_callback(self._on_enabled)
 
     def _on_enabled(self, future) -> None:
         result = future.result()
@@ -225,6 +426,8 @@ class BringupNode(Node):
             self.enabled_wall_s = self._enable_wall_s
             self.get_logger().info(f'legs enabled: {result.message}')
         else:
+            if result is not None and self._enable_attempts == 1:
+                self.get_logger().warning(f'legs enable refused: {result.message}; retrying')
             self._enable_future = None     # try again on the next force sample
 
     def _on_funnel_state(self, leg: int, msg: Float64MultiArray) -> None:
@@ -257,16 +460,41 @@ class BringupNode(Node):
 
     def _progress(self) -> None:
         m = self.monitor
-        t = time.monotonic() - self._start_wall_s
-        angles = ''
-        if m.roll_rad:
-            angles = (f'roll {math.degrees(m.roll_rad[-1]):+6.2f} deg  '
-                      f'pitch {math.degrees(m.pitch_rad[-1]):+6.2f} deg')
-        worst = max((max(abs(lo), abs(hi)) for lo, hi in zip(m.error_min_n, m.error_max_n)
-                     if math.isfinite(lo)), default=float('nan'))
-        print(f'[bringup] t {t:6.1f} s  {"enabled " if self.enabled else "disabled"}  '
-              f'{angles}  |e|max {worst:7.1f} N  events {sum(m.events):4d}  '
-              f'violations {sum(m.violations)}  stops {len(m.watchdog_stops)}', flush=True)
+        print(progress_line(time.monotonic() - self._start_wall_s, self.enabled,
+                            m.last_roll_rad, m.last_pitch_rad, m.worst_error_n(),
+                            sum(m.events), sum(m.violations), len(m.watchdog_stops)),
+              flush=True)
+
+
+def auto_enable_allowed(values: Dict[str, object]) -> bool:
+    """
+    Return whether bringup may call /legs/enable by itself.
+
+    On the mock (``mock``, ``mock_wire``): ``enable_legs``. With ``hardware: robot`` only
+    when the user also set the read-only ``auto_enable_on_robot`` on purpose: otherwise the
+    real legs move only after an operator's ``/legs/enable``.
+    """
+    if not values['enable_legs']:
+        return False
+    return values['hardware'] != 'robot' or bool(values['auto_enable_on_robot'])
+
+
+def progress_line(t_s: float, enabled: bool, roll_rad: Optional[float],
+                  pitch_rad: Optional[float], worst_error_n: Optional[float], events: int,
+                  violations: int, stops: int) -> str:
+    """Return the progress line; a figure without data yet reads ``waiting``, never nan."""
+    def finite(value: Optional[float]) -> bool:
+        return value is not None and math.isfinite(value)
+
+    if finite(roll_rad) and finite(pitch_rad):
+        angles = (f'roll {math.degrees(roll_rad):+6.2f} deg  '
+                  f'pitch {math.degrees(pitch_rad):+6.2f} deg')
+    else:
+        angles = 'roll/pitch waiting'
+    worst = f'{worst_error_n:7.1f} N' if finite(worst_error_n) else 'waiting'
+    return (f'[bringup] t {t_s:6.1f} s  {"enabled " if enabled else "disabled"}  '
+            f'{angles}  |e|max {worst}  events {events:4d}  violations {violations}  '
+            f'stops {stops}')
 
 
 def build_graph(bringup: BringupNode, context=None) -> List[Node]:
@@ -381,7 +609,7 @@ class BringupSession:
 
     def run_to_end(self) -> None:
         """Wait for the legs' enable (if bringup enables them), then run the duration."""
-        if self.bringup.value['enable_legs'] and not math.isinf(self.duration_s):
+        if self.bringup.auto_enables and not math.isinf(self.duration_s):
             if not self.spin_for(ENABLE_TIMEOUT_S, until=lambda: self.bringup.enabled):
                 print(f'[bringup] legs not enabled after {ENABLE_TIMEOUT_S:.0f} s: stopping',
                       flush=True)
@@ -406,15 +634,25 @@ class BringupSession:
                        / max(wall, 1e-9), legs_enabled=self.bringup.enabled,
                        enable_delay_s=(None if self.bringup.enabled_wall_s is None else
                                        self.bringup.enabled_wall_s - self.started_wall_s),
+                       bringup_enables=self.bringup.auto_enables,
                        hardware=v['hardware'], controller=v['controller'], course=v['course'],
                        funnel=[v['funnel.a'], v['funnel.b'], v['funnel.xi']])
         return summary
 
     def close(self) -> None:
-        """Stop the executor and destroy every node."""
+        """Stop the executor and destroy every node (each one, even if another fails)."""
         self.executor.shutdown()
+        destroyed, failed = [], []
         for node in [*self.nodes, self.bringup]:
-            node.destroy_node()
+            name = node.get_fully_qualified_name()
+            try:
+                node.destroy_node()
+                destroyed.append(name)
+            except Exception as exc:     # every node gets its turn
+                failed.append(f'{name} ({type(exc).__name__}: {exc})')
+        self.destroyed = destroyed
+        print(f'[bringup] {len(destroyed)} nodes destroyed: {", ".join(destroyed)}'
+              + (f'; FAILED: {", ".join(failed)}' if failed else ''), flush=True)
 
 
 def run(args=None, parameter_overrides=None, context=None,
@@ -459,13 +697,21 @@ def run(args=None, parameter_overrides=None, context=None,
 
 def main(args=None) -> int:
     """Entry point of ``ros2 run bitnaza_posture bringup``."""
+    args = args if args is not None else sys.argv
+    if wants_help(args):
+        print(usage())
+        return 0
     try:
-        summary = run(args=args if args is not None else sys.argv)
+        summary = run(args=args)
     except (ValueError, ImportError) as exc:
         print(f'[bringup] {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    return 0 if summary.get('legs_enabled') or summary.get('interrupted') else 1
+    # 1: bringup was to enable the legs and could not; on the robot enabling is the
+    # operator's, so a run without an enable is normal there.
+    ok = summary.get('legs_enabled') or summary.get('interrupted') \
+        or not summary.get('bringup_enables')
+    return 0 if ok else 1
 
 
 if __name__ == '__main__':
