@@ -3,7 +3,7 @@ SHELL := /bin/bash
 ENV := source scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: all setup demo test experiments bench lint docs clean
+.PHONY: all setup demo test experiments bench lint docs clean fuzz
 
 all: test
 
@@ -21,6 +21,9 @@ experiments: setup
 
 bench: setup
 	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done
+
+fuzz: setup
+	@$(ENV) && export ROS_DOMAIN_ID=68 && python scripts/fuzz.py
 
 lint: setup
 	@$(ENV) && python -m pytest test/test_lint.py
