@@ -16,4 +16,9 @@
     disturbance_rate_bound_n_per_s: 0.0    # sup|force-rate disturbance| in the Omega bound
     require_feasible: true                 # reject sets failing the corrected Theorem 1
     watchdog_timeout_s: 0.1                # [s] stale force / desired force -> zero command
-    max_velocity_m_per_s: 0.5              # [m/s] command clamp (kp*u_max/K = 0.278 m/s)
+                                           #     (hard maximum 0.5 s)
+    stamp_tolerance_s: 0.05                # [s] largest stamp lead over the node clock
+    max_velocity_m_per_s: 0.3              # [m/s] command clamp, at most the cylinders' top
+                                           #     speed 0.3 m/s (kp*u_max/K = 0.278 m/s)
+    force_desired_min_n: 100.0             # [N] accepted F* range: the planner's
+    force_desired_max_n: 3000.0            #     force_min_n / force_max_n

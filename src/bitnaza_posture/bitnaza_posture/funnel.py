@@ -13,13 +13,21 @@ psi(tau) = a exp(-b tau) + xi::
 Breach guard (erratum 4): |e| >= psi(tau) forces an event and the tick is re-evaluated with
 psi(0); if still |e| >= psi(0) the output is Umax sgn(e) and the tick is flagged as a
 funnel violation. At most one event per tick; sgn(0) = 0; non-finite inputs give a zero
-output and a flag (erratum 9). The cylinder command is the rod velocity v = kp u / K.
+output and a flag (erratum 9). The cylinder command is the rod velocity v = kp u / K,
+clamped to the cylinders' top speed; a non-finite intermediate gives v = 0 and a flagged
+numeric fault (never a clamp of NaN). A sample time earlier than the previous one resets the
+funnel at that sample (counted), so a bad stamp can never freeze psi at psi(0).
+
+Parameter validation is guarded arithmetic: every parameter has a physically meaningful hard
+range (``PARAMETER_LIMITS``) and every derived quantity of the law and of the Theorem 1 check
+is computed with explicit zero, underflow and overflow checks, so a rejected set comes back
+as a reason, never as an exception.
 
 Plain Python (``math`` only): a step costs a few microseconds.
 """
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 from bitnaza_msgs_py import contract, robot
 
@@ -34,6 +42,57 @@ DEFAULT_FORCE_RATE_BOUND_N_PER_S = 2000.0
 
 # The three funnel sets [a, b, xi] of the paper's Tests 1-3.
 PAPER_FUNNEL_SETS = ((750.0, 7.20, 250.0), (750.0, 1.25, 250.0), (600.0, 7.20, 400.0))
+
+# Hard ranges of every parameter: (low, high, low_open, high_open). Values outside are
+# physically meaningless for a 436 kg robot with 1 t load cells (a funnel narrower than 1 N
+# is below the sensor noise; a leg spring below 1 kN/m or above 10 MN/m, a force-loop gain
+# below 10 N/s or above 1 MN/s is not this plant) and are where the arithmetic of the law
+# and of Theorem 1 underflows or overflows. The node's descriptors use the same numbers.
+PARAMETER_LIMITS: Dict[str, Tuple[float, float, bool, bool]] = {
+    'a_n': (1.0, 1e5, False, False),
+    'b_per_s': (1e-3, 1e3, False, False),
+    'xi_n': (1.0, 1e5, False, False),
+    'rho5': (1e-3, 1.0, False, True),
+    'varrho': (1e-3, 1.0, False, True),
+    'u_max': (1e-3, 1e3, False, False),
+    'kp_n_per_s': (10.0, 1e6, False, False),
+    'stiffness_n_per_m': (1e3, 1e7, False, False),
+    'force_rate_bound_n_per_s': (0.0, 1e6, False, False),
+    'disturbance_rate_bound_n_per_s': (0.0, 1e6, False, False),
+}
+
+# No rod velocity command ever exceeds the cylinders' top speed.
+VELOCITY_LIMIT_M_PER_S = robot.CYLINDER_TOP_SPEED_M_PER_S
+
+
+class NumericFault(ArithmeticError):
+    """A zero denominator, an underflow to zero or a non-finite intermediate result."""
+
+
+def _finite(value: float, what: str) -> float:
+    """Return ``value`` if finite, else raise NumericFault naming ``what``."""
+    if not math.isfinite(value):
+        raise NumericFault(f'{what} is not finite ({value!r})')
+    return value
+
+
+def _positive(value: float, what: str) -> float:
+    """Return ``value`` if finite and > 0 (no underflow to 0), else raise NumericFault."""
+    if not (math.isfinite(value) and value > 0.0):
+        raise NumericFault(f'{what} = {value!r} must be finite and > 0 (underflow or '
+                           'overflow)')
+    return value
+
+
+def _ratio(numerator: float, denominator: float, what: str) -> float:
+    """Return numerator / denominator, finite, or raise NumericFault (never ZeroDivision)."""
+    if not (math.isfinite(denominator) and denominator != 0.0):
+        raise NumericFault(f'{what}: denominator {denominator!r} is zero or not finite')
+    return _finite(numerator / denominator, what)
+
+
+def _range_text(low: float, high: float, low_open: bool, high_open: bool) -> str:
+    return f'{"(" if low_open else "["}{low:g}, {high:g}{")" if high_open else "]"}'
 
 
 def sign(x: float) -> float:
@@ -111,20 +170,36 @@ class FunnelParameters:
         return self.a_n + self.xi_n
 
     def validate(self) -> List[str]:
-        """Return the reasons these parameters are invalid (empty list: valid)."""
+        """
+        Return the reasons these parameters are invalid (empty list: valid).
+
+        Each parameter must be finite and inside its hard range (``PARAMETER_LIMITS``); then
+        every derived quantity the law uses at run time (psi(0), kp/K, kp U-hat, a b,
+        rho5 varrho U-hat) must be finite and non-zero. Never raises.
+        """
         reasons = []
-        for name in ('a_n', 'b_per_s', 'xi_n', 'u_max', 'kp_n_per_s', 'stiffness_n_per_m'):
+        for name, (low, high, low_open, high_open) in PARAMETER_LIMITS.items():
             value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0.0:
-                reasons.append(f'{name} must be finite and > 0, got {value!r}')
-        for name in ('rho5', 'varrho'):
-            value = getattr(self, name)
-            if not math.isfinite(value) or not 0.0 < value < 1.0:
-                reasons.append(f'{name} must be in (0, 1), got {value!r}')
-        for name in ('force_rate_bound_n_per_s', 'disturbance_rate_bound_n_per_s'):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0.0:
-                reasons.append(f'{name} must be finite and >= 0, got {value!r}')
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                reasons.append(f'{name} must be a number, got {value!r}')
+                continue
+            inside = (math.isfinite(value) and (value > low if low_open else value >= low)
+                      and (value < high if high_open else value <= high))
+            if not inside:
+                reasons.append(f'{name} must be finite and in '
+                               f'{_range_text(low, high, low_open, high_open)}, got {value!r}')
+        if reasons:
+            return reasons
+        try:
+            _positive(self.a_n + self.xi_n, 'psi(0) = a + xi')
+            _positive(_ratio(self.kp_n_per_s, self.stiffness_n_per_m, 'kp/K'), 'kp/K')
+            _positive(self.kp_n_per_s * self.u_max, 'kp*Umax')
+            _positive(self.a_n * self.b_per_s, 'L_psi = a*b')
+            _positive(self.rho5 * self.varrho * self.u_max, 'rho5*varrho*Umax')
+        except NumericFault as exc:
+            reasons.append(str(exc))
         return reasons
 
 
@@ -237,6 +312,11 @@ class FeasibilityReport:
         return asdict(self)
 
 
+def _infeasible(reasons: List[str]) -> FeasibilityReport:
+    nan = math.nan
+    return FeasibilityReport(False, reasons, nan, nan, nan, nan, nan, nan, nan, nan, nan)
+
+
 def feasibility(params: FunnelParameters, initial_error_n: float = 0.0) -> FeasibilityReport:
     """
     Check the corrected Theorem 1 and compute varpi and the Theorem 2 dwell time delta.
@@ -246,39 +326,48 @@ def feasibility(params: FunnelParameters, initial_error_n: float = 0.0) -> Feasi
     psi(0) - |e(0)|}; delta = rho5 varrho U-hat varpi^2 / (a b (a + xi - varpi)) [s]
     (erratum 6).
 
+    Guarded arithmetic: a zero denominator, an underflow to zero or a non-finite
+    intermediate makes the set infeasible with a reason naming the quantity; this function
+    never raises.
+
     :param params: the parameter set
     :param initial_error_n: e(0) [N] at the start (or at a reset)
     :returns: the report; ``feasible`` is False with reasons when a condition fails
     """
     reasons = list(params.validate())
     if reasons:
-        nan = math.nan
-        return FeasibilityReport(False, reasons, nan, nan, nan, nan, nan, nan, nan, nan, nan)
-    om = omega(params)
-    l_psi = lipschitz_psi(params)
-    max_rate = params.kp_n_per_s * params.u_max
-    rho5_bound = 1.0 - om / max_rate
-    varrho_u = params.varrho * params.u_max
-    psi0 = params.psi0_n
-    if not max_rate > om:
-        reasons.append(f'kp*Umax = {max_rate:.1f} N/s must exceed Omega = {om:.1f} N/s')
-    if not params.rho5 < rho5_bound:
-        reasons.append(f'rho5 = {params.rho5} must be < 1 - Omega/(kp*Umax) = '
-                       f'{rho5_bound:.4f}')
-    if not varrho_u < 1.0:
-        reasons.append(f'varrho*Umax = {varrho_u:.3f} must be < 1')
-    e0 = abs(float(initial_error_n))
-    if not e0 < psi0:
-        reasons.append(f'|e(0)| = {e0:.1f} N must be < psi(0) = {psi0:.1f} N')
-    varpi = min(params.xi_n / 2.0,
-                params.kp_n_per_s * (1.0 - params.rho5) * params.xi_n / (2.0 * om),
-                psi0 - e0)
-    if varpi > 0.0:
-        delta = params.rho5 * varrho_u * varpi ** 2 / (l_psi * (psi0 - varpi))
-    else:
-        delta = 0.0
+        return _infeasible(reasons)
+    try:
+        e0 = abs(_finite(float(initial_error_n), 'e(0)'))
+        om = _positive(omega(params), 'Omega')
+        l_psi = _positive(lipschitz_psi(params), 'L_psi = a*b')
+        max_rate = _positive(params.kp_n_per_s * params.u_max, 'kp*Umax')
+        rho5_bound = _finite(1.0 - _ratio(om, max_rate, 'Omega/(kp*Umax)'), 'rho5 bound')
+        varrho_u = _positive(params.varrho * params.u_max, 'varrho*Umax')
+        psi0 = _positive(params.psi0_n, 'psi(0)')
+        if not max_rate > om:
+            reasons.append(f'kp*Umax = {max_rate:.1f} N/s must exceed Omega = {om:.1f} N/s')
+        if not params.rho5 < rho5_bound:
+            reasons.append(f'rho5 = {params.rho5} must be < 1 - Omega/(kp*Umax) = '
+                           f'{rho5_bound:.4f}')
+        if not varrho_u < 1.0:
+            reasons.append(f'varrho*Umax = {varrho_u:.3f} must be < 1')
+        if not e0 < psi0:
+            reasons.append(f'|e(0)| = {e0:.1f} N must be < psi(0) = {psi0:.1f} N')
+        varpi = min(params.xi_n / 2.0,
+                    _ratio(params.kp_n_per_s * (1.0 - params.rho5) * params.xi_n, 2.0 * om,
+                           'kp(1 - rho5)xi/(2 Omega)'),
+                    psi0 - e0)
+        if varpi > 0.0:
+            delta = _finite(_ratio(params.rho5 * varrho_u * varpi ** 2,
+                                   l_psi * (psi0 - varpi), 'delta'), 'delta')
+        else:
+            delta = 0.0
+        threshold = _finite(event_threshold_error_n(params), 'event threshold')
+    except (ArithmeticError, ValueError) as exc:    # NumericFault is an ArithmeticError
+        return _infeasible(reasons + [f'numeric fault in the feasibility check: {exc}'])
     return FeasibilityReport(not reasons, reasons, om, l_psi, max_rate, rho5_bound, varrho_u,
-                             varpi, delta, event_threshold_error_n(params), psi0)
+                             varpi, delta, threshold, psi0)
 
 
 @dataclass
@@ -290,7 +379,10 @@ class FunnelStep:
     with psi(0) on an event tick); in a violation they are reported as U-hat sgn(e), the
     output used. ``breach`` is True when |e| >= psi(tau) before the guard acted;
     ``input_valid`` is False when an input was NaN or infinite (then the output is zero and
-    the force fields hold the last valid values).
+    the force fields hold the last valid values). ``numeric_fault`` is True when an
+    intermediate result was not finite (the output and velocity are then zero);
+    ``time_reset`` is True when the sample time went backwards and the funnel was reset at
+    this sample.
     """
 
     time_s: float
@@ -309,6 +401,8 @@ class FunnelStep:
     event: bool
     breach: bool = False
     input_valid: bool = True
+    numeric_fault: bool = False
+    time_reset: bool = False
 
     def as_record(self) -> Dict[str, float]:
         """Return the contract's funnel-state record (for ``build_funnel_state``)."""
@@ -328,6 +422,8 @@ class FunnelCounters:
     violations: int = 0
     invalid_inputs: int = 0
     resets: int = 0
+    numeric_faults: int = 0
+    time_reversals: int = 0
 
 
 @dataclass
@@ -387,6 +483,7 @@ class FunnelController:
         if reasons:
             raise ValueError('; '.join(reasons))
         self._params = FunnelParameters(**asdict(params))
+        # validate() has checked that kp/K is finite and > 0.
         self._velocity_per_u = self._params.kp_n_per_s / self._params.stiffness_n_per_m
 
     def reset(self, t_s: float, force_desired_n: float, force_measured_n: float) -> bool:
@@ -433,14 +530,21 @@ class FunnelController:
         if not (math.isfinite(t_s) and math.isfinite(force_desired_n)
                 and math.isfinite(force_measured_n)):
             return self._hold(t_s)
+        e = force_desired_n - force_measured_n
+        if not math.isfinite(e):          # finite inputs whose difference overflows
+            return self._hold(t_s)
         state = self._state
+        time_reset = False
         if state.event_time_s is None:
+            self.reset(t_s, force_desired_n, force_measured_n)
+        elif t_s < state.last_time_s or t_s < state.event_time_s:
+            time_reset = True
+            self.counters.time_reversals += 1
             self.reset(t_s, force_desired_n, force_measured_n)
         assert state.event_time_s is not None     # reset() sets it
         p = self._params
         u_max = p.u_max
         psi0 = p.a_n + p.xi_n
-        e = force_desired_n - force_measured_n
         abs_e = abs(e)
         tau = t_s - state.event_time_s
         psi = p.a_n * math.exp(-p.b_per_s * tau) + p.xi_n if tau > 0.0 else psi0
@@ -470,6 +574,16 @@ class FunnelController:
                 u_k = u_s
             u = saturate(u_k, u_max)
         u *= self._sign
+        velocity = u * self._velocity_per_u
+        numeric_fault = not (math.isfinite(u) and math.isfinite(velocity)
+                             and math.isfinite(psi))
+        if numeric_fault:
+            # Never clamp a NaN into a full-speed command: zero output, flagged.
+            u = velocity = 0.0
+        elif velocity > VELOCITY_LIMIT_M_PER_S:
+            velocity = VELOCITY_LIMIT_M_PER_S
+        elif velocity < -VELOCITY_LIMIT_M_PER_S:
+            velocity = -VELOCITY_LIMIT_M_PER_S
         counters = self.counters
         counters.steps += 1
         if event:
@@ -478,12 +592,14 @@ class FunnelController:
             counters.breaches += 1
         if violation:
             counters.violations += 1
+        if numeric_fault:
+            counters.numeric_faults += 1
         state.last_time_s = t_s
         state.last_desired_n = force_desired_n
         state.last_measured_n = force_measured_n
         return FunnelStep(t_s, force_desired_n, force_measured_n, e, psi, u, u_k, u_s, ub,
-                          state.event_time_s, counters.events, violation,
-                          u * self._velocity_per_u, event, breach, True)
+                          state.event_time_s, counters.events, violation, velocity, event,
+                          breach, True, numeric_fault, time_reset)
 
 
 def make_parameters(a_n: float, b_per_s: float, xi_n: float, **kwargs) -> FunnelParameters:

@@ -7,32 +7,52 @@ ROS 2 node of one leg's funnel force controller (thin wrapper over ``funnel``).
 Subscribes ``/legs/force`` (sensor QoS) and ``/legs/force_desired`` (reliable); publishes
 ``cylinder_command`` and ``funnel_state`` relative to its namespace (``/leg_3/...``) and
 ``/diagnostics``. One command per force sample, computed in the force callback and stamped
-with the sample's stamp. A force sample older than ``watchdog_timeout_s`` (its stamp
-against the node clock), a desired force not received for that long, or an invalid (NaN)
-force of this leg give a zero velocity command and an ERROR diagnostic; a timer publishes
-zero when force samples stop arriving altogether.
+with the sample's stamp. Every time is the node clock's (``use_sim_time`` works).
+
+Input rules (each gives a zero velocity command, is counted and named on ``/diagnostics``):
+this leg's force NaN (``force_invalid``) or outside the load cell's rated range
+(``force_range``); a force sample stamped more than ``stamp_tolerance_s`` in the future
+(``stamp_future``) or older than ``watchdog_timeout_s`` (``stamp_old``); no valid desired
+force for ``watchdog_timeout_s`` (``desired_age``); no force sample at all for that long
+(``silent``, a timer). A desired force outside [``force_desired_min_n``,
+``force_desired_max_n``] or with a stamp in the future or too old is rejected (counted,
+logged per leg) and the last valid one is kept. A force stamp that goes backwards resets the
+funnel (``stamp_backwards``). Waiting for the first sample of a stream is a WARN, not an
+ERROR.
 """
 import math
 import sys
-import time
 from typing import Dict, Optional, Tuple
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from bitnaza_msgs_py import contract
+from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import (build_cylinder_command, build_diagnostic_status,
                                       build_funnel_state, ContractError, parse_leg_forces,
                                       seconds_from_time)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_posture.funnel import (feasibility, FeasibilityReport, FunnelController,
-                                    FunnelParameters)
+                                    FunnelParameters, PARAMETER_LIMITS)
 
 NODE_NAME = 'funnel_controller'
 DIAGNOSTICS_PERIOD_S = 1.0
 LOG_THROTTLE_S = 1.0
+
+# Hard limits of the safety parameters: no live change can loosen them beyond these.
+WATCHDOG_TIMEOUT_RANGE_S = (0.005, 0.5)
+STAMP_TOLERANCE_RANGE_S = (0.001, 0.5)
+# The planner's default force limits (config/posture_planner.yaml force_min_n, force_max_n).
+DEFAULT_FORCE_DESIRED_RANGE_N = (100.0, 3000.0)
+
+# Stop rules whose cause is a stream not started yet: WARN, not ERROR (startup is quiet).
+WAITING_RULES = ('waiting_force', 'waiting_desired')
+# Counted input rules (diagnostics key rejected.<rule>).
+INPUT_RULES = ('force_invalid', 'force_range', 'stamp_future', 'stamp_old',
+               'stamp_backwards', 'desired_range', 'desired_invalid', 'desired_stamp_future',
+               'desired_stamp_old', 'numeric_fault')
 
 # ROS parameter name -> FunnelParameters field.
 PARAMETER_FIELDS = {
@@ -46,6 +66,22 @@ PARAMETER_FIELDS = {
     'plant.stiffness': 'stiffness_n_per_m',
     'force_rate_bound_n_per_s': 'force_rate_bound_n_per_s',
     'disturbance_rate_bound_n_per_s': 'disturbance_rate_bound_n_per_s',
+}
+
+
+# ROS parameter name -> (description, unit) of the funnel parameters.
+PARAMETER_TEXT = {
+    'funnel.a': ('funnel amplitude a', 'N'),
+    'funnel.b': ('funnel decay rate b', '1/s'),
+    'funnel.xi': ('funnel floor xi', 'N'),
+    'event.rho5': ('event trigger ratio rho5', '1'),
+    'event.varrho': ('trigger floor varrho (U-bar >= varrho*u_max)', '1'),
+    'u_max': ('input saturation U-hat', '1'),
+    'plant.kp': ('force rate per unit input kp', 'N/s'),
+    'plant.stiffness': ('leg spring stiffness K (v = kp*u/K)', 'N/m'),
+    'force_rate_bound_n_per_s': ('sup|dF*/dt| assumed by the feasibility check', 'N/s'),
+    'disturbance_rate_bound_n_per_s': ('sup|force-rate disturbance| assumed by the '
+                                       'feasibility check', 'N/s'),
 }
 
 
@@ -72,8 +108,9 @@ class FunnelControllerNode(Node):
         self._desired_n: Optional[float] = None
         self._desired_rx_s = -math.inf
         self._last_force_rx_s: Optional[float] = None
-        self._stop_reason: Optional[str] = 'no force sample yet'
-        self._stop_kind: Optional[str] = 'start'
+        self._stop_reason: Optional[str] = 'waiting for the first force sample'
+        self._stop_kind: Optional[str] = 'waiting_force'
+        self.rejected: Dict[str, int] = {rule: 0 for rule in INPUT_RULES}
         self._running = False
         self._needs_reset = True
         self.bad_messages = 0
@@ -85,34 +122,31 @@ class FunnelControllerNode(Node):
         p = self.params
         self.leg = p.declare_int('leg', 1, 'leg number of this controller', 1,
                                  contract.LEG_COUNT, read_only=True)
-        p.declare_float('funnel.a', defaults.a_n, 'funnel amplitude a', 'N', 0.0, 1e5,
-                        open_low=True)
-        p.declare_float('funnel.b', defaults.b_per_s, 'funnel decay rate b', '1/s', 0.0, 1e3,
-                        open_low=True)
-        p.declare_float('funnel.xi', defaults.xi_n, 'funnel floor xi', 'N', 0.0, 1e5,
-                        open_low=True)
-        p.declare_float('event.rho5', defaults.rho5, 'event trigger ratio rho5', '1', 0.0, 1.0,
-                        open_low=True, open_high=True)
-        p.declare_float('event.varrho', defaults.varrho, 'trigger floor varrho (U-bar >= '
-                        'varrho*u_max)', '1', 0.0, 1.0, open_low=True, open_high=True)
-        p.declare_float('u_max', defaults.u_max, 'input saturation U-hat', '1', 0.0, 1e3,
-                        open_low=True)
-        p.declare_float('plant.kp', defaults.kp_n_per_s, 'force rate per unit input kp',
-                        'N/s', 0.0, 1e7, open_low=True)
-        p.declare_float('plant.stiffness', defaults.stiffness_n_per_m,
-                        'leg spring stiffness K (v = kp*u/K)', 'N/m', 0.0, 1e8, open_low=True)
-        p.declare_float('force_rate_bound_n_per_s', defaults.force_rate_bound_n_per_s,
-                        'sup|dF*/dt| assumed by the feasibility check', 'N/s', 0.0, 1e6)
-        p.declare_float('disturbance_rate_bound_n_per_s',
-                        defaults.disturbance_rate_bound_n_per_s,
-                        'sup|force-rate disturbance| assumed by the feasibility check', 'N/s',
-                        0.0, 1e6)
+        for name, field in PARAMETER_FIELDS.items():
+            low, high, open_low, open_high = PARAMETER_LIMITS[field]
+            description, unit = PARAMETER_TEXT[name]
+            p.declare_float(name, getattr(defaults, field), description + ' (hard range)',
+                            unit, low, high, open_low=open_low, open_high=open_high)
         p.declare_bool('require_feasible', True,
                        'reject parameter sets that fail the corrected Theorem 1')
         p.declare_float('watchdog_timeout_s', 0.1, 'largest age of the force sample and of '
-                        'the desired force before the command is zeroed', 's', 0.001, 10.0)
-        p.declare_float('max_velocity_m_per_s', 0.5, 'rod velocity command limit', 'm/s',
-                        0.0, 5.0, open_low=True)
+                        'the desired force before the command is zeroed (safety limit: hard '
+                        f'maximum {WATCHDOG_TIMEOUT_RANGE_S[1]} s)', 's',
+                        *WATCHDOG_TIMEOUT_RANGE_S)
+        p.declare_float('stamp_tolerance_s', 0.05, 'largest amount a force or desired-force '
+                        'stamp may lie ahead of the node clock (safety limit: hard maximum '
+                        f'{STAMP_TOLERANCE_RANGE_S[1]} s)', 's', *STAMP_TOLERANCE_RANGE_S)
+        p.declare_float('max_velocity_m_per_s', robot.CYLINDER_TOP_SPEED_M_PER_S,
+                        'rod velocity command limit (safety limit: at most the cylinders '
+                        'top speed)', 'm/s', 0.0, robot.CYLINDER_TOP_SPEED_M_PER_S,
+                        open_low=True)
+        sensor_low, sensor_high = robot.FORCE_SENSOR_RANGE_N
+        p.declare_float('force_desired_min_n', DEFAULT_FORCE_DESIRED_RANGE_N[0],
+                        'lowest accepted desired force (planner force_min_n)', 'N',
+                        sensor_low, sensor_high)
+        p.declare_float('force_desired_max_n', DEFAULT_FORCE_DESIRED_RANGE_N[1],
+                        'highest accepted desired force (planner force_max_n)', 'N',
+                        sensor_low, sensor_high)
         p.add_check(self._check_funnel)
         self._index = self.leg - 1
         self._leg_name = contract.leg_name(self.leg)
@@ -160,14 +194,22 @@ class FunnelControllerNode(Node):
         return self._stop_reason
 
     def _check_funnel(self, values: Dict[str, object]) -> Optional[str]:
-        params = funnel_parameters_from(values)
+        """Return why a would-be parameter set is rejected (None: accepted); never raises."""
+        try:
+            params = funnel_parameters_from(values)
+        except (TypeError, ValueError) as exc:
+            return f'invalid funnel parameters: {exc}'
         reasons = params.validate()
         if reasons:
             return '; '.join(reasons)
-        if values['require_feasible']:
-            report = feasibility(params)
-            if not report.feasible:
-                return ('infeasible (require_feasible is true): ' + '; '.join(report.reasons))
+        report = feasibility(params)        # guarded: a numeric fault is a reason
+        if any(r.startswith('numeric fault') for r in report.reasons):
+            return '; '.join(report.reasons)
+        if values['require_feasible'] and not report.feasible:
+            return 'infeasible (require_feasible is true): ' + '; '.join(report.reasons)
+        if not values['force_desired_min_n'] < values['force_desired_max_n']:
+            return (f'force_desired_min_n = {values["force_desired_min_n"]} must be < '
+                    f'force_desired_max_n = {values["force_desired_max_n"]}')
         return None
 
     def _apply(self, values: Dict[str, object]) -> None:
@@ -177,7 +219,11 @@ class FunnelControllerNode(Node):
         else:
             self._controller.set_parameters(params)     # takes effect on the next sample
         self._timeout_s = float(values['watchdog_timeout_s'])
-        self._max_velocity = float(values['max_velocity_m_per_s'])
+        self._stamp_tolerance_s = float(values['stamp_tolerance_s'])
+        self._max_velocity = min(float(values['max_velocity_m_per_s']),
+                                 robot.CYLINDER_TOP_SPEED_M_PER_S)
+        self._desired_range_n = (float(values['force_desired_min_n']),
+                                 float(values['force_desired_max_n']))
         self._report = feasibility(params, self._controller.initial_error_n)
         period_s = max(0.005, min(0.05, self._timeout_s / 2.0))
         if self._timer is None or abs(self._timer.timer_period_ns * 1e-9 - period_s) > 1e-9:
@@ -190,9 +236,8 @@ class FunnelControllerNode(Node):
 
     # -- control -------------------------------------------------------------------------
     def _now_s(self) -> float:
-        if self._clock.ros_time_is_active:      # use_sim_time: the /clock time
-            return self._clock.now().nanoseconds * 1e-9
-        return time.time_ns() * 1e-9            # the ROS clock is the system clock then
+        """Return the node clock's time [s] (the /clock time with use_sim_time)."""
+        return self._clock.now().nanoseconds * 1e-9
 
     def _own_force(self, msg: JointState) -> float:
         """Return this leg's force of a /legs/force message; raise ContractError if bad."""
@@ -210,11 +255,18 @@ class FunnelControllerNode(Node):
     def _publish_command(self, stamp, velocity_m_per_s: float) -> None:
         if not math.isfinite(velocity_m_per_s):
             velocity_m_per_s = 0.0
+        elif abs(velocity_m_per_s) > self._max_velocity:
+            velocity_m_per_s = math.copysign(self._max_velocity, velocity_m_per_s)
         msg = self._command_msg
         msg.header.stamp = stamp
         msg.velocity[0] = velocity_m_per_s
         self._command_pub.publish(msg)
         self.commands_published += 1
+
+    def _reject_desired(self, rule: str, text: str) -> None:
+        self.rejected[rule] += 1
+        self.get_logger().warning(f'{self._leg_name}: desired force rejected ({rule}): {text}',
+                                  throttle_duration_sec=LOG_THROTTLE_S)
 
     def _on_desired(self, msg: JointState) -> None:
         try:
@@ -227,11 +279,25 @@ class FunnelControllerNode(Node):
         value = forces[self._index]
         if not math.isfinite(value):
             self.bad_messages += 1
-            self.get_logger().warning(f'ignoring non-finite desired force {value!r} of '
-                                      f'{self._leg_name}', throttle_duration_sec=LOG_THROTTLE_S)
+            self._reject_desired('desired_invalid', f'non-finite value {value!r}')
+            return
+        low, high = self._desired_range_n
+        if not low <= value <= high:
+            self._reject_desired('desired_range', f'{value:.6g} N is outside the planner '
+                                 f'limits [{low:g}, {high:g}] N')
+            return
+        now_s = self._now_s()
+        ahead_s = seconds_from_time(msg.header.stamp) - now_s
+        if ahead_s > self._stamp_tolerance_s:
+            self._reject_desired('desired_stamp_future', f'stamp {ahead_s:.3f} s in the future '
+                                 f'(> stamp_tolerance_s = {self._stamp_tolerance_s} s)')
+            return
+        if -ahead_s > self._timeout_s:
+            self._reject_desired('desired_stamp_old', f'stamp {-ahead_s:.3f} s old '
+                                 f'(> watchdog_timeout_s = {self._timeout_s} s)')
             return
         self._desired_n = value
-        self._desired_rx_s = self._now_s()
+        self._desired_rx_s = now_s
 
     def _on_force(self, msg: JointState) -> None:
         now_s = self._now_s()
@@ -246,17 +312,26 @@ class FunnelControllerNode(Node):
         self._last_force_rx_s = now_s
         if not math.isfinite(force_n):
             self.bad_messages += 1
-            self._stop('sensor', f'force sensor of {self._leg_name} invalid ({force_n!r})',
-                       stamp)
+            self._stop('force_invalid', f'force sensor of {self._leg_name} invalid '
+                       f'({force_n!r})', stamp)
+            return
+        sensor_low, sensor_high = robot.FORCE_SENSOR_RANGE_N
+        if not sensor_low <= force_n <= sensor_high:
+            self._stop('force_range', f'force {force_n:.6g} N of {self._leg_name} is outside '
+                       f'the sensor rated range [{sensor_low:g}, {sensor_high:g}] N', stamp)
             return
         stamp_s = seconds_from_time(stamp)
         age_s = now_s - stamp_s
+        if -age_s > self._stamp_tolerance_s:
+            self._stop('stamp_future', f'force sample stamped {-age_s:.3f} s in the future '
+                       f'(> stamp_tolerance_s = {self._stamp_tolerance_s} s)', stamp)
+            return
         if age_s > self._timeout_s:
-            self._stop('force_age', f'force sample is {age_s:.3f} s old '
+            self._stop('stamp_old', f'force sample is {age_s:.3f} s old '
                        f'(> {self._timeout_s} s)', stamp)
             return
         if self._desired_n is None:
-            self._stop('no_desired', 'no desired force received yet', stamp)
+            self._stop('waiting_desired', 'waiting for the first desired force', stamp)
             return
         desired_age_s = now_s - self._desired_rx_s
         if desired_age_s > self._timeout_s:
@@ -270,6 +345,14 @@ class FunnelControllerNode(Node):
             self._report = feasibility(self._controller.params,
                                        self._controller.initial_error_n)
         step = self._controller.step(stamp_s, self._desired_n, force_n)
+        if step.time_reset:
+            self.rejected['stamp_backwards'] += 1
+            self.get_logger().warning(f'{self._leg_name}: force stamp went backwards: funnel '
+                                      'reset at this sample (stamp_backwards)',
+                                      throttle_duration_sec=LOG_THROTTLE_S)
+        if step.numeric_fault:
+            self._stop('numeric_fault', 'non-finite intermediate in the funnel law', stamp)
+            return
         velocity = min(self._max_velocity, max(-self._max_velocity,
                                                step.velocity_command_m_per_s))
         step.velocity_command_m_per_s = velocity
@@ -278,40 +361,51 @@ class FunnelControllerNode(Node):
         state.data = [float(getattr(step, n)) for n in contract.FUNNEL_STATE_NAMES]
         self._state_pub.publish(state)
         if self._stop_reason is not None:
-            self.get_logger().info(f'{self._leg_name}: control running again')
+            self.get_logger().info(f'{self._leg_name}: control running')
             self._stop_reason = None
             self._stop_kind = None
             self._publish_diagnostics()
 
     def _stop(self, kind: str, reason: str, stamp) -> None:
-        """Publish a zero command; on a new stop cause, log and send an ERROR diagnostic."""
+        """
+        Publish a zero command; count the rule; on a new stop cause, log and publish.
+
+        Waiting for a stream's first sample is INFO and a WARN diagnostic; every other cause
+        is an ERROR.
+        """
         self._publish_command(stamp, 0.0)
         self._needs_reset = True
         self._stop_reason = reason
+        if kind in self.rejected:
+            self.rejected[kind] += 1
         if kind != self._stop_kind:
             self._stop_kind = kind
-            self.stops += 1
-            self.get_logger().error(f'{self._leg_name}: zero command: {reason}',
-                                    throttle_duration_sec=LOG_THROTTLE_S)
+            if kind in WAITING_RULES:
+                self.get_logger().info(f'{self._leg_name}: zero command: {reason}')
+            else:
+                self.stops += 1
+                self.get_logger().error(f'{self._leg_name}: zero command ({kind}): {reason}',
+                                        throttle_duration_sec=LOG_THROTTLE_S)
             self._publish_diagnostics()
 
     def _on_watchdog(self) -> None:
-        now_s = self._now_s()
         if self._last_force_rx_s is None:
-            silent_s = math.inf
-        else:
-            silent_s = now_s - self._last_force_rx_s
+            self._stop('waiting_force', 'waiting for the first force sample',
+                       self._clock.now().to_msg())
+            return
+        silent_s = self._now_s() - self._last_force_rx_s
         if silent_s > self._timeout_s:
-            text = ('no force sample received yet' if self._last_force_rx_s is None
-                    else f'no force sample for {silent_s:.3f} s (> {self._timeout_s} s)')
-            self._stop('silent', text, self.get_clock().now().to_msg())
+            self._stop('silent', f'no force sample for {silent_s:.3f} s '
+                       f'(> {self._timeout_s} s)', self._clock.now().to_msg())
 
     # -- diagnostics ---------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
         report = self._report
         counters = self._controller.counters
-        if self._stop_reason is not None:
-            level, message = 'ERROR', f'stopped: {self._stop_reason}'
+        if self._stop_reason is not None and self._stop_kind in WAITING_RULES:
+            level, message = 'WARN', f'zero command: {self._stop_reason}'
+        elif self._stop_reason is not None:
+            level, message = 'ERROR', f'stopped ({self._stop_kind}): {self._stop_reason}'
         elif not report.feasible:
             level, message = 'WARN', 'running with infeasible parameters'
         else:
@@ -325,7 +419,11 @@ class FunnelControllerNode(Node):
             'violations': counters.violations, 'invalid_inputs': counters.invalid_inputs,
             'bad_messages': self.bad_messages, 'stops': self.stops,
             'commands_published': self.commands_published,
+            'stop_rule': self._stop_kind or '',
+            'numeric_faults': counters.numeric_faults,
+            'stamp_backwards_resets': counters.time_reversals,
         }
+        values.update({f'rejected.{rule}': n for rule, n in self.rejected.items()})
         status = build_diagnostic_status(f'{NODE_NAME}: {self._leg_name}', level, message,
                                          values, hardware_id=self._leg_name)
         self._diagnostics.publish([status])

@@ -100,7 +100,7 @@ class Harness:
 
 @pytest.fixture
 def harness(ros_context):
-    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 2.0)])
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.5)])
     yield h
     h.close()
 
@@ -238,7 +238,7 @@ def test_bad_messages_are_ignored_without_nan(harness):
 
 
 def test_events_executor_runs_the_loop(ros_context):
-    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 2.0)], executor='events')
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.5)], executor='events')
     try:
         h.send_desired(712.86)
         velocities = [_velocity(h.send_force(712.86 - e)) for e in (50.0, -50.0)]
