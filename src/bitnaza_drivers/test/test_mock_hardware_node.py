@@ -139,7 +139,7 @@ def test_publishes_the_driver_topics_with_names_units_and_rates(harness):
     assert all(b >= a for a, b in zip(stamps, stamps[1:]))
     status = h.got['diag'][-1].status[0]
     assert status.name == 'mock_hardware'
-    assert 'not enabled' in status.message
+    assert status.level == b'\x01' and 'waiting for /legs/enable' in status.message
 
 
 def test_nothing_moves_until_enabled_then_commands_move_the_rods(harness):
