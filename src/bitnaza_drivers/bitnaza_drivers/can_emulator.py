@@ -8,8 +8,20 @@ python-can's ``slcan`` interface on the pty's slave end from another thread or p
 
 Drives (node = leg): NMT, boot-up and heartbeat producer, the 402 state machine driven by the
 controlword (RPDOs applied at SYNC), CSV or PV (mode written by SDO 0x6060), rod kinematics
-with speed and stroke limits, TPDO1 on SYNC, EMCY on faults, master heartbeat consumer.
-Sensors (node 0x10 + leg): the DBC frame on every SYNC with a rolling counter.
+with speed and stroke limits, TPDO1 on SYNC, EMCY on faults, and an object dictionary served
+by expedited SDO download and upload: 0x1016:1 heartbeat consumer ((node << 16) | time_ms),
+0x1017 producer heartbeat, 0x6007 abort-connection option, 0x6060 mode, and the
+manufacturer area 0x2000-0x5FFF (any value stored, for vendor guards such as an RPDO timeout).
+The consumer, as on a real drive, is active once 0x1016 is written (``consumer='configured'``,
+the default; ``'on'``: active from power-on with ``consumer_time_s``; ``'off'``: never). On
+expiry the drive sends EMCY 0x8130 and, if operation is enabled, reacts as 0x6007 says: 3
+quick stop (ramp to zero, then fault), 2 disable voltage, 1 fault, 0 nothing. A reboot (NMT
+reset) forgets the configuration. Sensors (node 0x10 + leg): the DBC frame on every SYNC with
+a rolling counter and a little noise (``force_noise_n``, as a live load cell has).
+
+Standalone (``python -m bitnaza_drivers.can_emulator``) it serves an slcan pty, can write its
+drives' state to a JSON status file for tests in other processes (``--status-file``) and ends
+cleanly on SIGTERM, SIGINT and SIGHUP, removing its pty link.
 
 A physics simulation can own the rods: construct with ``external_kinematics=True``, read
 :meth:`LegCanEmulator.target_velocity_m_per_s` and call
@@ -18,8 +30,10 @@ commanded velocity between SYNCs. Forces come from :meth:`LegCanEmulator.set_for
 ``force_source(leg, t_s) -> N`` callable.
 """
 import argparse
+import json
 import math
 import os
+import random
 import select
 import signal
 import threading
@@ -34,6 +48,16 @@ from bitnaza_drivers.cia402 import State
 from bitnaza_drivers.force_sensor import ForceSensorBank
 
 STROKE_M = (0.0, 0.160)
+CONSUMER_MODES = ('on', 'configured', 'off')
+EMCY_HEARTBEAT = 0x8130
+# Object dictionary defaults after power-on or reset: (index, sub) -> (value, size).
+OD_DEFAULTS: Dict[Tuple[int, int], Tuple[int, int]] = {
+    (cia402.OD_CONSUMER_HEARTBEAT, 0): (1, 1),
+    (cia402.OD_CONSUMER_HEARTBEAT, 1): (0, 4),
+    (cia402.OD_PRODUCER_HEARTBEAT, 0): (100, 2),
+    (cia402.OD_ABORT_CONNECTION_OPTION, 0): (cia402.ABORT_FAULT, 2),
+    (cia402.OD_MODES_OF_OPERATION, 0): (cia402.MODE_CYCLIC_SYNC_VELOCITY, 1),
+}
 
 
 class EmulatedDrive:
@@ -61,6 +85,34 @@ class EmulatedDrive:
         self.silent = False
         self.fault_code = 0
         self.rpdo_count = 0
+        self.od: Dict[Tuple[int, int], Tuple[int, int]] = dict(OD_DEFAULTS)
+        self.sdo_refused: Dict[Tuple[int, int], int] = {}   # (index, sub) -> abort code
+        self.sdo_silent = False
+        self.readback_offset = 0
+        # Heartbeat consumer: active when consumer_time_s > 0; counting from the first
+        # master heartbeat seen after it was armed.
+        self.consumer_time_s = 0.0
+        self.consumer_node = 0
+        self.master_hb_s: Optional[float] = None
+        self.consumer_expired = False
+        self.pending_fault = 0            # fault to enter once a quick stop has ended
+        self.quick_stop_started_s: Optional[float] = None
+        # What tests read: when and why the drive stopped, what the master sent.
+        self.stop_s: Optional[float] = None
+        self.stop_reason = ''
+        self.quick_stop_cw_s: Optional[float] = None
+        self.disable_cw_s: Optional[float] = None
+        self.enabled_s: Optional[float] = None
+        self.motion_s: Optional[float] = None     # last kinematics step
+
+    def reset_od(self) -> None:
+        """Forget the SDO configuration (power-on or NMT reset)."""
+        self.od = dict(OD_DEFAULTS)
+        self.mode = cia402.MODE_CYCLIC_SYNC_VELOCITY
+        self.consumer_time_s = 0.0
+        self.consumer_node = 0
+        self.master_hb_s = None
+        self.consumer_expired = False
 
     @property
     def target_velocity_m_per_s(self) -> float:
@@ -98,6 +150,12 @@ class EmulatedDrive:
             return
         if cw & 0x80:
             return
+        now_s = time.monotonic()
+        if cw & 0x06 == 0x02 and self.quick_stop_cw_s is None and s in (
+                State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+            self.quick_stop_cw_s = now_s
+        if cw & 0x02 == 0 and s != State.SWITCH_ON_DISABLED and self.disable_cw_s is None:
+            self.disable_cw_s = now_s
         if cw & 0x02 == 0:                          # disable voltage
             self.state = State.SWITCH_ON_DISABLED
         elif cw & 0x06 == 0x02:                     # quick stop
@@ -111,7 +169,12 @@ class EmulatedDrive:
             if s in (State.READY_TO_SWITCH_ON, State.OPERATION_ENABLED, State.SWITCHED_ON):
                 self.state = State.SWITCHED_ON
         elif cw & 0x0F == 0x0F:                     # enable operation
-            if s in (State.SWITCHED_ON, State.QUICK_STOP_ACTIVE, State.OPERATION_ENABLED):
+            if s in (State.SWITCHED_ON, State.QUICK_STOP_ACTIVE, State.OPERATION_ENABLED) \
+                    and not self.pending_fault:
+                if s != State.OPERATION_ENABLED:
+                    self.enabled_s = now_s
+                    self.stop_s, self.stop_reason = None, ''
+                    self.quick_stop_cw_s = self.disable_cw_s = None
                 self.state = State.OPERATION_ENABLED
 
     def integrate(self, dt_s: float) -> None:
@@ -134,8 +197,37 @@ class EmulatedDrive:
     def fault(self, code: int) -> None:
         """Enter FAULT with error ``code`` (the EMCY is sent by the emulator)."""
         self.fault_code = code
+        self.pending_fault = 0
         self.state = State.FAULT
         self.velocity_m_per_s = 0.0
+
+    def lose_master(self, now_s: float) -> None:
+        """React to the expiry of the heartbeat consumer as 0x6007 says."""
+        option = self.od[(cia402.OD_ABORT_CONNECTION_OPTION, 0)][0]
+        if option >= 0x8000:
+            option -= 0x10000
+        if self.state != State.OPERATION_ENABLED or option == cia402.ABORT_NO_ACTION:
+            return
+        self.stop_s = now_s
+        if option == cia402.ABORT_QUICK_STOP:
+            self.state = State.QUICK_STOP_ACTIVE
+            self.pending_fault = EMCY_HEARTBEAT
+            self.quick_stop_started_s = now_s
+            self.stop_reason = 'heartbeat consumer: quick stop'
+        elif option == cia402.ABORT_DISABLE_VOLTAGE:
+            self.state = State.SWITCH_ON_DISABLED
+            self.velocity_m_per_s = 0.0
+            self.stop_reason = 'heartbeat consumer: disable voltage'
+        else:
+            self.fault(EMCY_HEARTBEAT)
+            self.stop_reason = 'heartbeat consumer: fault'
+
+    def finish_quick_stop(self, now_s: float) -> None:
+        """Enter the pending fault once the quick-stop ramp has ended (or 0.5 s passed)."""
+        if self.pending_fault and self.state == State.QUICK_STOP_ACTIVE and (
+                abs(self.velocity_m_per_s) < 1e-9 or self.quick_stop_started_s is None
+                or now_s - self.quick_stop_started_s > 0.5):
+            self.fault(self.pending_fault)
 
     def tpdo(self) -> cia402.Frame:
         """Return TPDO1 with the present state."""
@@ -156,6 +248,7 @@ class EmulatedForceSensor:
         self.frozen = False
         self.silent = False
         self.nmt = cia402.HB_PRE_OPERATIONAL
+        self.noise = random.Random(node)
 
 
 class LegCanEmulator:
@@ -167,18 +260,31 @@ class LegCanEmulator:
                  master_heartbeat_timeout_s: float = 0.0,
                  force_source: Optional[Callable[[int, float], float]] = None,
                  external_kinematics: bool = False, sensor_node_base: int = 0x10,
-                 max_velocity_m_per_s: float = 0.2, extension_m: float = 0.08) -> None:
+                 max_velocity_m_per_s: float = 0.2, extension_m: float = 0.08,
+                 consumer: str = 'configured', consumer_time_s: float = 0.15,
+                 force_noise_n: float = 0.05) -> None:
         """
         Create the devices; :meth:`start` runs them on a thread of their own.
 
         :param bus: the python-can bus the emulator speaks on (it does not own it)
         :param dbc_path: force frame layout (default: the package's legs.dbc)
         :param legs: the legs emulated on this bus
-        :param master_heartbeat_timeout_s: > 0: an enabled drive faults (EMCY 0x8130) when
-            the master's heartbeat is silent this long
+        :param master_heartbeat_timeout_s: > 0: the consumer is on from power-on with this
+            time (the older spelling of ``consumer='on', consumer_time_s=...``)
         :param force_source: ``f(leg, t_s) -> force [N]``, overrides :meth:`set_force`
         :param external_kinematics: True: rods only move through :meth:`set_rod_state`
+        :param consumer: heartbeat consumer: 'configured' (on once 0x1016 is written, as a
+            real drive), 'on' (from power-on, ``consumer_time_s``) or 'off' (never)
+        :param consumer_time_s: consumer time of ``consumer='on'`` before configuration
+        :param force_noise_n: standard deviation of the sensors' noise [N] (0: none)
         """
+        if master_heartbeat_timeout_s > 0:
+            consumer, consumer_time_s = 'on', master_heartbeat_timeout_s
+        if consumer not in CONSUMER_MODES:
+            raise ValueError(f'consumer must be one of {CONSUMER_MODES}, got {consumer!r}')
+        self.consumer = consumer
+        self.consumer_time_s = float(consumer_time_s)
+        self.force_noise_n = float(force_noise_n)
         self.bus = bus
         self.legs = tuple(legs)
         self.sensors_dbc = ForceSensorBank(dbc_path or default_dbc_path(), self.legs)
@@ -189,7 +295,6 @@ class LegCanEmulator:
                         for leg in self.legs}
         self.heartbeat_period_s = heartbeat_period_s
         self.master_node_id = master_node_id
-        self.master_heartbeat_timeout_s = master_heartbeat_timeout_s
         self.force_source = force_source
         self.external_kinematics = external_kinematics
         self.sync_count = 0
@@ -201,6 +306,14 @@ class LegCanEmulator:
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
         self._t0 = time.monotonic()
+        for drive in self.drives.values():
+            self._power_on(drive)
+
+    def _power_on(self, drive: EmulatedDrive) -> None:
+        drive.reset_od()
+        if self.consumer == 'on':
+            drive.consumer_time_s = self.consumer_time_s
+            drive.consumer_node = self.master_node_id
 
     # -- public API for tests and physics simulations ----------------------------------
     def set_force(self, leg: int, force_n: float) -> None:
@@ -229,6 +342,21 @@ class LegCanEmulator:
         """Remove the fault condition (the master must still reset with the bit-7 edge)."""
         self.drives[leg].fault_code = 0
 
+    def refuse_sdo(self, leg: int, index: int, subindex: int = 0,
+                   code: int = 0x08000020) -> None:
+        """Make drive ``leg`` abort every SDO transfer of one object (tests)."""
+        self.drives[leg].sdo_refused[(index, subindex)] = code
+
+    def reboot(self, leg: int) -> None:
+        """Reboot drive ``leg``: configuration lost, switch on disabled, boot-up frame."""
+        with self._lock:
+            drive = self.drives[leg]
+            self._power_on(drive)
+            drive.state = State.SWITCH_ON_DISABLED
+            drive.nmt = cia402.HB_PRE_OPERATIONAL
+            drive.fault_code = drive.pending_fault = 0
+            self._send(*cia402.heartbeat(leg, cia402.HB_BOOTUP))
+
     def inject_heartbeat_loss(self, leg: int, lost: bool = True) -> None:
         """Stop (or resume) a drive's heartbeat; ``lost`` also silences its TPDOs."""
         self.drives[leg].heartbeat_enabled = not lost
@@ -256,6 +384,35 @@ class LegCanEmulator:
         """Return the last (controlword, target counts) applied by drive ``leg``."""
         drive = self.drives[leg]
         return drive.controlword, drive.target_counts
+
+    def od_value(self, leg: int, index: int, subindex: int = 0) -> Optional[int]:
+        """Return the value of an object of drive ``leg`` (None if it does not exist)."""
+        entry = self.drives[leg].od.get((index, subindex))
+        return None if entry is None else entry[0]
+
+    def status(self) -> Dict[str, object]:
+        """Return the drives' state for tests in other processes (JSON-able)."""
+        with self._lock:
+            drives = {}
+            for leg, d in self.drives.items():
+                drives[str(leg)] = {
+                    'state': d.state.value, 'nmt': d.nmt, 'controlword': d.controlword,
+                    'target_counts': d.target_counts, 'extension_m': d.extension_m,
+                    'velocity_m_per_s': d.velocity_m_per_s, 'fault_code': d.fault_code,
+                    'consumer_time_s': d.consumer_time_s, 'master_hb_s': d.master_hb_s,
+                    'stop_s': d.stop_s, 'stop_reason': d.stop_reason,
+                    'quick_stop_cw_s': d.quick_stop_cw_s, 'disable_cw_s': d.disable_cw_s,
+                    'enabled_s': d.enabled_s, 'rpdos': d.rpdo_count,
+                    'abort_connection_option': d.od[(cia402.OD_ABORT_CONNECTION_OPTION, 0)][0]}
+            return {'monotonic_s': time.monotonic(), 'pid': os.getpid(),
+                    'sync_count': self.sync_count, 'drives': drives}
+
+    def write_status(self, path: str) -> None:
+        """Write :meth:`status` to ``path`` atomically (rename of a temporary file)."""
+        tmp = f'{path}.tmp'
+        with open(tmp, 'w') as f:
+            json.dump(self.status(), f)
+        os.replace(tmp, path)
 
     # -- running --------------------------------------------------------------------------
     def start(self) -> 'LegCanEmulator':
@@ -286,7 +443,8 @@ class LegCanEmulator:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                msg = self.bus.recv(0.005)
+                # Short: the consumer is checked between frames (a cycle's resolution).
+                msg = self.bus.recv(0.002)
             except (can.CanError, OSError, ValueError):
                 time.sleep(0.01)
                 continue
@@ -303,12 +461,20 @@ class LegCanEmulator:
                 for drive in self.drives.values():
                     if drive.heartbeat_enabled:
                         self._send(*cia402.heartbeat(drive.node, drive.nmt))
-            if self.master_heartbeat_timeout_s > 0 and self._master_hb_s is not None \
-                    and now_s - self._master_hb_s > self.master_heartbeat_timeout_s:
-                for leg, drive in self.drives.items():
-                    if drive.state == State.OPERATION_ENABLED:
-                        drive.fault(0x8130)
-                        self._send(*cia402.emcy(leg, 0x8130, 0x11))
+            for leg, drive in self.drives.items():
+                if drive.state == State.QUICK_STOP_ACTIVE and not self.external_kinematics \
+                        and drive.motion_s is not None:
+                    # The drive ramps down on its own clock, with or without SYNC.
+                    drive.integrate(now_s - drive.motion_s)
+                    drive.motion_s = now_s
+                drive.finish_quick_stop(now_s)
+                if drive.consumer_time_s <= 0 or drive.master_hb_s is None \
+                        or drive.consumer_expired:
+                    continue
+                if now_s - drive.master_hb_s > drive.consumer_time_s:
+                    drive.consumer_expired = True
+                    drive.lose_master(now_s)
+                    self._send(*cia402.emcy(leg, EMCY_HEARTBEAT, 0x11))
 
     def process(self, msg: can.Message, now_s: float) -> None:
         """React to one frame from the master."""
@@ -321,8 +487,8 @@ class LegCanEmulator:
                     self._nmt(data[0], data[1])
                 elif cob == cia402.SYNC_ID:
                     self._sync(now_s)
-                elif cob == cia402.HEARTBEAT_BASE + self.master_node_id:
-                    self._master_hb_s = now_s
+                elif cob & 0x780 == cia402.HEARTBEAT_BASE and len(data) == 1:
+                    self._master_hb(cob & 0x7F, now_s)
                 elif cob & 0x780 == cia402.RPDO1_BASE and (cob & 0x7F) in self.drives:
                     drive = self.drives[cob & 0x7F]
                     if drive.nmt == cia402.HB_OPERATIONAL:
@@ -330,7 +496,7 @@ class LegCanEmulator:
                         if len(self.received) < 100_000:
                             self.received.append(msg)
                 elif cob & 0x780 == cia402.SDO_RX_BASE and (cob & 0x7F) in self.drives:
-                    self._sdo(self.drives[cob & 0x7F], data)
+                    self._sdo(self.drives[cob & 0x7F], data, now_s)
             except cia402.CanOpenError:
                 pass        # a malformed frame from the master is ignored, like a device
 
@@ -347,24 +513,64 @@ class LegCanEmulator:
             elif command in (cia402.NMT_RESET_NODE, cia402.NMT_RESET_COMMUNICATION):
                 dev.nmt = cia402.HB_PRE_OPERATIONAL
                 if isinstance(dev, EmulatedDrive):
+                    if command == cia402.NMT_RESET_NODE:
+                        self._power_on(dev)
                     dev.state = State.SWITCH_ON_DISABLED
                     self._send(*cia402.heartbeat(dev.node, cia402.HB_BOOTUP))
 
-    def _sdo(self, drive: EmulatedDrive, data: bytes) -> None:
+    def _master_hb(self, node: int, now_s: float) -> None:
+        for drive in self.drives.values():
+            if drive.consumer_time_s > 0 and node == drive.consumer_node:
+                drive.master_hb_s = now_s
+                drive.consumer_expired = False
+
+    def _sdo(self, drive: EmulatedDrive, data: bytes, now_s: float) -> None:
         command, index, sub, value = cia402.decode_sdo_request(data)
+        node = drive.node
+        if drive.sdo_silent:
+            return
+        if (index, sub) in drive.sdo_refused:
+            self._send(*cia402.sdo_abort(node, index, sub, drive.sdo_refused[(index, sub)]))
+            return
+        known = (index, sub) in drive.od or 0x2000 <= index <= 0x5FFF
+        if command == 0x40:                                  # upload (read)
+            if (index, sub) not in drive.od:
+                self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_NO_OBJECT))
+                return
+            stored, size = drive.od[(index, sub)]
+            self._send(*cia402.sdo_upload_response(node, index, sub,
+                                                   stored + drive.readback_offset, size))
+            return
         if value is None:
-            self._send(*cia402.sdo_abort(drive.node, index, sub, 0x05040001))
-        elif index == cia402.OD_MODES_OF_OPERATION:
+            self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_UNKNOWN_COMMAND))
+            return
+        if not known:
+            self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_NO_OBJECT))
+            return
+        size = 4 - ((command >> 2) & 0x3)
+        if index == cia402.OD_MODES_OF_OPERATION:
             if value not in (cia402.MODE_PROFILE_VELOCITY, cia402.MODE_CYCLIC_SYNC_VELOCITY):
-                self._send(*cia402.sdo_abort(drive.node, index, sub, 0x06090030))
+                self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_VALUE_RANGE))
                 return
             drive.mode = value
-            self._send(*cia402.sdo_download_response(drive.node, index, sub))
         elif index == cia402.OD_PRODUCER_HEARTBEAT:
             self.heartbeat_period_s = max(0.01, value / 1000.0)
-            self._send(*cia402.sdo_download_response(drive.node, index, sub))
-        else:
-            self._send(*cia402.sdo_abort(drive.node, index, sub, 0x06020000))
+        elif index == cia402.OD_ABORT_CONNECTION_OPTION:
+            signed = value - 0x10000 if size == 2 and value >= 0x8000 else value
+            if not -1 <= signed <= 3:
+                self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_VALUE_RANGE))
+                return
+        elif index == cia402.OD_CONSUMER_HEARTBEAT:
+            if sub != 1:
+                self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_READ_ONLY))
+                return
+            if self.consumer != 'off':
+                drive.consumer_node = (value >> 16) & 0x7F
+                drive.consumer_time_s = (value & 0xFFFF) / 1000.0
+                drive.master_hb_s = None        # counts from the next master heartbeat
+                drive.consumer_expired = False
+        drive.od[(index, sub)] = (value, size)
+        self._send(*cia402.sdo_download_response(node, index, sub))
 
     def _sync(self, now_s: float) -> None:
         self.sync_count += 1
@@ -376,7 +582,8 @@ class LegCanEmulator:
             if drive.nmt == cia402.HB_OPERATIONAL:
                 drive.apply_pending()
                 if not self.external_kinematics:
-                    drive.integrate(dt)
+                    drive.integrate(dt if drive.motion_s is None else now_s - drive.motion_s)
+                    drive.motion_s = now_s
                 if not drive.silent:
                     self._send(*drive.tpdo())
             sensor = self.sensors[leg]
@@ -394,6 +601,8 @@ class LegCanEmulator:
                     status = dict(sensor.status, status_adc_fault=1)
                 else:
                     status = sensor.status
+                if self.force_noise_n > 0:
+                    force += sensor.noise.gauss(0.0, self.force_noise_n)
                 force = max(-2e7, min(2e7, force))
                 data = self.sensors_dbc.encode(leg, force, sensor.counter, **status)
                 self._send(self.sensors_dbc.frame_id(leg), data)
@@ -419,6 +628,9 @@ class SlcanPtyBus(can.BusABC):
         """Open a new pty; :attr:`slave_name` is the path to give python-can's slcan."""
         self._master_fd, self._slave_fd = os.openpty()
         tty.setraw(self._slave_fd)
+        # Never block on a full pty (a dead or stalled reader on the other end): the frame
+        # is dropped, as on a bus nobody acknowledges, and the emulator keeps running.
+        os.set_blocking(self._master_fd, False)
         self.slave_name = os.ttyname(self._slave_fd)
         self._buffer = bytearray()
         self._pending: List[can.Message] = []
@@ -436,6 +648,8 @@ class SlcanPtyBus(can.BusABC):
         with self._lock:
             try:
                 os.write(self._master_fd, data)
+            except BlockingIOError as exc:
+                raise can.CanOperationError('pty full: frame dropped') from exc
             except OSError as exc:
                 raise can.CanOperationError(f'pty write failed: {exc}') from exc
 
@@ -456,6 +670,8 @@ class SlcanPtyBus(can.BusABC):
                 return None, False
             try:
                 self._buffer += os.read(self._master_fd, 4096)
+            except BlockingIOError:
+                continue
             except OSError as exc:
                 raise can.CanOperationError(f'pty read failed: {exc}') from exc
 
@@ -522,6 +738,16 @@ def main(args=None) -> int:
     parser.add_argument('--force-n', type=float, default=712.86, help='force of every sensor')
     parser.add_argument('--dbc', default=None, help='DBC file (default legs.dbc)')
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until signalled')
+    parser.add_argument('--heartbeat-consumer', choices=CONSUMER_MODES, default='configured',
+                        help="drives' master heartbeat consumer: 'configured' (default, as a "
+                        "real drive: on once the master writes 0x1016), 'on' (from power-on, "
+                        "--consumer-time-s) or 'off'")
+    parser.add_argument('--consumer-time-s', type=float, default=0.15,
+                        help='consumer time of --heartbeat-consumer on')
+    parser.add_argument('--master-node-id', type=int, default=0x7F,
+                        help='the master node id (--heartbeat-consumer on)')
+    parser.add_argument('--status-file', default='',
+                        help='write the state of the drives as JSON here every 10 ms')
     opts = parser.parse_args(args)
     if opts.interface == 'slcan-pty':
         bus: can.BusABC = SlcanPtyBus()
@@ -534,17 +760,24 @@ def main(args=None) -> int:
         bus = can.Bus(interface=opts.interface, channel=opts.channel)
     legs = [int(x) for x in opts.legs.split(',') if x.strip()]
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    emulator = LegCanEmulator(bus, opts.dbc, legs)
+    for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(signum, lambda *_: stop.set())
+    emulator = LegCanEmulator(bus, opts.dbc, legs, master_node_id=opts.master_node_id,
+                              consumer=opts.heartbeat_consumer,
+                              consumer_time_s=opts.consumer_time_s)
     for leg in legs:
         emulator.set_force(leg, opts.force_n)
     emulator.start()
+    end_s = time.monotonic() + opts.duration_s if opts.duration_s > 0 else math.inf
     try:
-        stop.wait(opts.duration_s if opts.duration_s > 0 else None)
-    except KeyboardInterrupt:
-        pass
+        while not stop.is_set() and time.monotonic() < end_s:
+            if opts.status_file:
+                emulator.write_status(opts.status_file)
+            stop.wait(0.01 if opts.status_file else min(1.0, end_s - time.monotonic()))
     finally:
         emulator.stop()
+        if opts.status_file:
+            emulator.write_status(opts.status_file)
         bus.shutdown()
         if opts.link and os.path.islink(opts.link):
             os.unlink(opts.link)

@@ -4,14 +4,16 @@ CANopen (CiA 301) frames and the CiA 402 drive state machine, without ROS.
 Only the few frames the leg driver needs are encoded here: NMT, SYNC, heartbeat, EMCY,
 expedited SDO download, and the compact PDO layout of the legs' drives (RPDO1 = controlword
 u16 + target velocity i32, TPDO1 = statusword u16 + position actual i32 + torque actual i16,
-all little-endian). :class:`DriveStateMachine` is the non-blocking enable sequence: call
+all little-endian), expedited SDO upload (read-back), and :class:`SdoConfigurator`, the
+non-blocking write/read-back/compare of a drive's guard objects. :class:`DriveStateMachine`
+is the non-blocking enable sequence: call
 :meth:`DriveStateMachine.step` once per control cycle with the last statusword; it returns
 the controlword to send and never waits.
 """
 import enum
 import struct
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 # -- identifiers (predefined connection set) ---------------------------------------------
 NMT_ID = 0x000
@@ -40,6 +42,20 @@ OD_STATUSWORD = 0x6041
 OD_MODES_OF_OPERATION = 0x6060
 OD_TARGET_VELOCITY = 0x60FF
 OD_PRODUCER_HEARTBEAT = 0x1017
+OD_CONSUMER_HEARTBEAT = 0x1016          # sub 1..n: (node << 16) | time_ms
+OD_ABORT_CONNECTION_OPTION = 0x6007     # INTEGER16: what the drive does on a lost master
+
+# 0x6007 values (CiA 402): 0 no action, 1 fault, 2 disable voltage, 3 quick stop.
+ABORT_NO_ACTION = 0
+ABORT_FAULT = 1
+ABORT_DISABLE_VOLTAGE = 2
+ABORT_QUICK_STOP = 3
+
+SDO_ABORT_TIMEOUT = 0x05040000
+SDO_ABORT_UNKNOWN_COMMAND = 0x05040001
+SDO_ABORT_NO_OBJECT = 0x06020000
+SDO_ABORT_VALUE_RANGE = 0x06090030
+SDO_ABORT_READ_ONLY = 0x06010002
 
 MODE_PROFILE_VELOCITY = 3
 MODE_CYCLIC_SYNC_VELOCITY = 9
@@ -264,13 +280,237 @@ def sdo_abort(node: int, index: int, subindex: int, code: int) -> Frame:
 
 
 def decode_sdo_response(data: bytes) -> Tuple[bool, int, int, int]:
-    """Return (acknowledged, index, subindex, abort code or 0) of an SDO response."""
+    """Return (acknowledged, index, subindex, abort code or 0) of an SDO download response."""
     if len(data) != 8:
         raise CanOpenError(f'SDO needs 8 bytes, got {len(data)}')
     command, index, subindex, code = struct.unpack('<BHBI', bytes(data))
     if command == 0x80:
         return False, index, subindex, code
     return command == 0x60, index, subindex, 0
+
+
+def sdo_upload(node: int, index: int, subindex: int) -> Frame:
+    """Return an SDO upload (read) initiate request."""
+    _check_node(node)
+    return SDO_RX_BASE + node, struct.pack('<BHB', 0x40, index, subindex) + b'\0' * 4
+
+
+def sdo_upload_response(node: int, index: int, subindex: int, value: int,
+                        size: int) -> Frame:
+    """Return the server's expedited upload response carrying ``size`` (1, 2, 4) bytes."""
+    _check_node(node)
+    if size not in (1, 2, 4):
+        raise CanOpenError(f'expedited SDO size must be 1, 2 or 4, got {size}')
+    command = 0x43 | ((4 - size) << 2)
+    payload = (int(value) & ((1 << (8 * size)) - 1)).to_bytes(size, 'little').ljust(4, b'\0')
+    return SDO_TX_BASE + node, struct.pack('<BHB', command, index, subindex) + payload
+
+
+@dataclass(frozen=True)
+class SdoReply:
+    """
+    One decoded SDO server reply.
+
+    :param kind: 'download' (write acknowledged), 'upload' (read, ``value`` set), 'abort'
+        (``code`` set) or 'other' (a segmented or unknown reply)
+    """
+
+    kind: str
+    index: int
+    subindex: int
+    value: Optional[int] = None
+    size: Optional[int] = None
+    code: int = 0
+
+
+def decode_sdo_reply(data: bytes) -> SdoReply:
+    """Decode any SDO server reply (download ack, expedited upload, abort)."""
+    if len(data) != 8:
+        raise CanOpenError(f'SDO needs 8 bytes, got {len(data)}')
+    command, index, subindex = struct.unpack_from('<BHB', bytes(data))
+    if command == 0x80:
+        return SdoReply('abort', index, subindex, code=struct.unpack_from('<I', data, 4)[0])
+    if command == 0x60:
+        return SdoReply('download', index, subindex)
+    if command & 0xE3 == 0x43:
+        size = 4 - ((command >> 2) & 0x3)
+        return SdoReply('upload', index, subindex,
+                        int.from_bytes(bytes(data[4:4 + size]), 'little'), size)
+    if command & 0xE3 == 0x42:     # expedited, size not indicated: 4 bytes
+        return SdoReply('upload', index, subindex,
+                        int.from_bytes(bytes(data[4:8]), 'little'), 4)
+    return SdoReply('other', index, subindex)
+
+
+SDO_ABORT_TEXT = {
+    SDO_ABORT_TIMEOUT: 'SDO protocol timed out',
+    SDO_ABORT_UNKNOWN_COMMAND: 'command specifier not valid',
+    SDO_ABORT_READ_ONLY: 'attempt to write a read only object',
+    SDO_ABORT_NO_OBJECT: 'object does not exist',
+    0x06070010: 'data type does not match',
+    SDO_ABORT_VALUE_RANGE: 'value range of parameter exceeded',
+    0x08000000: 'general error',
+    0x08000020: 'data cannot be transferred or stored',
+    0x08000022: 'data cannot be transferred in the present device state',
+}
+
+
+@dataclass(frozen=True)
+class SdoWrite:
+    """One object the master writes to a drive, then reads back and compares."""
+
+    index: int
+    subindex: int
+    size: int
+    value: int
+    name: str = ''
+
+    def __post_init__(self) -> None:
+        """Reject writes that cannot be expedited."""
+        if not 0 <= self.index <= 0xFFFF or not 0 <= self.subindex <= 0xFF:
+            raise CanOpenError(f'SDO object 0x{self.index:X}:{self.subindex} out of range')
+        if self.size not in (1, 2, 4):
+            raise CanOpenError(f'expedited SDO size must be 1, 2 or 4, got {self.size}')
+        bits = 8 * self.size
+        if not -(1 << (bits - 1)) <= self.value < (1 << bits):
+            raise CanOpenError(f'value {self.value} does not fit in {self.size} bytes')
+
+    @property
+    def label(self) -> str:
+        """Return e.g. '0x1016:1 (heartbeat consumer)'."""
+        text = f'0x{self.index:04X}:{self.subindex}'
+        return f'{text} ({self.name})' if self.name else text
+
+    def matches(self, value: int) -> bool:
+        """Return True if a read-back ``value`` equals the written one (two's complement)."""
+        mask = (1 << (8 * self.size)) - 1
+        return (int(value) & mask) == (self.value & mask)
+
+
+def parse_sdo_write(text: str) -> SdoWrite:
+    """
+    Parse an extra SDO write ``'index,subindex,size,value'``.
+
+    Each field is an integer (``0x`` hex allowed), e.g. ``'0x2010,0,2,100'``.
+
+    :raises CanOpenError: malformed text or a value that does not fit
+    """
+    parts = [p.strip() for p in str(text).split(',')]
+    if len(parts) != 4:
+        raise CanOpenError(f'SDO write {text!r} needs index,subindex,size,value')
+    try:
+        index, subindex, size, value = (int(p, 0) for p in parts)
+    except ValueError as exc:
+        raise CanOpenError(f'SDO write {text!r}: {exc}') from exc
+    return SdoWrite(index, subindex, size, value, 'extra')
+
+
+class SdoConfigurator:
+    """
+    Write a list of objects to one drive by expedited SDO, read each back, compare; never wait.
+
+    Call :meth:`step` once per control cycle: it returns the SDO request to send (or None)
+    and handles time-outs and retries; feed every SDO reply of the drive to
+    :meth:`on_reply`. One transfer is outstanding at a time. :attr:`done` becomes True when
+    every object was written and read back equal; :attr:`error` is set (and the
+    configuration stops) when the drive aborts a transfer, reads back another value, or
+    stays silent ``retries + 1`` times.
+    """
+
+    def __init__(self, node: int, writes: Sequence[SdoWrite], timeout_s: float = 0.1,
+                 retries: int = 3) -> None:
+        """Create the configurator of drive ``node`` (idle until :meth:`restart`)."""
+        _check_node(node)
+        self.node = node
+        self.writes = tuple(writes)
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.done = False
+        self.error: Optional[str] = None
+        self.active = False
+        self.attempts = 0          # transfers sent in all
+        self.timeouts = 0
+        self._index = 0
+        self._phase = 'write'      # 'write' or 'read'
+        self._sent_s: Optional[float] = None
+        self._tries = 0
+        self._waiting = False
+
+    def restart(self) -> None:
+        """Start (again) from the first object, e.g. at start-up or after a reboot."""
+        self.done = not self.writes
+        self.error = None
+        self.active = bool(self.writes)
+        self._index = 0
+        self._phase = 'write'
+        self._sent_s = None
+        self._tries = 0
+        self._waiting = False
+
+    @property
+    def status(self) -> str:
+        """Return 'configured', 'configuring ...', 'not configured' or the error."""
+        if self.error:
+            return self.error
+        if self.done:
+            return 'configured'
+        if self.active:
+            return f'configuring {self.writes[self._index].label} ({self._phase})'
+        return 'not configured'
+
+    def _request(self) -> Frame:
+        w = self.writes[self._index]
+        if self._phase == 'write':
+            return sdo_download(self.node, w.index, w.subindex, w.value, w.size)
+        return sdo_upload(self.node, w.index, w.subindex)
+
+    def step(self, now_s: float) -> Optional[Frame]:
+        """Return the SDO request to send this cycle, if any."""
+        if not self.active or self.done or self.error:
+            return None
+        if self._waiting:
+            if self._sent_s is not None and now_s - self._sent_s <= self.timeout_s:
+                return None
+            self.timeouts += 1
+            if self._tries > self.retries:
+                w = self.writes[self._index]
+                self.error = (f'{w.label}: no SDO answer ({self._phase}) after '
+                              f'{self._tries} tries of {self.timeout_s} s')
+                self.active = False
+                return None
+        self._waiting = True
+        self._sent_s = now_s
+        self._tries += 1
+        self.attempts += 1
+        return self._request()
+
+    def on_reply(self, data: bytes) -> None:
+        """Handle one SDO reply of this drive (others' objects are ignored)."""
+        if not self.active or not self._waiting:
+            return
+        try:
+            reply = decode_sdo_reply(data)
+        except CanOpenError:
+            return
+        w = self.writes[self._index]
+        if (reply.index, reply.subindex) != (w.index, w.subindex):
+            return
+        verb = 'write' if self._phase == 'write' else 'read'
+        if reply.kind == 'abort':
+            text = SDO_ABORT_TEXT.get(reply.code, 'abort')
+            self.error = f'{w.label}: {verb} refused (SDO abort 0x{reply.code:08X} {text})'
+            self.active = False
+        elif self._phase == 'write' and reply.kind == 'download':
+            self._phase, self._waiting, self._tries = 'read', False, 0
+        elif self._phase == 'read' and reply.kind == 'upload':
+            if reply.value is None or not w.matches(reply.value):
+                self.error = f'{w.label}: read back {reply.value} instead of {w.value}'
+                self.active = False
+                return
+            self._index += 1
+            self._phase, self._waiting, self._tries = 'write', False, 0
+            if self._index >= len(self.writes):
+                self.done, self.active = True, False
 
 
 # -- the non-blocking drive state machine ---------------------------------------------------
@@ -335,8 +575,8 @@ class DriveStateMachine:
             ok, index, _, code = decode_sdo_response(data)
         except CanOpenError:
             return
-        if index != OD_MODES_OF_OPERATION:
-            return
+        if index != OD_MODES_OF_OPERATION or (not ok and code == 0):
+            return      # another object's reply, or an upload reply (read-back)
         if ok:
             self.mode_confirmed = True
         else:

@@ -37,7 +37,8 @@ def test_drive_transitions_and_limits():
 def test_external_kinematics_and_sync_answers(no_leaked_buses):  # noqa: F811
     ebus = can.Bus(interface='virtual', channel='emu-test', receive_own_messages=False)
     mbus = can.Bus(interface='virtual', channel='emu-test', receive_own_messages=False)
-    emu = LegCanEmulator(ebus, external_kinematics=True, force_source=lambda leg, t: 10.0 * leg)
+    emu = LegCanEmulator(ebus, external_kinematics=True, force_source=lambda leg, t: 10.0 * leg,
+                         force_noise_n=0.0)
     try:
         emu.process(can.Message(arbitration_id=0, data=b'\x01\x00'), 0.0)
         emu.set_rod_state(2, 0.05, 0.01)
