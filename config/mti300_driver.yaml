@@ -20,3 +20,9 @@ mti300_driver:
     reconnect_backoff_max_s: 5.0
     poll_period_s: 0.01                # read-only
     diagnostics_period_s: 1.0          # read-only
+    plausibility:                      # read-only safety limits (docs/mti300_driver.md)
+      spike_acceleration_m_per_s2: 15.0  # jump from the median of the last samples
+      spike_rate_rad_per_s: 1.5
+      spike_orientation_rad: 0.05        # plus (|w| + spike_rate) * dt
+      quaternion_norm_tolerance: 0.01
+      history: 5                         # samples in the median

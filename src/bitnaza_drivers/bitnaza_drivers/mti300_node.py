@@ -7,7 +7,6 @@ reconnects with back-off when the cable goes; a second timer publishes ``/diagno
 Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
 machine stepped by the poll timer.
 """
-import math
 import time
 from typing import Callable, Dict, Optional
 
@@ -17,6 +16,7 @@ import serial
 from sensor_msgs.msg import Imu
 
 from bitnaza_drivers import xbus
+from bitnaza_drivers.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
@@ -72,6 +72,9 @@ class Mti300DriverNode(Node):
             imu_published=0, packet_gaps=0, packets_lost=0, reconnects=0, read_timeouts=0,
             device_errors=0, decode_errors=0, configuration_failures=0, invalid_orientation=0)
         self.last_device_error = ''
+        self._ever_streamed = False          # an accepted sample since the process started
+        self._streaming = False              # an accepted sample since this connection
+        self._period_start = (0, {})         # MTData2 frames, rejections at the last status
 
         p = self.params = ParameterSet(self, on_change=self._apply)
         p.declare_string('port', '/dev/ttyUSB0', 'serial device of the IMU (RS422 adapter)',
@@ -108,11 +111,36 @@ class Mti300DriverNode(Node):
                         's', 0.0005, 0.1, read_only=True)
         p.declare_float('diagnostics_period_s', 1.0, 'diagnostics period', 's', 0.1, 60.0,
                         read_only=True)
+        # Plausibility limits are safety limits: read-only (they cannot be loosened live).
+        p.declare_float('plausibility.spike_acceleration_m_per_s2', 15.0,
+                        'largest jump of any acceleration axis from the median of the last '
+                        'samples; beyond it a sample is a spike until the next one confirms it',
+                        'm/s^2', 0.5, 400.0, read_only=True)
+        p.declare_float('plausibility.spike_rate_rad_per_s', 1.5,
+                        'largest jump of any rate-of-turn axis from the median of the last '
+                        'samples (also added to |w| in the orientation limit)', 'rad/s',
+                        0.05, 15.7, read_only=True)
+        p.declare_float('plausibility.spike_orientation_rad', 0.05,
+                        'orientation jump allowed on top of (|w| + spike_rate) * dt', 'rad',
+                        0.001, 3.1416, read_only=True)
+        p.declare_float('plausibility.quaternion_norm_tolerance', 0.01,
+                        'largest deviation of the quaternion norm from 1 (also the '
+                        'orthonormality of a rotation matrix)', '1', 1e-6, 0.5, read_only=True)
+        p.declare_int('plausibility.history', 5,
+                      'accepted samples whose median distance the jump test uses', 3, 15,
+                      read_only=True)
         p.add_check(lambda v: xbus.rate_error(v['rate_hz']))
         p.add_check(lambda v: 'reconnect_backoff_min_s must not exceed reconnect_backoff_max_s'
                     if v['reconnect_backoff_min_s'] > v['reconnect_backoff_max_s'] else None)
         p.add_check(self._link_check)
         p.finish()
+        v = p.values
+        self._plausibility = ImuPlausibility(PlausibilityLimits(
+            spike_acceleration_m_per_s2=v['plausibility.spike_acceleration_m_per_s2'],
+            spike_rate_rad_per_s=v['plausibility.spike_rate_rad_per_s'],
+            spike_orientation_rad=v['plausibility.spike_orientation_rad'],
+            quaternion_norm_tolerance=v['plausibility.quaternion_norm_tolerance'],
+            history=v['plausibility.history']))
 
         self._imu_pub = self.create_publisher(Imu, _IMU_TOPIC, qos_for(contract.IMU_DATA))
         self._rpy_pub = self.create_publisher(Vector3Stamped, _RPY_TOPIC,
@@ -163,6 +191,10 @@ class Mti300DriverNode(Node):
         """Return disconnected, configuring or measuring."""
         return self._session
 
+    def poll(self) -> None:
+        """Drain the port once and step the session (what the poll timer does)."""
+        self._poll()
+
     def _poll(self) -> None:
         now = time.monotonic()
         if self._port is None:
@@ -210,6 +242,8 @@ class Mti300DriverNode(Node):
         self._sessions += 1
         self._parser.reset()
         self._estimator.reset()
+        self._plausibility.reset()
+        self._streaming = False
         self._last_counter = None
         self._last_frame_s = now
         if v['configure_device']:
@@ -246,6 +280,10 @@ class Mti300DriverNode(Node):
         port, self._port = self._port, None
         self._session = 'disconnected'
         self.orientation_valid = False
+        if self._streaming:
+            # Only a stream that was flowing is an ERROR; waiting for a device is not.
+            self.get_logger().error(f'IMU stream stopped: {reason}')
+        self._streaming = False
         if port is not None:
             try:
                 port.close()
@@ -270,6 +308,7 @@ class Mti300DriverNode(Node):
             self._publish(msg, receive_s)
         elif msg.mid == xbus.MID_WAKEUP and self.params.values['configure_device']:
             self.get_logger().warning('device restarted (WakeUp): reconfiguring')
+            self._plausibility.reset()
             self._start_handshake(now)
 
     def _configured(self, now: float) -> None:
@@ -291,7 +330,6 @@ class Mti300DriverNode(Node):
         baudrate = self.params.values['baudrate']
         try:
             packet = xbus.decode_mtdata2(msg.payload)
-            quaternion = packet.orientation_enu()
         except xbus.XbusError as exc:
             self.counters['decode_errors'] += 1
             self.get_logger().warning(f'bad MTData2: {exc}', throttle_duration_sec=5.0)
@@ -300,19 +338,31 @@ class Mti300DriverNode(Node):
         # The last byte we read arrived at receive_s; this frame ended earlier on the wire.
         trailing = self._parser.bytes_in - msg.end
         end_s = receive_s - xbus.wire_time_s(trailing, baudrate)
+        if packet.quaternion is not None or packet.rotation_matrix is not None \
+                or packet.euler_deg is not None:
+            if not packet.orientation_valid:
+                self.counters['invalid_orientation'] += 1
+        # Plausibility on the host receive time (the payload's own time may be corrupted).
+        verdict = self._plausibility.check(packet, end_s)
+        if not verdict.accepted:
+            self._rejected(verdict.rule, verdict.detail)
+            return
+        values = verdict.values
         stamp_s = self._estimator.stamp(end_s, msg.size, packet.sample_time_fine)
-        valid = quaternion is not None and packet.orientation_valid
-        if quaternion is not None and not valid:
-            self.counters['invalid_orientation'] += 1
-        self.orientation_valid = valid
-        rates = _finite_or_none(packet.rate_of_turn_rad_per_s)
-        accel = _finite_or_none(packet.acceleration_m_per_s2)
         try:
             stamp = time_from_seconds(stamp_s)
         except ContractError as exc:
             self.counters['decode_errors'] += 1
             self.get_logger().warning(f'cannot stamp sample: {exc}', throttle_duration_sec=5.0)
             return
+        quaternion = values.orientation
+        rates = values.rate_of_turn_rad_per_s
+        accel = values.acceleration_m_per_s2
+        valid = quaternion is not None
+        self.orientation_valid = valid
+        if not self._streaming:
+            self.get_logger().info('first plausible IMU sample: streaming')
+        self._streaming = self._ever_streamed = True
         # Filled-in templates built by build_imu: constructing an Imu (covariance arrays)
         # per sample is most of the per-frame cost at 400 Hz.
         imu = self._imu_template(valid, rates is not None, accel is not None)
@@ -334,6 +384,16 @@ class Mti300DriverNode(Node):
             r = rpy.vector
             r.x, r.y, r.z = quaternion_to_rpy(*quaternion)
             self._rpy_pub.publish(rpy)
+
+    def _rejected(self, rule: Optional[str], detail: str) -> None:
+        if rule == 'start':
+            return                 # the first sample waits for the next to confirm it
+        if rule == 'no_valid_field':
+            self.get_logger().info('packet without a valid orientation, rate or acceleration '
+                                   'not published', throttle_duration_sec=10.0)
+            return
+        self.get_logger().warning(f'implausible IMU sample rejected ({rule}): {detail}',
+                                  throttle_duration_sec=2.0)
 
     def _imu_template(self, orientation: bool, rates: bool, accel: bool) -> Imu:
         key = (orientation, rates, accel)
@@ -379,17 +439,45 @@ class Mti300DriverNode(Node):
             orientation_valid=self.orientation_valid, frames=self._parser.frames,
             checksum_failures=self._parser.checksum_failures, resyncs=self._parser.resyncs)
         values.update(self.counters)
+        checks = self._plausibility.counters
+        values.update({f'rejected_{rule}': checks[rule] for rule in RULES})
+        values.update(rejected=self.rejections(), confirmed_steps=checks['confirmed_steps'],
+                      last_rejection=self._plausibility.last_rejection)
         values.update(last_device_error=self.last_device_error, last_error=self.last_error)
         return values
+
+    def rejections(self) -> int:
+        """Return the samples rejected as implausible so far (every rule but ``start``)."""
+        checks = self._plausibility.counters
+        return sum(checks[rule] for rule in RULES if rule not in ('start', 'no_valid_field'))
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticStatus on /diagnostics."""
         self._rpy_wanted = self._rpy_pub.get_subscription_count() > 0
         values = self.diagnostics_values()
+        checks = self._plausibility.counters
+        frames0, rejected0 = self._period_start
+        frames = self._parser.frames
+        new = {rule: checks[rule] - rejected0.get(rule, 0) for rule in RULES
+               if rule not in ('start', 'no_valid_field')}
+        new = {rule: n for rule, n in new.items() if n > 0}
+        accepted = checks['accepted'] - rejected0.get('accepted', 0)
+        self._period_start = (frames, dict(checks))
+        rules = ', '.join(f'{rule} ({n})' for rule, n in sorted(new.items()))
         if self._session == 'disconnected':
-            level, message = 'ERROR', f'disconnected: {self.last_error}'
+            # ERROR only for a stream that was flowing; before that we wait for the device.
+            if self._ever_streamed:
+                level, message = 'ERROR', f'IMU stream lost: {self.last_error}'
+            else:
+                level, message = 'WARN', f'waiting for the device: {self.last_error}'
         elif self._session == 'configuring':
             level, message = 'WARN', 'configuring the device'
+        elif new and not accepted and frames > frames0:
+            level, message = 'ERROR', f'every sample implausible: {rules}'
+        elif not self._streaming:
+            level, message = 'WARN', 'waiting for the first sample'
+        elif new:
+            level, message = 'WARN', f'implausible samples rejected: {rules}'
         elif not self.orientation_valid:
             level, message = 'WARN', 'orientation not valid (status bit 1 clear)'
         else:
@@ -406,13 +494,9 @@ class Mti300DriverNode(Node):
                 port.close()
             except _PORT_ERRORS:
                 pass
+            else:
+                self.get_logger().info(f'closed {self.params.values["port"]}')
         super().destroy_node()
-
-
-def _finite_or_none(values):
-    if values is None or not all(math.isfinite(x) for x in values):
-        return None
-    return values
 
 
 def main(args=None) -> int:
@@ -421,4 +505,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

@@ -226,7 +226,14 @@ def test_rate_too_high_for_the_baud_rate_is_refused(ros_context):
 
 def test_config_file_keys_are_declared(ros_context, config_dir):
     with open(os.path.join(config_dir, 'mti300_driver.yaml')) as f:
-        params = yaml.safe_load(f)['mti300_driver']['ros__parameters']
+        tree = yaml.safe_load(f)['mti300_driver']['ros__parameters']
+    params = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            params.update({f'{key}.{k}': v for k, v in value.items()})
+        else:
+            params[key] = value
+    assert 'plausibility.spike_acceleration_m_per_s2' in params
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     node = Mti300DriverNode(context=ros_context, parameter_overrides=overrides,
                             port_factory=_no_port)
