@@ -13,6 +13,11 @@ publishes only ``/legs/foot_trajectory`` (terrain knowledge no driver has) and
 ``/diagnostics``: ``/imu/data``, ``/legs/force``, ``/legs/cylinder_state`` and the
 ``/legs/*`` services are the drivers'.
 
+With ``sim_time: true`` the node publishes ``/clock`` and steps the physics by a fixed step per
+tick, as the topic face does; the drivers stamp on that clock (``use_sim_time``) but keep
+their timeouts on monotonic time (against real hardware they must), and the emulators run on
+wall time: under load simulated time slows, the CAN and Xbus timing does not.
+
 :func:`build_mock_wire_graph` returns the three nodes: the mock, ``mti300_driver`` on the
 emulator's pty symlink and ``leg_can_driver`` on the emulator's virtual channel, each with its
 own parameter file and the overrides the wire needs.
@@ -23,20 +28,26 @@ import tempfile
 import threading
 import time
 import uuid
+from collections import deque
 from typing import Dict, List, Optional, Sequence
 
 import can
 import numpy as np
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
 from bitnaza_drivers import xbus
 from bitnaza_drivers.can_emulator import LegCanEmulator
 from bitnaza_drivers.cia402 import State
-from bitnaza_drivers.mock_hardware_node import (declare_mock_parameters, MockHardwareNode,
-                                                start_when_enabled, tick_step_s)
+from bitnaza_drivers.mock_hardware_node import (CLOCK_QOS, CLOCK_TOPIC, clock_message,
+                                                declare_mock_parameters, follow_own_clock,
+                                                MockHardwareNode, SimClock,
+                                                start_when_enabled, steady_clock,
+                                                tick_step_s, warn_if_clockless)
 from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.physics import RobotSimulator
 from bitnaza_msgs_py import contract
@@ -48,6 +59,7 @@ from bitnaza_msgs_py.qos import qos_for
 FAULT_KEYS = ('fault.force_silent_leg', 'fault.force_stuck_leg', 'fault.imu_silent',
               'fault.drive_fault_leg', 'fault.heartbeat_lost_leg')
 _IMU_STATUS_OK = xbus.STATUS_SELFTEST_OK | xbus.STATUS_ORIENTATION_VALID
+EMULATOR_LOG_LENGTH = 256      # frames the emulators keep for tests: bounded in a long run
 
 
 class MockWireNode(Node):
@@ -91,6 +103,16 @@ class MockWireNode(Node):
         self._forces = np.zeros(contract.LEG_COUNT)
         self._period_s = 1.0 / v['force_rate_hz']
         self._sim_dt_s = v['real_time_factor'] / v['force_rate_hz']
+        self.sim_clock: Optional[SimClock] = SimClock(self._sim_dt_s) if v['sim_time'] \
+            else None
+        self._clock_pub = None
+        if self.sim_clock is not None:
+            self._sim_dt_s = self.sim_clock.step_s
+            follow_own_clock(self)
+            self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
+            self._clock_pub.publish(clock_message(self.sim_clock.now_ns))
+        else:
+            warn_if_clockless(self)
 
         # The IMU: a pty whose stored configuration is already the driver's rate.
         if imu_link_path is None:
@@ -110,6 +132,9 @@ class MockWireNode(Node):
             self._can_bus, counts_per_metre=counts_per_metre, external_kinematics=True,
             max_velocity_m_per_s=sim.params.max_rod_velocity_m_per_s,
             extension_m=float(extension[0]))
+        # The emulators log what they receive for tests; in a run of hours only the latest.
+        self.can_emulator.received = deque(maxlen=EMULATOR_LOG_LENGTH)
+        self.imu_emulator.received = deque(maxlen=EMULATOR_LOG_LENGTH)
         self._publish_rod_state()
         self._feed_forces(sim.force_sample(out=self._forces))
         self._apply(v)
@@ -124,14 +149,17 @@ class MockWireNode(Node):
         self._auto_enable_pending = bool(v['auto_enable'])
         self._wall_start_s = time.monotonic()
         self._last_tick_s: Optional[float] = None
-        self._timer = self.create_timer(self._period_s, self._tick)
+        wall = steady_clock()        # never waits for the /clock this node publishes
+        self._timer = self.create_timer(self._period_s, self._tick, clock=wall)
         self._foot_timer = self.create_timer(1.0 / v['foot_trajectory_rate_hz'],
-                                             self._publish_foot_trajectory)
-        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag)
+                                             self._publish_foot_trajectory, clock=wall)
+        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag,
+                                             clock=wall)
         self.get_logger().info(
             f'mock robot (wire face) on course {sim.course.name!r}: IMU on '
             f'{self.imu_port}, legs on virtual CAN channel {self.can_channel!r}, physics at '
-            f'{v["force_rate_hz"]} Hz')
+            f'{v["force_rate_hz"]} Hz'
+            f'{" on the simulated clock (/clock)" if self.sim_clock else ""}')
 
     # -- wiring ---------------------------------------------------------------------------
     @property
@@ -210,6 +238,9 @@ class MockWireNode(Node):
         dt, late = tick_step_s(now, self._last_tick_s, self._period_s, self._sim_dt_s)
         self.stats['overruns'] += int(late)
         self._last_tick_s = now
+        if self.sim_clock is not None:      # a fixed step, whatever the wall time did
+            dt = self.sim_clock.step_s
+            self._clock_pub.publish(clock_message(self.sim_clock.advance()))
         emu = self.can_emulator
         cmd = self._cmd
         for i, leg in enumerate(contract.LEG_NUMBERS):
@@ -253,8 +284,10 @@ class MockWireNode(Node):
     def _publish_foot_trajectory(self) -> None:
         with self._lock:
             extension, rate = self.simulator.foot_trajectory()
-        self._foot_pub.publish(build_foot_trajectory(self.get_clock().now().to_msg(),
-                                                     extension.tolist(), rate.tolist()))
+        stamp = Time(nanoseconds=self.sim_clock.now_ns).to_msg() if self.sim_clock \
+            else self.get_clock().now().to_msg()
+        self._foot_pub.publish(build_foot_trajectory(stamp, extension.tolist(),
+                                                     rate.tolist()))
 
     def diagnostics(self) -> list:
         """Return the node's DiagnosticStatus list."""
@@ -267,6 +300,7 @@ class MockWireNode(Node):
         level = 'WARN' if faults or not imu.plugged else 'OK'
         return [build_diagnostic_status('mock_hardware', level, faults or 'wire face running', {
             'face': 'wire', 'course': sim.course.name, 'sim_time_s': f'{sim.time_s:.3f}',
+            'clock': 'sim (/clock)' if self.sim_clock is not None else 'wall',
             'x_m': f'{sim.x_m:.3f}', 'roll_rad': f'{sim.roll_rad:.5f}',
             'pitch_rad': f'{sim.pitch_rad:.5f}', 'heave_m': f'{sim.heave_m:.4f}',
             'in_contact': ','.join(str(int(c)) for c in sim.in_contact()),
