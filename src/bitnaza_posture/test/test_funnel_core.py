@@ -4,7 +4,7 @@ import math
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from bitnaza_msgs_py import contract
+from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import build_funnel_state, parse_funnel_state
 from bitnaza_posture.funnel import (event_threshold_error_n, feasibility, funnel_boundary,
                                     funnel_ratio, FunnelController, FunnelParameters,
@@ -280,3 +280,130 @@ def test_step_record_matches_contract():
     parsed = parse_funnel_state(build_funnel_state(record))
     assert parsed['error_n'] == 100.0 and parsed['funnel_n'] == 1000.0
     assert parsed['event'] == 0.0 and parsed['violation'] == 0.0
+
+
+# -- guarded parameters and outputs (issue 7) -------------------------------------------
+TINY_HUGE = (1e-300, 5e-324, -1e-300, 0.0, 1e300, 1.7e308, math.nan, math.inf, -math.inf)
+
+
+@pytest.mark.parametrize('changes', [
+    dict(a_n=1e-300, b_per_s=1e-300), dict(a_n=1e-300), dict(b_per_s=1e-300),
+    dict(a_n=5e-324, xi_n=5e-324), dict(a_n=1e-300, xi_n=1e-300),
+    dict(u_max=1e-300, kp_n_per_s=1e-300), dict(u_max=5e-324), dict(kp_n_per_s=5e-324),
+    dict(stiffness_n_per_m=1e-308), dict(stiffness_n_per_m=1e300),
+    dict(kp_n_per_s=1.7e308, u_max=1e300), dict(rho5=1e-300, varrho=1e-300),
+    dict(force_rate_bound_n_per_s=1.7e308), dict(disturbance_rate_bound_n_per_s=math.inf),
+])
+def test_tiny_and_huge_sets_are_rejected_with_reasons_never_an_exception(changes):
+    params = FunnelParameters(**changes)
+    reasons = params.validate()
+    assert reasons and all(isinstance(r, str) for r in reasons)
+    assert any(name in r for r in reasons for name in changes), reasons
+    report = feasibility(params)
+    assert not report.feasible and report.reasons
+    with pytest.raises(ValueError):
+        FunnelController(params)
+
+
+def test_hard_ranges_bound_stiffness_and_kp():
+    assert FunnelParameters(stiffness_n_per_m=999.0).validate()
+    assert FunnelParameters(stiffness_n_per_m=1e7 * 1.001).validate()
+    assert not FunnelParameters(stiffness_n_per_m=1e3).validate()
+    assert FunnelParameters(kp_n_per_s=9.9).validate()
+    assert FunnelParameters(kp_n_per_s=2e6).validate()
+    assert any('kp_n_per_s' in r for r in FunnelParameters(kp_n_per_s=2e6).validate())
+
+
+def test_command_is_clamped_to_the_cylinder_top_speed():
+    # kp U-hat / K = 1e6 * 2 / 1e3 = 2000 m/s unclamped.
+    params = FunnelParameters(kp_n_per_s=1e6, stiffness_n_per_m=1e3)
+    assert not params.validate()
+    ctrl = FunnelController(params)
+    ctrl.reset(0.0, 700.0, 700.0)
+    up = ctrl.step(0.004, 1500.0, 700.0)
+    assert up.velocity_command_m_per_s == robot.CYLINDER_TOP_SPEED_M_PER_S
+    down = ctrl.step(0.008, 100.0, 700.0)
+    assert down.velocity_command_m_per_s == -robot.CYLINDER_TOP_SPEED_M_PER_S
+    # The default set stays below the clamp, so its results are unchanged (0.278 m/s).
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 700.0, 700.0)
+    assert ctrl.step(0.004, 2000.0, 700.0).velocity_command_m_per_s == pytest.approx(
+        2.0 * 5000.0 / 36000.0)
+
+
+def test_non_finite_intermediate_gives_zero_velocity_and_a_flag_never_a_clamped_nan():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 700.0, 700.0)
+    ctrl._velocity_per_u = math.inf      # what kp/K = inf would do (validate prevents it)
+    step = ctrl.step(0.004, 800.0, 700.0)
+    assert step.numeric_fault and step.velocity_command_m_per_s == 0.0 and step.u == 0.0
+    assert ctrl.counters.numeric_faults == 1
+    ctrl._velocity_per_u = math.nan
+    step = ctrl.step(0.008, 600.0, 700.0)      # u < 0: a NaN must not become -v_max
+    assert step.numeric_fault and step.velocity_command_m_per_s == 0.0
+    # Finite inputs whose difference overflows are an invalid input, not an inf error.
+    ctrl = FunnelController(P)
+    step = ctrl.step(1.0, 1.7e308, -1.7e308)
+    assert not step.input_valid and step.velocity_command_m_per_s == 0.0
+
+
+def test_a_stamp_that_goes_backwards_resets_the_funnel_instead_of_freezing_it():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 700.0, 700.0)
+    ctrl.step(0.5, 700.0, 700.0)
+    bad = ctrl.step(1000.0, 1700.0, 700.0)       # one sample stamped 1000 s ahead: an event
+    assert bad.event and ctrl.event_time_s == 1000.0
+    back = ctrl.step(1.0, 750.0, 700.0)
+    assert back.time_reset and ctrl.counters.time_reversals == 1
+    assert back.event_time_s == 1.0 and back.funnel_n == P.psi0_n
+    later = ctrl.step(1.2, 750.0, 700.0)
+    assert not later.time_reset
+    assert later.funnel_n == pytest.approx(750.0 * math.exp(-7.2 * 0.2) + 250.0)
+    assert later.funnel_n < 0.5 * P.psi0_n       # decays again: not frozen at psi(0)
+
+
+def _log_uniform(low, high):
+    return st.floats(math.log(low), math.log(high)).map(math.exp)
+
+
+PARAMETER_STRATEGY = st.builds(
+    FunnelParameters,
+    a_n=_log_uniform(1.0, 1e5), b_per_s=_log_uniform(1e-3, 1e3), xi_n=_log_uniform(1.0, 1e5),
+    rho5=st.floats(1e-3, 0.999), varrho=st.floats(1e-3, 0.999),
+    u_max=_log_uniform(1e-3, 1e3), kp_n_per_s=_log_uniform(10.0, 1e6),
+    stiffness_n_per_m=_log_uniform(1e3, 1e7),
+    force_rate_bound_n_per_s=st.floats(0.0, 1e6),
+    disturbance_rate_bound_n_per_s=st.floats(0.0, 1e6))
+ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(TINY_HUGE))
+
+
+@settings(max_examples=300, deadline=None)
+@given(params=PARAMETER_STRATEGY,
+       samples=st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(-1e308, 1e308),
+                                  st.floats(-1e308, 1e308)), min_size=1, max_size=30))
+def test_any_accepted_set_gives_finite_bounded_outputs(params, samples):
+    if params.validate():
+        return              # float rounding at a bound; the validator decides
+    report = feasibility(params)          # never raises, for feasible and infeasible sets
+    assert isinstance(report.feasible, bool)
+    ctrl = FunnelController(params)
+    for t_s, desired, measured in samples:
+        step = ctrl.step(t_s, desired, measured)
+        v = step.velocity_command_m_per_s
+        assert math.isfinite(v) and abs(v) <= robot.CYLINDER_TOP_SPEED_M_PER_S
+        assert math.isfinite(step.u) and abs(step.u) <= params.u_max
+        assert math.isfinite(step.funnel_n) and step.funnel_n <= params.psi0_n
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.fixed_dictionaries({
+    name: ANY_FLOAT for name in ('a_n', 'b_per_s', 'xi_n', 'rho5', 'varrho', 'u_max',
+                                 'kp_n_per_s', 'stiffness_n_per_m')}))
+def test_validation_and_feasibility_never_raise(values):
+    params = FunnelParameters(**values)
+    reasons = params.validate()
+    report = feasibility(params, initial_error_n=values['a_n'])
+    if reasons:
+        assert not report.feasible
+    else:
+        FunnelController(params)        # an accepted set builds a controller

@@ -12,7 +12,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from bitnaza_msgs_py import contract
+from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import (build_leg_forces, parse_funnel_state,
                                       seconds_from_time)
 from bitnaza_msgs_py.node_tools import make_executor
@@ -271,3 +271,181 @@ def test_infeasible_startup_is_refused(ros_context):
     with pytest.raises(ValueError, match='infeasible'):
         FunnelControllerNode(context=ros_context,
                              parameter_overrides=[Parameter('event.rho5', value=0.5)])
+
+
+# -- plausibility rules, safety limits and parameter fuzz (issue 7) ----------------------
+def _diag_value(status, key):
+    return next((kv.value for kv in status.values if kv.key == key), None)
+
+
+def _offset(h, seconds):
+    return (h.now() + rclpy.duration.Duration(seconds=seconds)).to_msg()
+
+
+def test_future_stamp_is_rejected_counted_and_does_not_freeze_the_funnel(harness):
+    h = harness
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0)) > 0.0
+    diag_count = len(h.diagnostics)
+    assert _velocity(h.send_force(800.0, stamp=_offset(h, 1000.0))) == 0.0
+    assert 'future' in h.node.stop_reason and h.node.rejected['stamp_future'] == 1
+    assert wait_for(h.executor, lambda: any(
+        s.level == DiagnosticStatus.ERROR and 'stamp_future' in s.message
+        and _diag_value(s, 'rejected.stamp_future') == '1'
+        for arr in h.diagnostics[diag_count:] for s in arr.status), 5.0)
+    # Normal samples afterwards: control resumes and psi decays again (today: psi(0) forever).
+    funnel = []
+    deadline = time.monotonic() + 0.4
+    while time.monotonic() < deadline:
+        h.send_desired(900.0)
+        assert _velocity(h.send_force(860.0)) > 0.0
+        funnel.append(parse_funnel_state(h.states[-1])['funnel_n'] if h.states else 1000.0)
+        h.spin_for(0.02)
+    assert h.node.stop_reason is None
+    assert wait_for(h.executor, lambda: len(h.states) > 0, 2.0)
+    assert parse_funnel_state(h.states[-1])['funnel_n'] < 900.0, funnel
+    # A stamp within the tolerance is accepted.
+    assert _velocity(h.send_force(860.0, stamp=_offset(h, 0.01))) > 0.0
+
+
+def test_backwards_stamp_resets_the_funnel_and_is_counted(harness):
+    h = harness
+    h.send_desired(900.0)
+    h.send_force(800.0)
+    h.spin_for(0.1)
+    h.send_force(800.0)
+    earlier = _offset(h, -0.05)
+    cmd = h.send_force(850.0, stamp=earlier)
+    assert _velocity(cmd) == pytest.approx(50.0 / 950.0 * KP_OVER_K)     # psi(0) again
+    assert h.node.rejected['stamp_backwards'] == 1
+    assert h.node.controller.counters.time_reversals == 1
+    assert wait_for(h.executor, lambda: any(
+        parse_funnel_state(m)['event_time_s'] == pytest.approx(seconds_from_time(earlier))
+        for m in h.states), 2.0)
+
+
+@pytest.mark.parametrize('force_n', [20000.0, -1e6, 10000.5])
+def test_force_outside_the_sensor_range_holds_zero_and_says_why(harness, force_n):
+    h = harness
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0)) > 0.0
+    assert _velocity(h.send_force(force_n)) == 0.0
+    assert 'rated range' in h.node.stop_reason
+    assert h.node.rejected['force_range'] == 1
+    assert wait_for(h.executor, lambda: any(
+        s.level == DiagnosticStatus.ERROR and 'force_range' in s.message
+        for s in h.statuses()), 5.0)
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0)) > 0.0          # the limit itself is valid
+
+
+def test_desired_force_outside_the_planner_limits_is_rejected_and_counted(harness):
+    h = harness
+    h.send_desired(900.0)
+    for value, rule in [(-1e6, 'desired_range'), (5000.0, 'desired_range'),
+                        (99.0, 'desired_range'), (math.inf, 'desired_invalid')]:
+        before = h.node.rejected[rule]
+        forces = [700.0] * 6
+        forces[LEG - 1] = value
+        h.desired_pub.publish(build_leg_forces(h.now().to_msg(), forces))
+        assert wait_for(h.executor, lambda: h.node.rejected[rule] == before + 1, 5.0), value
+        assert h.node.desired_force_n == 900.0
+    forces = [700.0] * 6
+    forces[LEG - 1] = 950.0
+    h.desired_pub.publish(build_leg_forces(_offset(h, 1000.0), forces))
+    assert wait_for(h.executor, lambda: h.node.rejected['desired_stamp_future'] == 1, 5.0)
+    h.desired_pub.publish(build_leg_forces(_offset(h, -100.0), forces))
+    assert wait_for(h.executor, lambda: h.node.rejected['desired_stamp_old'] == 1, 5.0)
+    assert h.node.desired_force_n == 900.0
+    h.send_desired(3000.0)                               # the limits themselves are valid
+    assert _velocity(h.send_force(800.0)) > 0.0
+
+
+def test_startup_waiting_is_warn_not_error(ros_context):
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.1)])
+    try:
+        h.spin_for(1.5)
+        levels = [s.level for s in h.statuses()]
+        assert levels and all(level == DiagnosticStatus.WARN for level in levels), levels
+        assert 'waiting for the first force sample' in h.statuses()[-1].message
+        assert all(_velocity(c) == 0.0 for c in h.commands) and h.commands
+        h.send_force(800.0)                              # forces flow, no desired force yet
+        assert wait_for(h.executor, lambda: 'waiting for the first desired force' in
+                        h.statuses()[-1].message, 5.0)
+        assert all(s.level == DiagnosticStatus.WARN for s in h.statuses())
+        assert h.node.stops == 0
+        # A stream that was flowing and stopped is an ERROR.
+        assert wait_for(h.executor, lambda: h.statuses()[-1].level == DiagnosticStatus.ERROR
+                        and 'no force sample' in h.statuses()[-1].message, 5.0)
+    finally:
+        h.close()
+
+
+def test_safety_limits_cannot_be_loosened_live(harness):
+    h = harness
+    for name, value in [('watchdog_timeout_s', 10.0), ('watchdog_timeout_s', 0.51),
+                        ('max_velocity_m_per_s', 1.0), ('max_velocity_m_per_s', 0.31),
+                        ('stamp_tolerance_s', 5.0), ('plant.stiffness', 1e-308),
+                        ('funnel.a', 1e-300), ('force_desired_max_n', 1e6)]:
+        result = h.set(name, value)
+        assert not result.successful and name in result.reason, (name, value)
+    assert h.set('watchdog_timeout_s', 0.3).successful
+    assert h.set('max_velocity_m_per_s', 0.3).successful
+    assert not h.set('force_desired_min_n', 3500.0).successful      # above the max
+    described = h.node.describe_parameter('watchdog_timeout_s')
+    assert 'hard maximum 0.5 s' in described.description
+    assert described.floating_point_range[0].to_value == 0.5
+    assert h.node.describe_parameter('max_velocity_m_per_s').floating_point_range[0] \
+        .to_value == robot.CYLINDER_TOP_SPEED_M_PER_S
+
+
+def test_issue_reproduction_tiny_a_then_b_is_a_rejection_not_a_crash(harness):
+    h = harness
+    for name in ('funnel.a', 'funnel.b'):
+        result = h.set(name, 1.0e-300)
+        assert not result.successful and name in result.reason, result.reason
+    h.node.set_parameters([Parameter('require_feasible', value=False)])
+    for name, value in [('funnel.a', 1.0), ('funnel.b', 1e-3), ('u_max', 1e-3),
+                        ('plant.kp', 10.0)]:
+        assert h.set(name, value).successful, name       # smallest accepted values
+    h.send_desired(900.0)
+    v = _velocity(h.send_force(800.0))
+    assert 0.0 < v <= robot.CYLINDER_TOP_SPEED_M_PER_S
+
+
+def test_random_parameter_sets_through_the_services_keep_commands_finite_and_bounded(
+        ros_context):
+    from bitnaza_msgs_py.param_fuzz import fuzz_parameters
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.5)])
+    try:
+        def feed():
+            now = h.now().to_msg()
+            forces = [700.0] * 6
+            forces[LEG - 1] = 900.0
+            h.desired_pub.publish(build_leg_forces(now, forces))
+            forces[LEG - 1] = 800.0 + 100.0 * math.sin(time.monotonic() * 7.0)
+            h.force_pub.publish(build_leg_forces(now, forces))
+
+        h.probe.create_timer(0.01, feed)
+        assert wait_for(h.executor, lambda: any(_velocity(c) > 0.0 for c in h.commands), 5.0)
+
+        def check():
+            for c in h.commands:
+                (v,) = c.velocity
+                if not (math.isfinite(v) and abs(v) <= robot.CYLINDER_TOP_SPEED_M_PER_S):
+                    return f'command {v!r}'
+            for m in h.states:
+                if not all(math.isfinite(x) for x in m.data):
+                    return f'funnel_state {list(m.data)}'
+            return None
+
+        report = fuzz_parameters(h.executor, h.node, cases=150, seed=1, check=check)
+        assert report.exceptions == [], report.exceptions[:2]
+        assert report.failures == [], report.failures[:5]
+        assert report.unanswered == 0
+        assert report.accepted > 10 and report.rejected > 10, str(report)
+        count = len(h.commands)
+        assert wait_for(h.executor, lambda: len(h.commands) > count + 5, 5.0)  # still alive
+        assert check() is None
+    finally:
+        h.close()
