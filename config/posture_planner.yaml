@@ -16,7 +16,18 @@ posture_planner:
     force_max_n: 3000.0
     force_rate_limit_n_per_s: 2000.0   # the funnel controllers' sup|dF*/dt|
     filter_time_constant_s: 0.0
-    imu_timeout_s: 0.25           # 5 IMU periods at 20 Hz
+    imu_timeout_s: 0.25           # 5 IMU periods at 20 Hz (hard maximum 0.5 s)
+    # IMU lost (stale) or implausible: hold_static (static share m*g/6 with an ERROR) or
+    # stop_legs (no /legs/force_desired: every controller holds zero velocity).
+    imu_fault_policy: hold_static
+    # IMU plausibility (bitnaza_posture/imu_check.py); the MTi-300 ranges are hard limits.
+    imu_check.spike_acceleration_m_per_s2: 30.0   # jump between two samples = spike
+    imu_check.spike_rate_rad_per_s: 3.0
+    imu_check.spike_angle_rad: 0.15
+    imu_check.quasi_static_accel_m_per_s2: 0.5    # quasi-static: ||a| - g| below this
+    imu_check.quasi_static_rate_rad_per_s: 0.1    # ... and every |rate| below this
+    imu_check.gravity_angle_max_rad: 0.0873       # 5 deg orientation vs accelerometer
+    imu_check.gravity_samples: 10                 # consecutive samples to set / clear
     rate_hz: 100.0                # fallback rate without a /legs/force stream
     force_stream_timeout_s: 0.1
     diagnostics_period_s: 1.0

@@ -27,6 +27,12 @@ The six forces are allocated by a bounded least-squares problem (J is never inve
 vertical legs it has rank 3), then rate-limited so F* changes at most
 ``force_rate_limit_n_per_s`` between calls (the bound the funnel controllers' feasibility
 check assumes for sup|dF*/dt|).
+
+Guards: every output is finite and inside [force_min_n, force_max_n]. A non-finite or
+failing intermediate (the wrench, the allocation) never raises out of the planner: the
+target falls back to the static share and ``numeric_faults`` counts it. The caller can mark
+the IMU faulty (``set_imu_fault``, e.g. an implausible sample stream): the target is then the
+static share until the fault is cleared.
 """
 import math
 from dataclasses import dataclass, field, replace
@@ -315,6 +321,16 @@ class PlannerConfig:
         """Raise ValueError with a reason when the settings are inconsistent."""
         if self.law not in LAWS:
             raise ValueError(f'law must be one of {LAWS}, got {self.law!r}')
+        for name in ('kp_roll', 'kd_roll', 'kp_pitch', 'kd_pitch', 'kd_heave',
+                     'heave_leak_time_s', 'mass_kg', 'gravity_m_per_s2', 'force_min_n',
+                     'force_max_n', 'force_rate_limit_n_per_s', 'rod_centering_gain_per_s2',
+                     'rod_centering_damping_per_s', 'working_extension_m', 'rod_timeout_s',
+                     'filter_time_constant_s', 'imu_timeout_s', 'regularisation'):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f'{name} must be a finite number, got {value!r}')
+        if not self.regularisation > 0.0:
+            raise ValueError('regularisation must be > 0')
         if not 0.0 < self.force_min_n < self.force_max_n:
             raise ValueError('need 0 < force_min_n < force_max_n')
         share = self.mass_kg * self.gravity_m_per_s2 / 6.0
@@ -348,6 +364,8 @@ class PlannerStatus:
     residual_norm: float
     saturated_legs: int
     rate_limited: bool
+    imu_fault: Optional[str] = None
+    numeric_faults: int = 0
 
 
 class PosturePlanner:
@@ -376,6 +394,9 @@ class PosturePlanner:
         self._filtered: Optional[np.ndarray] = None
         self._out_t: Optional[float] = None
         self._rate_limited = False
+        self._target: Optional[np.ndarray] = None
+        self._imu_fault: Optional[str] = None
+        self.numeric_faults = 0
         self.configure(config)
 
     # -- configuration -------------------------------------------------------------------
@@ -520,12 +541,31 @@ class PosturePlanner:
         if self._imu_t is None:
             self._target = None
             return
-        self._wrench = generalised_to_body_wrench(self.generalised_force(), self._q[1],
-                                                  self._q[2])
-        self._last_allocation = allocate_forces(
-            self._wrench, self._jacobian, c.force_min_n, c.force_max_n, self.static_share_n,
-            c.wrench_weights, c.regularisation)
-        self._target = self._last_allocation.forces_n
+        try:
+            wrench = generalised_to_body_wrench(self.generalised_force(), self._q[1],
+                                                self._q[2])
+            allocation = allocate_forces(
+                wrench, self._jacobian, c.force_min_n, c.force_max_n, self.static_share_n,
+                c.wrench_weights, c.regularisation)
+            if not np.all(np.isfinite(allocation.forces_n)):
+                raise ValueError('non-finite allocated forces')
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            # Never raise out of an input callback: fall back to the static share.
+            self.numeric_faults += 1
+            self._target = None
+            return
+        self._wrench = wrench
+        self._last_allocation = allocation
+        self._target = allocation.forces_n
+
+    def set_imu_fault(self, reason: Optional[str]) -> None:
+        """Mark the IMU implausible (target = static share) or, with None, valid again."""
+        self._imu_fault = reason
+
+    @property
+    def imu_fault(self) -> Optional[str]:
+        """Return why the IMU is marked implausible (None: it is not)."""
+        return self._imu_fault
 
     def imu_fresh(self, t_s: float) -> bool:
         """Return whether an IMU sample newer than ``imu_timeout_s`` exists at ``t_s``."""
@@ -533,7 +573,7 @@ class PosturePlanner:
 
     def target_forces(self, t_s: float) -> np.ndarray:
         """Return the allocated forces before smoothing (static share when the IMU is stale)."""
-        if self._target is None or not self.imu_fresh(t_s):
+        if self._target is None or self._imu_fault is not None or not self.imu_fresh(t_s):
             return np.full(6, self.static_share_n)
         return self._target.copy()
 
@@ -561,10 +601,17 @@ class PosturePlanner:
                 1.0 - math.exp(-dt / c.filter_time_constant_s))
         else:
             self._filtered = target
+        if not np.all(np.isfinite(self._filtered)):
+            self.numeric_faults += 1
+            self._filtered = self._output.copy()
         limit = c.force_rate_limit_n_per_s * dt
         change = np.clip(self._filtered - self._output, -limit, limit)
         self._rate_limited = bool(np.any(np.abs(self._filtered - self._output) > limit + 1e-9))
-        self._output = np.clip(self._output + change, c.force_min_n, c.force_max_n)
+        output = np.clip(self._output + change, c.force_min_n, c.force_max_n)
+        if not np.all(np.isfinite(output)):
+            self.numeric_faults += 1
+            output = np.full(6, self.static_share_n)
+        self._output = output
         return self._output.copy()
 
     def status(self, t_s: float) -> PlannerStatus:
@@ -577,4 +624,5 @@ class PosturePlanner:
             wrench=self._wrench.copy(),
             residual_norm=alloc.residual_norm if alloc is not None else 0.0,
             saturated_legs=int(alloc.saturated.sum()) if alloc is not None else 0,
-            rate_limited=self._rate_limited)
+            rate_limited=self._rate_limited, imu_fault=self._imu_fault,
+            numeric_faults=self.numeric_faults)

@@ -5,6 +5,15 @@ A thin wrapper around :class:`bitnaza_posture.planner.PosturePlanner`. One F* me
 published per /legs/force sample (the force-loop rate, stamped with that sample's stamp); a
 timer at ``rate_hz`` publishes instead when no force sample arrived for
 ``force_stream_timeout_s``. Planner times are receipt times on the node's clock.
+
+Every /imu/data sample passes :class:`bitnaza_posture.imu_check.ImuPlausibility` first:
+acceleration or rates outside the MTi-300's ranges and single-sample spikes are rejected
+(counted per rule); a quasi-static disagreement between the orientation and the
+accelerometer's gravity direction is an ERROR and marks the IMU implausible. What happens
+while the IMU is lost (stale), implausible or (with ``stop_legs``) not there yet is the
+``imu_fault_policy``: ``hold_static`` (default) holds the static share m*g/6 with an ERROR;
+``stop_legs`` publishes no /legs/force_desired at all, so that every force controller's
+desired-force watchdog holds zero velocity within its ``watchdog_timeout_s``.
 """
 import math
 from typing import Dict, Optional
@@ -16,10 +25,14 @@ from sensor_msgs.msg import Imu, JointState
 from bitnaza_msgs_py import contract, messages, robot
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
+from bitnaza_posture.imu_check import ImuCheckConfig, ImuPlausibility, RULES as IMU_RULES
 from bitnaza_posture.planner import LAWS, PlannerConfig, PosturePlanner, \
     vertical_acceleration_m_per_s2
 
 MAX_REFERENCE_RAD = 0.3
+IMU_FAULT_POLICIES = ('hold_static', 'stop_legs')
+# Hard limit of the IMU timeout: it cannot be loosened live beyond this.
+IMU_TIMEOUT_RANGE_S = (0.01, 0.5)
 
 
 class PosturePlannerNode(Node):
@@ -31,7 +44,10 @@ class PosturePlannerNode(Node):
         self._last_force_t: Optional[float] = None
         self._last_level = ''
         self._applied: Dict[str, object] = {'reference': None, 'periods': None}
+        self._imu_check: Optional[ImuPlausibility] = None
         self.published_count = 0
+        self.withheld_count = 0
+        self.imu_rejected: Dict[str, int] = {rule: 0 for rule in IMU_RULES}
         self.params = ParameterSet(self, on_change=self._apply)
         p = self.params
         p.declare_string('law', 'virtual_model', 'posture law: virtual_model (erratum 10) '
@@ -53,13 +69,40 @@ class PosturePlannerNode(Node):
                         1.0, 2000.0, open_low=True)
         p.declare_float('force_min_n', 100.0, 'lowest desired leg force (a wheel cannot '
                         'pull)', 'N', 0.0, 5000.0, open_low=True)
-        p.declare_float('force_max_n', 3000.0, 'highest desired leg force', 'N', 1.0, 20000.0)
+        p.declare_float('force_max_n', 3000.0, 'highest desired leg force (at most the load '
+                        'cells rated range)', 'N', 1.0, robot.FORCE_SENSOR_RANGE_N[1])
         p.declare_float('force_rate_limit_n_per_s', 2000.0, 'largest |dF*/dt| per leg (the '
                         'funnel feasibility bound)', 'N/s', 1.0, 100000.0)
         p.declare_float('filter_time_constant_s', 0.0, 'first-order filter of F* before the '
                         'rate limit, 0 = off', 's', 0.0, 5.0)
-        p.declare_float('imu_timeout_s', 0.25, 'IMU age beyond which the static share is '
-                        'held', 's', 0.01, 10.0)
+        p.declare_float('imu_timeout_s', 0.25, 'IMU age beyond which the IMU is lost and '
+                        'imu_fault_policy applies (safety limit: hard maximum '
+                        f'{IMU_TIMEOUT_RANGE_S[1]} s)', 's', *IMU_TIMEOUT_RANGE_S)
+        p.declare_string('imu_fault_policy', 'hold_static', 'what the planner does while the '
+                         'IMU is lost or implausible: hold_static (static share m*g/6, ERROR) '
+                         'or stop_legs (no /legs/force_desired: the controllers hold zero '
+                         'velocity; also before the first IMU sample)',
+                         choices=list(IMU_FAULT_POLICIES))
+        d = ImuCheckConfig()
+        p.declare_float('imu_check.spike_acceleration_m_per_s2', d.spike_acceleration_m_per_s2,
+                        'largest acceleration jump between two IMU samples (else a spike)',
+                        'm/s^2', 1.0, 2.0 * robot.IMU_ACCELERATION_RANGE_M_PER_S2)
+        p.declare_float('imu_check.spike_rate_rad_per_s', d.spike_rate_rad_per_s,
+                        'largest rate jump between two IMU samples', 'rad/s', 0.1,
+                        2.0 * robot.IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
+        p.declare_float('imu_check.spike_angle_rad', d.spike_angle_rad, 'largest roll or '
+                        'pitch jump between two IMU samples', 'rad', 0.01, 1.0)
+        p.declare_float('imu_check.quasi_static_accel_m_per_s2', d.quasi_static_accel_m_per_s2,
+                        'quasi-static when ||a| - g| is below this', 'm/s^2', 0.01, 5.0)
+        p.declare_float('imu_check.quasi_static_rate_rad_per_s', d.quasi_static_rate_rad_per_s,
+                        'quasi-static when every |rate| is below this', 'rad/s', 0.001, 2.0)
+        p.declare_float('imu_check.gravity_angle_max_rad', d.gravity_angle_max_rad,
+                        'largest angle between the orientation and the accelerometer gravity '
+                        'direction while quasi-static (beyond: ERROR, IMU implausible)', 'rad',
+                        0.005, 0.5)
+        p.declare_int('imu_check.gravity_samples', d.gravity_samples, 'consecutive '
+                      'quasi-static samples that set or clear the gravity_mismatch fault', 1,
+                      1000)
         p.declare_float('rate_hz', 100.0, 'fallback publication rate without a force stream',
                         'Hz', 1.0, 1000.0)
         p.declare_float('force_stream_timeout_s', 0.1, 'force-stream silence before the '
@@ -112,10 +155,23 @@ class PosturePlannerNode(Node):
             working_extension_m=values['rod_centering.working_extension_m'],
             rod_timeout_s=values['rod_centering.timeout_s'])
 
+    @staticmethod
+    def _imu_check_config(values: Dict[str, object]) -> ImuCheckConfig:
+        return ImuCheckConfig(
+            spike_acceleration_m_per_s2=values['imu_check.spike_acceleration_m_per_s2'],
+            spike_rate_rad_per_s=values['imu_check.spike_rate_rad_per_s'],
+            spike_angle_rad=values['imu_check.spike_angle_rad'],
+            quasi_static_accel_m_per_s2=values['imu_check.quasi_static_accel_m_per_s2'],
+            quasi_static_rate_rad_per_s=values['imu_check.quasi_static_rate_rad_per_s'],
+            gravity_angle_max_rad=values['imu_check.gravity_angle_max_rad'],
+            gravity_samples=values['imu_check.gravity_samples'])
+
     def _cross_check(self, values: Dict[str, object]) -> Optional[str]:
+        """Return why a would-be parameter set is rejected (None: accepted); never raises."""
         try:
             self._config(values).validate()
-        except ValueError as exc:
+            self._imu_check_config(values).validate()
+        except (TypeError, ValueError, ArithmeticError) as exc:
             return str(exc)
         return None
 
@@ -125,6 +181,11 @@ class PosturePlannerNode(Node):
             self._planner = PosturePlanner(config)
         else:
             self._planner.configure(config)
+        imu_config = self._imu_check_config(values)
+        if self._imu_check is None:
+            self._imu_check = ImuPlausibility(imu_config)
+        else:
+            self._imu_check.configure(imu_config)
         # The latest of parameter and topic wins: re-apply only a changed parameter.
         reference = (values['reference.roll_rad'], values['reference.pitch_rad'])
         if reference != self._applied['reference']:
@@ -157,13 +218,26 @@ class PosturePlannerNode(Node):
             if not sample.orientation_valid:
                 raise messages.ContractError('Imu orientation marked absent')
             rates = sample.angular_velocity_rad_per_s
+            has_accel = msg.linear_acceleration_covariance[0] >= 0.0
+            verdict = self._imu_check.check(
+                sample.roll_rad, sample.pitch_rad, rates,
+                sample.linear_acceleration_m_per_s2 if has_accel else None)
+            if not verdict.accepted:
+                self.imu_rejected[verdict.rule] += 1
+                if verdict.rule == 'gravity_mismatch':
+                    self._planner.set_imu_fault(f'gravity_mismatch: {verdict.detail}')
+                    self._update_level()
+                self.get_logger().warning(f'/imu/data sample rejected ({verdict.rule}): '
+                                          f'{verdict.detail}', throttle_duration_sec=1.0)
+                return
             roll_rate, pitch_rate = self._euler_rates(sample.roll_rad, sample.pitch_rad, rates)
             accel = None
-            if msg.linear_acceleration_covariance[0] >= 0.0:
+            if has_accel:
                 accel = vertical_acceleration_m_per_s2(sample.roll_rad, sample.pitch_rad,
                                                        sample.linear_acceleration_m_per_s2)
             self._planner.update_imu(self._now_s(), sample.roll_rad, sample.pitch_rad,
                                      roll_rate, pitch_rate, accel)
+            self._planner.set_imu_fault(None)
         except ValueError as exc:      # ContractError is a ValueError
             self.get_logger().warning(f'ignoring /imu/data sample: {exc}',
                                       throttle_duration_sec=1.0)
@@ -209,19 +283,38 @@ class PosturePlannerNode(Node):
         self._planner.set_reference(roll, pitch)
 
     # -- output --------------------------------------------------------------------------
+    def _imu_usable(self, status) -> bool:
+        return status.imu_received and status.imu_fresh and status.imu_fault is None
+
     def _publish(self, stamp) -> None:
         now = self._now_s()
-        forces = self._planner.desired_forces(now)
+        forces = self._planner.desired_forces(now)     # keeps the rate limit's state
+        values = self.params.values
+        if values['imu_fault_policy'] == 'stop_legs' \
+                and not self._imu_usable(self._planner.status(now)):
+            # No F* at all: every controller's desired-force watchdog holds zero velocity.
+            self.withheld_count += 1
+            self._update_level()
+            return
+        low, high = values['force_min_n'], values['force_max_n']
+        if not all(math.isfinite(f) and low <= f <= high for f in forces):
+            self.withheld_count += 1        # the core guarantees this; never publish it
+            return
         self._pub.publish(messages.build_leg_forces(stamp, forces))
         self.published_count += 1
         self._update_level()
 
     def _level(self) -> tuple:
         status = self._planner.status(self._now_s())
+        stop = self.params.values['imu_fault_policy'] == 'stop_legs'
+        action = ('legs stopped (no /legs/force_desired published)' if stop
+                  else 'holding the static share m*g/6')
+        if status.imu_fault is not None:
+            return 'ERROR', f'IMU implausible ({status.imu_fault}): {action}', status
         if not status.imu_received:
-            return 'WARN', 'waiting for /imu/data: holding the static share m*g/6', status
+            return 'WARN', f'waiting for /imu/data: {action}', status
         if not status.imu_fresh:
-            return 'ERROR', 'IMU stale: holding the static share m*g/6', status
+            return 'ERROR', f'IMU stale: {action}', status
         if status.residual_norm > 1.0 or status.saturated_legs:
             return 'WARN', 'demanded wrench not reachable within the force limits', status
         return 'OK', f'planning ({status.law})', status
@@ -233,8 +326,13 @@ class PosturePlannerNode(Node):
 
     def _publish_diagnostics(self) -> None:
         level, message, status = self._level()
-        if level != self._last_level and level in ('ERROR', 'WARN'):
-            self.get_logger().warning(message)
+        if level != self._last_level:
+            if level == 'ERROR':
+                self.get_logger().error(message)
+            elif level == 'WARN' and not status.imu_received:
+                self.get_logger().info(message)       # start-up: quiet, not an error
+            elif level == 'WARN':
+                self.get_logger().warning(message)
         self._last_level = level
         values = {'law': status.law, 'imu_fresh': status.imu_fresh,
                   'residual_norm': f'{status.residual_norm:.3f}',
@@ -242,7 +340,12 @@ class PosturePlannerNode(Node):
                   'rate_limited': status.rate_limited,
                   'reference_roll_rad': f'{self._planner.reference[0]:.4f}',
                   'reference_pitch_rad': f'{self._planner.reference[1]:.4f}',
-                  'force_sum_n': f'{float(status.output_n.sum()):.1f}'}
+                  'force_sum_n': f'{float(status.output_n.sum()):.1f}',
+                  'imu_fault_policy': self.params.values['imu_fault_policy'],
+                  'imu_fault': status.imu_fault or '',
+                  'numeric_faults': status.numeric_faults,
+                  'published': self.published_count, 'withheld': self.withheld_count}
+        values.update({f'rejected.{rule}': n for rule, n in self.imu_rejected.items()})
         self._diagnostics.publish([messages.build_diagnostic_status(
             f'{self.get_name()}', level, message, values)])
 
