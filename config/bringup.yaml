@@ -13,7 +13,11 @@ bringup:
     start_delay_s: 3.0
     speed_m_per_s: 0.3
     seed: 1
-    enable_legs: true
+    enable_legs: true           # mock: bringup enables the legs once every sensor reports
+    # hardware robot: the legs move only after an operator calls /legs/enable; set this to
+    # true only on purpose to let enable_legs enable the real legs (once per start).
+    auto_enable_on_robot: false
+    sim_time: false             # mock only: the mock publishes /clock, nodes use_sim_time
     progress_period_s: 1.0
     executor: auto              # auto = events (EventsExecutor, spun with spin_once) | single
     report_json: ''

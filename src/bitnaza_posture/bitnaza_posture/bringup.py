@@ -70,6 +70,10 @@ PARAMETERS = [
     ('auto_enable_on_robot', 'bool', False, 'with hardware robot: let enable_legs enable '
      'the real legs by itself, once per start of bringup (false: the legs move only after '
      'an operator calls /legs/enable)', RO),
+    ('sim_time', 'bool', False, 'mock hardware only: the mock is the clock of the graph '
+     '(publishes /clock, one fixed physics step per tick) and every node runs with '
+     'use_sim_time, so a starved process slows simulated time instead of starving the '
+     'controllers; the run time of bringup stays wall time', RO),
     ('progress_period_s', 'float', 1.0, 'progress line period (0: none)',
      dict(unit='s', low=0.0, high=60.0)),
     ('executor', 'string', 'auto', 'rclpy executor (auto: the EventsExecutor)',
@@ -338,6 +342,8 @@ class BringupNode(Node):
                      'string': p.declare_string}
         for name, kind, default, description, options in PARAMETERS:
             declarers[kind](name, default, description, **options)
+        p.add_check(lambda v: 'sim_time needs mock hardware (mock or mock_wire)'
+                    if v['sim_time'] and v['hardware'] == 'robot' else None)
         p.finish()
         self.monitor = PostureMonitor()
         self.enabled = False
@@ -513,6 +519,10 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
                       Parameter('start_delay_s', value=v['start_delay_s']),
                       Parameter('speed_m_per_s', value=v['speed_m_per_s']),
                       Parameter('seed', value=v['seed'])]
+    # With sim_time the mock publishes /clock and every other node follows it.
+    clock = [Parameter('use_sim_time', value=True)] if v['sim_time'] else []
+    if v['sim_time']:
+        mock_overrides.append(Parameter('sim_time', value=True))
     if v['hardware'] == 'mock':
         from bitnaza_drivers.mock_hardware_node import MockHardwareNode
         nodes.append(MockHardwareNode(context=context,
@@ -530,7 +540,7 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
         nodes.append(LegCanDriverNode(context=context, cli_args=params_file(
             'bitnaza_drivers', 'leg_can_driver.yaml')))
     nodes.append(PosturePlannerNode(context=context, cli_args=params_file(
-        'bitnaza_posture', 'posture_planner.yaml')))
+        'bitnaza_posture', 'posture_planner.yaml'), parameter_overrides=list(clock)))
     for leg in contract.LEG_NUMBERS:
         if v['controller'] == 'funnel':
             nodes.append(FunnelControllerNode(
@@ -539,12 +549,13 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
                 parameter_overrides=[Parameter('leg', value=leg),
                                      Parameter('funnel.a', value=v['funnel.a']),
                                      Parameter('funnel.b', value=v['funnel.b']),
-                                     Parameter('funnel.xi', value=v['funnel.xi'])]))
+                                     Parameter('funnel.xi', value=v['funnel.xi'])]
+                + clock))
         else:
             nodes.append(ImpedanceControllerNode(
                 context=context, namespace=contract.leg_namespace(leg),
                 cli_args=params_file('bitnaza_posture', 'impedance_controller.yaml'),
-                parameter_overrides=[Parameter('leg', value=leg)]))
+                parameter_overrides=[Parameter('leg', value=leg)] + clock))
     return nodes
 
 
