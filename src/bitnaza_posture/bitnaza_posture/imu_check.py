@@ -214,11 +214,14 @@ class ImuPlausibility:
                     if self._agree >= c.gravity_samples:
                         self.gravity_fault = False
         if self.gravity_fault:
-            return self._reject('gravity_mismatch', 'orientation disagrees with the '
-                                'accelerometer gravity direction by '
-                                f'{math.degrees(angle):.1f} deg (> '
-                                f'{math.degrees(c.gravity_angle_max_rad):.1f} deg) while '
-                                'quasi-static' if math.isfinite(angle) else
-                                'orientation disagreed with the accelerometer gravity '
-                                'direction while quasi-static (not yet confirmed again)', angle)
+            limit_deg = math.degrees(c.gravity_angle_max_rad)
+            if math.isfinite(angle) and angle > c.gravity_angle_max_rad:
+                detail = (f'orientation disagrees with the accelerometer gravity direction by '
+                          f'{math.degrees(angle):.1f} deg (> {limit_deg:.1f} deg) while '
+                          'quasi-static')
+            else:
+                detail = (f'orientation disagreed with the accelerometer gravity direction by '
+                          f'more than {limit_deg:.1f} deg; the fault clears after '
+                          f'{c.gravity_samples} agreeing quasi-static samples')
+            return self._reject('gravity_mismatch', detail, angle)
         return ImuVerdict(True, None, '', angle)

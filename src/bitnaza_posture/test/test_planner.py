@@ -281,3 +281,57 @@ def test_rod_centering_raises_the_body_when_rods_are_retracted():
         436.0 * (9.81 - cfg.rod_centering_damping_per_s * 0.05), rel=1e-6)
     with pytest.raises(ValueError):
         planner.update_rods(0.2, [float('nan')] * 6, [0.0] * 6)
+
+
+# -- guards (issue 7) ----------------------------------------------------------------------
+def test_imu_fault_holds_the_static_share_until_cleared():
+    planner = _level_planner()
+    planner.update_imu(0.0, math.radians(3.0), 0.0, 0.0, 0.0, 0.0)
+    assert planner.target_forces(0.01)[RIGHT].sum() > planner.target_forces(0.01)[LEFT].sum()
+    planner.set_imu_fault('gravity_mismatch: test')
+    assert np.allclose(planner.target_forces(0.01), SHARE)
+    assert planner.status(0.01).imu_fault == 'gravity_mismatch: test'
+    planner.set_imu_fault(None)
+    assert not np.allclose(planner.target_forces(0.01), SHARE)
+
+
+def test_non_finite_intermediate_never_raises_and_never_reaches_the_output(monkeypatch):
+    planner = _level_planner()
+    out = planner.desired_forces(0.0)
+    monkeypatch.setattr(planner, 'generalised_force', lambda: np.array([math.nan, 0.0, 0.0]))
+    planner.update_imu(0.01, 0.01, 0.0, 0.0, 0.0, 0.0)          # must not raise
+    planner.set_reference(0.02, 0.0)                            # must not raise
+    assert planner.numeric_faults == 2
+    forces = planner.desired_forces(0.02)
+    assert np.all(np.isfinite(forces)) and np.all(forces >= 100.0)
+    assert np.allclose(forces, out, atol=2000.0 * 0.02 + 1e-9)
+    assert planner.status(0.02).numeric_faults == 2
+
+
+@pytest.mark.parametrize('changes', [dict(kp_roll=math.nan), dict(force_max_n=math.inf),
+                                     dict(mass_kg=math.nan), dict(imu_timeout_s=math.nan),
+                                     dict(filter_time_constant_s=math.nan)])
+def test_non_finite_settings_are_rejected(changes):
+    with pytest.raises(ValueError, match=list(changes)[0]):
+        PlannerConfig(**changes).validate()
+
+
+@settings(max_examples=150, deadline=None)
+@given(kp=st.floats(0.0, 2500.0), kd=st.floats(0.0, 200.0), f_max=st.floats(713.0, 10000.0),
+       rate=st.floats(1.0, 1e5), tc=st.floats(0.0, 5.0),
+       samples=st.lists(st.tuples(st.floats(0.0, 10.0), st.floats(-1.5, 1.5),
+                                  st.floats(-1.5, 1.5), st.floats(-8.0, 8.0),
+                                  st.floats(-8.0, 8.0), st.floats(-200.0, 200.0)),
+                        min_size=1, max_size=15))
+def test_any_valid_config_gives_finite_forces_within_the_limits(kp, kd, f_max, rate, tc,
+                                                                 samples):
+    config = PlannerConfig(kp_roll=kp, kd_roll=kd, kp_pitch=kp, kd_pitch=kd,
+                           force_max_n=f_max, force_rate_limit_n_per_s=rate,
+                           filter_time_constant_s=tc)
+    config.validate()
+    planner = PosturePlanner(config)
+    for t, roll, pitch, rr, pr, az in sorted(samples):
+        planner.update_imu(t, roll, pitch, rr, pr, az)
+        forces = planner.desired_forces(t)
+        assert np.all(np.isfinite(forces))
+        assert np.all(forces >= config.force_min_n) and np.all(forces <= f_max)
