@@ -201,3 +201,156 @@ def test_config_file_loads_and_every_key_is_declared(ros_context, config_dir):
             assert node.describe_parameter(key).description, key
     finally:
         node.destroy_node()
+
+
+# -- IMU plausibility, fault policy, safety limits, parameter fuzz (issue 7) -------------
+def _imu(roll=0.0, pitch=0.0, rates=(0.0, 0.0, 0.0), accel=(0.0, 0.0, robot.GRAVITY_M_PER_S2)):
+    return messages.build_imu_from_rpy(1.0, roll, pitch, 0.0, rates, list(accel))
+
+
+def _statuses(rig):
+    return [s for a in rig.diagnostics for s in a.status if s.name == 'posture_planner']
+
+
+def _value(status, key):
+    return next((kv.value for kv in status.values if kv.key == key), None)
+
+
+def _drive(rig, seconds, imu=None, period_s=0.01):
+    """Publish force samples (and optionally IMU samples) for ``seconds``."""
+    steps = int(seconds / period_s)
+    for k in range(steps):
+        if imu is not None and k % 2 == 0:
+            rig.imu.publish(imu)
+        rig.force.publish(messages.build_leg_forces(
+            rig.node.get_clock().now().to_msg(), [SHARE] * 6))
+        rig.spin(period_s)
+
+
+def test_implausible_acceleration_and_rates_are_rejected_and_counted(ros_context):
+    rig = _Rig(ros_context, [Parameter('diagnostics_period_s', value=0.2)])
+    try:
+        _drive(rig, 0.3, imu=_imu())
+        assert rig.received and np.allclose(rig.last_forces(), SHARE, atol=5.0)
+        rig.imu.publish(_imu(accel=(0.0, 0.0, 1e6)))            # the issue's a_z = 1e6
+        rig.imu.publish(_imu(rates=(0.0, 9.0, 0.0)))            # > 450 deg/s
+        assert wait_for(rig.executor, lambda: rig.node.imu_rejected['acceleration_range'] == 1
+                        and rig.node.imu_rejected['rate_range'] == 1, 5.0)
+        _drive(rig, 0.3, imu=_imu())
+        # Today the 1e6 sample pinned all six forces at the floor for 9 s.
+        assert np.allclose(rig.last_forces(), SHARE, atol=5.0), rig.last_forces()
+        assert wait_for(rig.executor, lambda: any(
+            _value(s, 'rejected.acceleration_range') == '1' for s in _statuses(rig)), 5.0)
+    finally:
+        rig.close()
+
+
+def test_roll_bias_against_gravity_is_an_error_and_not_levelled(ros_context):
+    rig = _Rig(ros_context, [Parameter('imu_check.gravity_samples', value=5),
+                             Parameter('diagnostics_period_s', value=0.2)])
+    try:
+        _drive(rig, 1.0, imu=_imu(roll=math.radians(20.0)))     # body level, IMU says 20 deg
+        assert rig.node.imu_rejected['gravity_mismatch'] > 0
+        assert wait_for(rig.executor, lambda: any(
+            s.level == DiagnosticStatus.ERROR and 'gravity_mismatch' in s.message
+            for s in _statuses(rig)), 5.0)
+        forces = rig.last_forces()
+        # Not "levelled" into a real roll: no left/right moment, the static share.
+        assert forces.max() - forces.min() < 1.0, forces
+        assert np.allclose(forces, SHARE, atol=1.0)
+        # A plausible IMU again: the fault clears and the planner plans.
+        _drive(rig, 0.6, imu=_imu(roll=math.radians(2.0),
+                                  accel=[robot.GRAVITY_M_PER_S2 * v for v in
+                                         (0.0, math.sin(math.radians(2.0)),
+                                          math.cos(math.radians(2.0)))]))
+        assert rig.node._planner.imu_fault is None
+        assert rig.last_forces()[RIGHT].sum() - rig.last_forces()[LEFT].sum() > 10.0
+    finally:
+        rig.close()
+
+
+def test_stop_legs_policy_withholds_force_desired_and_the_controller_holds_zero(ros_context):
+    from bitnaza_posture.funnel_controller_node import FunnelControllerNode
+    rig = _Rig(ros_context, [Parameter('imu_fault_policy', value='stop_legs'),
+                             Parameter('imu_timeout_s', value=0.2),
+                             Parameter('rate_hz', value=50.0),
+                             Parameter('diagnostics_period_s', value=0.2)])
+    controller = FunnelControllerNode(context=ros_context, namespace='/leg_3',
+                                      parameter_overrides=[Parameter('leg', value=3)])
+    rig.executor.add_node(controller)
+    commands = []
+    rig.probe.create_subscription(JointState, contract.cylinder_command_topic(3),
+                                  commands.append, qos_for(contract.CYLINDER_COMMAND))
+    try:
+        _drive(rig, 0.5)                                       # no IMU yet: nothing published
+        assert rig.received == [] and rig.node.withheld_count > 0
+        levels = [s.level for s in _statuses(rig)]
+        assert levels and DiagnosticStatus.ERROR not in levels       # waiting is a WARN
+        assert 'legs stopped' in _statuses(rig)[-1].message
+        _drive(rig, 0.5, imu=_imu())
+        assert len(rig.received) > 10
+        assert controller.stop_reason is None and commands
+        count = len(rig.received)
+        _drive(rig, 0.6)                                       # the IMU stops
+        assert len(rig.received) - count <= 25                # only until imu_timeout_s
+        frozen = len(rig.received)
+        _drive(rig, 0.3)
+        assert len(rig.received) == frozen
+        assert 'desired force' in controller.stop_reason
+        assert all(messages.parse_cylinder_command(c, 3) == 0.0 for c in commands[-5:])
+        assert wait_for(rig.executor, lambda: any(
+            s.level == DiagnosticStatus.ERROR and 'IMU stale: legs stopped' in s.message
+            for s in _statuses(rig)), 5.0)
+    finally:
+        rig.executor.remove_node(controller)
+        controller.destroy_node()
+        rig.close()
+
+
+def test_imu_timeout_and_force_limits_cannot_be_loosened(ros_context):
+    rig = _Rig(ros_context)
+    try:
+        for name, value in [('imu_timeout_s', 10.0), ('imu_timeout_s', 0.51),
+                            ('force_max_n', 20000.0), ('imu_fault_policy', 'ignore'),
+                            ('mass_kg', 1e-300)]:
+            result = _set(rig, name, value)
+            assert not result.successful and name in result.reason, (name, value)
+        assert _set(rig, 'imu_timeout_s', 0.5).successful
+        described = rig.node.describe_parameter('imu_timeout_s')
+        assert 'hard maximum 0.5 s' in described.description
+        assert 'stop_legs' in rig.node.describe_parameter('imu_fault_policy').description
+    finally:
+        rig.close()
+
+
+def test_random_parameter_sets_keep_the_desired_forces_finite_and_in_range(ros_context):
+    from bitnaza_msgs_py.param_fuzz import fuzz_parameters
+    rig = _Rig(ros_context)
+    try:
+        def feed():
+            rig.imu.publish(_imu(roll=0.02 * math.sin(7.0 * rig.spin_count)))
+            rig.spin_count += 1
+            rig.force.publish(messages.build_leg_forces(
+                rig.node.get_clock().now().to_msg(), [SHARE] * 6))
+
+        rig.spin_count = 0
+        rig.probe.create_timer(0.01, feed)
+        assert wait_for(rig.executor, lambda: len(rig.received) > 5, 5.0)
+        high = robot.FORCE_SENSOR_RANGE_N[1]
+
+        def check():
+            for m in rig.received:
+                values = list(m.effort)
+                if len(values) != 6 or not all(math.isfinite(v) and 0.0 < v <= high
+                                               for v in values):
+                    return f'desired forces {values}'
+            return None
+
+        report = fuzz_parameters(rig.executor, rig.node, cases=150, seed=2, check=check)
+        assert report.exceptions == [], report.exceptions[:2]
+        assert report.failures == [], report.failures[:5]
+        assert report.unanswered == 0
+        assert report.accepted > 10 and report.rejected > 10, str(report)
+        assert check() is None and len(rig.received) > 100
+    finally:
+        rig.close()
