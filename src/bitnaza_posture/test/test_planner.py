@@ -324,7 +324,7 @@ def test_non_finite_settings_are_rejected(changes):
                                   st.floats(-8.0, 8.0), st.floats(-200.0, 200.0)),
                         min_size=1, max_size=15))
 def test_any_valid_config_gives_finite_forces_within_the_limits(kp, kd, f_max, rate, tc,
-                                                                 samples):
+                                                                samples):
     config = PlannerConfig(kp_roll=kp, kd_roll=kd, kp_pitch=kp, kd_pitch=kd,
                            force_max_n=f_max, force_rate_limit_n_per_s=rate,
                            filter_time_constant_s=tc)
