@@ -7,18 +7,21 @@ The DBC describes one message per leg, named ``leg_<i>_force``, with these signa
 * ``status_*`` -- any number of status bits/fields; a non-zero value makes the sample invalid;
 * ``counter`` -- optional rolling counter; a repeated value (frozen data) makes it invalid.
 
-A sensor is also invalid when silent for ``timeout_s``, after a decode error, or after an
-EMCY from its node (``emcy_base + node``) until the EMCY reset code (0) arrives. A user with
+A sensor is also invalid when silent for ``timeout_s``, after a decode error, when the value
+is outside ``range_n`` (the sensor's rated range, ``robot.FORCE_SENSOR_RANGE_N`` unless
+narrowed), or after an EMCY from its node (``emcy_base + node``) until the EMCY reset code
+(0) arrives. A user with
 other sensors only edits the DBC (identifiers, scaling, status signals).
 """
 import math
 import os
 from dataclasses import dataclass
-from typing import Dict, Iterable, Optional
+from typing import Dict, Iterable, Optional, Tuple
 
 import cantools
 
 from bitnaza_drivers import cia402
+from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
 
 
 class ForceSensorError(ValueError):
@@ -61,7 +64,8 @@ class ForceSensorBank:
     """Decodes the force frames of the six legs and tracks each sensor's validity."""
 
     def __init__(self, dbc_path: str, legs: Iterable[int] = range(1, 7),
-                 timeout_s: float = 0.05, sensor_node_base: int = 0x10) -> None:
+                 timeout_s: float = 0.05, sensor_node_base: int = 0x10,
+                 range_n: Tuple[float, float] = FORCE_SENSOR_RANGE_N) -> None:
         """
         Load the DBC and find each leg's message.
 
@@ -70,6 +74,7 @@ class ForceSensorBank:
         :param timeout_s: a sensor silent this long is invalid
         :param sensor_node_base: leg i's sensor is CANopen node ``sensor_node_base + i``
             (for its EMCY frames)
+        :param range_n: (min, max) plausible force [N]; a value outside is invalid
         :raises ForceSensorError: unreadable file, missing message or signal
         """
         try:
@@ -78,6 +83,7 @@ class ForceSensorBank:
             raise ForceSensorError(f'cannot load DBC {dbc_path!r}: {exc}') from exc
         self.dbc_path = os.path.abspath(dbc_path)
         self.timeout_s = float(timeout_s)
+        self.range_n = (float(range_n[0]), float(range_n[1]))
         self._by_id: Dict[int, _Channel] = {}
         self._by_leg: Dict[int, _Channel] = {}
         self._emcy_ids: Dict[int, int] = {}
@@ -136,6 +142,8 @@ class ForceSensorBank:
             channel.last_counter = counter
         if not reason and not math.isfinite(force):
             reason = 'non-finite force'
+        if not reason and not self.range_n[0] <= force <= self.range_n[1]:
+            reason = f'out of rated range ({force:.6g} N)'
         if not reason and channel.emcy:
             reason = channel.emcy
         channel.reason = reason

@@ -5,11 +5,22 @@ One :class:`LegCanMaster` owns one or more python-can buses (a :class:`BusLink` 
 the legs wired to it). Each call of :meth:`LegCanMaster.cycle` (one control period):
 
 1. takes the frames the reader threads handed over since the last cycle (the answers to the
-   previous SYNC; drained by count, never stopping at the first ``None``);
+   previous SYNC; drained by count, never stopping at the first ``None``); extended-id, RTR
+   and error frames are counted per kind and never reach the decoders;
 2. updates drives (TPDO1, EMCY, heartbeat, SDO), force sensors (DBC) and the safety supervisor;
 3. evaluates :class:`~bitnaza_drivers.leg_safety.LegSafetySupervisor` and steps every drive's
-   non-blocking :class:`~bitnaza_drivers.cia402.DriveStateMachine`;
-4. writes the RPDOs, then SYNC, then (when due) the master heartbeat, on every bus.
+   non-blocking :class:`~bitnaza_drivers.cia402.DriveStateMachine` and its
+   :class:`~bitnaza_drivers.cia402.SdoConfigurator`;
+4. writes the SDO requests and RPDOs, then SYNC, then (when due) the master heartbeat, on
+   every bus.
+
+The drives guard themselves: at :meth:`LegCanMaster.start` and after every boot-up frame the
+master writes, reads back and compares (from the cycle, one transfer per drive at a time)
+the heartbeat consumer 0x1016:1 = (master node id << 16) | consumer time in ms, the
+abort-connection option 0x6007 (3 = quick stop), the producer heartbeat 0x1017 and any extra
+vendor writes. A drive not (yet) configured cannot be enabled. Because the master's heartbeat
+goes out from the cycle itself (never ``send_periodic``, which the kernel would keep sending
+after the process died), a dead or hung master stops every drive within the consumer time.
 
 Reader threads only call ``bus.recv(timeout)`` and append frames to a deque; a failed bus
 (reader error, bus-off error frame, repeated send errors) is closed and reopened with
@@ -66,13 +77,23 @@ class MasterConfig:
     :param send_errors_to_reopen: consecutive send errors that declare the bus down
     :param reopen_backoff_s: (first, max) delay before reopening a failed bus
     :param bitrate: bit rate for the bus load estimate [bit/s]
+    :param heartbeat_consumer_time_s: the drives' consumer time of the master heartbeat
+        (0: three master heartbeat periods)
+    :param abort_connection_option: 0x6007 value (CiA 402: 1 fault, 2 disable voltage,
+        3 quick stop)
+    :param drive_heartbeat_period_s: the drives' producer heartbeat 0x1017 (0: not written)
+    :param extra_sdo_writes: vendor objects written (and read back) after the standard ones
+    :param configure_drives: False: no SDO configuration, drives count as configured
+    :param sdo_timeout_s: time to wait for one SDO answer before retrying
+    :param sdo_retries: retries of one SDO transfer before the drive counts as unconfigurable
+    :param close_stop_time_s: time between the quick stop and the disable voltage on close
     """
 
     counts_per_metre: float = 1_000_000.0
     mode: str = 'csv'
     heartbeat_timeout_s: float = 0.5
     master_node_id: int = 0x7F
-    master_heartbeat_period_s: float = 0.1
+    master_heartbeat_period_s: float = 0.05
     enable_timeout_s: float = 2.0
     rated_torque_nm: float = 1.0
     sensor_node_base: int = 0x10
@@ -81,6 +102,36 @@ class MasterConfig:
     send_errors_to_reopen: int = 20
     reopen_backoff_s: Tuple[float, float] = (0.1, 2.0)
     bitrate: int = 1_000_000
+    heartbeat_consumer_time_s: float = 0.0
+    abort_connection_option: int = cia402.ABORT_QUICK_STOP
+    drive_heartbeat_period_s: float = 0.1
+    extra_sdo_writes: Tuple[cia402.SdoWrite, ...] = ()
+    configure_drives: bool = True
+    sdo_timeout_s: float = 0.1
+    sdo_retries: int = 3
+    close_stop_time_s: float = 0.1
+
+    @property
+    def consumer_time_s(self) -> float:
+        """Return the drives' heartbeat consumer time [s] (default: 3 master periods)."""
+        if self.heartbeat_consumer_time_s > 0:
+            return self.heartbeat_consumer_time_s
+        return 3.0 * self.master_heartbeat_period_s
+
+    def drive_writes(self) -> Tuple[cia402.SdoWrite, ...]:
+        """Return the SDO writes that configure one drive's guards, in order."""
+        consumer_ms = max(1, min(0xFFFF, int(round(self.consumer_time_s * 1000.0))))
+        writes = [cia402.SdoWrite(cia402.OD_ABORT_CONNECTION_OPTION, 0, 2,
+                                  int(self.abort_connection_option), 'abort connection'),
+                  cia402.SdoWrite(cia402.OD_CONSUMER_HEARTBEAT, 1, 4,
+                                  (self.master_node_id << 16) | consumer_ms,
+                                  'heartbeat consumer')]
+        if self.drive_heartbeat_period_s > 0:
+            writes.append(cia402.SdoWrite(
+                cia402.OD_PRODUCER_HEARTBEAT, 0, 2,
+                max(1, min(0xFFFF, int(round(self.drive_heartbeat_period_s * 1000.0)))),
+                'producer heartbeat'))
+        return tuple(writes) + tuple(self.extra_sdo_writes)
 
 
 @dataclass
@@ -101,6 +152,12 @@ class DriveInfo:
     last_target_counts: int = 0
     last_controlword: int = 0
     in_fault: bool = False
+    config: Optional[cia402.SdoConfigurator] = None
+
+    @property
+    def configured(self) -> bool:
+        """Return True once every guard object was written and read back equal."""
+        return self.config is None or self.config.done
 
 
 @dataclass
@@ -113,6 +170,8 @@ class BusStats:
     bits_received: int = 0
     send_errors: int = 0
     error_frames: int = 0
+    extended_frames: int = 0
+    remote_frames: int = 0
     bus_off: int = 0
     reopens: int = 0
     reopen_failures: int = 0
@@ -309,23 +368,42 @@ class LegCanMaster:
         self.supervisor = supervisor
         self.owns_buses = owns_buses
         mode = cia402.MODES[self.config.mode]
+        writes = self.config.drive_writes() if self.config.configure_drives else ()
         self.drives = {leg: DriveInfo(leg, cia402.DriveStateMachine(
-            leg, mode, self.config.enable_timeout_s)) for leg in LEGS}
+            leg, mode, self.config.enable_timeout_s), config=cia402.SdoConfigurator(
+                leg, writes, self.config.sdo_timeout_s, self.config.sdo_retries)
+            if writes else None) for leg in LEGS}
         self._sensor_leg = {cia402.HEARTBEAT_BASE + self.config.sensor_node_base + leg: leg
                             for leg in LEGS}
         self._last_sync_s: Optional[float] = None
         self._prev_sync_s: Optional[float] = None
         self._next_heartbeat_s = 0.0
         self._recover = False
+        self._nmt_start_pending = False
         self._nmt_sent_s: Dict[Tuple[str, int], float] = {}
         self.cycles = 0
 
     # -- requests (called from service callbacks, same thread as cycle) -----------------
     def start(self, now_s: float) -> None:
-        """Send NMT start to every node on every bus."""
+        """
+        Configure every drive, then send NMT start to every node on every bus.
+
+        The configuration runs from :meth:`cycle` in pre-operational (as CANopen masters do);
+        NMT start follows once every drive is configured or has failed. Force samples
+        therefore flow only once the drives guard themselves.
+        """
+        self._nmt_start_pending = False
+        for drive in self.drives.values():
+            if drive.config is not None:
+                drive.config.restart()
+                self._nmt_start_pending = True
+        if not self._nmt_start_pending:
+            self._nmt_start_all()
+        self._next_heartbeat_s = now_s
+
+    def _nmt_start_all(self) -> None:
         for link in self.links:
             link.send(*cia402.nmt(cia402.NMT_START, 0), self.config.send_timeout_s)
-        self._next_heartbeat_s = now_s
 
     def command(self, leg: int, velocity_m_per_s: float, now_s: float) -> None:
         """Store a velocity command [m/s] of ``leg`` (raises SafetyInputError if bad)."""
@@ -340,6 +418,11 @@ class LegCanMaster:
         faulted = [f'leg_{leg}' for leg, d in self.drives.items() if d.in_fault]
         if enabled and faulted:
             return False, f'enable refused: drives {faulted} in fault (call recover)'
+        unconfigured = [f'leg_{leg}: {d.config.status}' for leg, d in self.drives.items()
+                        if not d.configured and d.config is not None]
+        if enabled and unconfigured:
+            return False, 'enable refused: drive guards not configured (' + \
+                '; '.join(unconfigured) + ')'
         return self.supervisor.set_enabled(enabled, now_s)
 
     def quick_stop(self, now_s: float) -> None:
@@ -353,6 +436,8 @@ class LegCanMaster:
             drive.heartbeat_lost = False
             drive.last_emcy = ''
             drive.machine.error = None
+            if drive.config is not None and drive.config.error:
+                drive.config.restart()           # try the configuration again
         self._recover = True
 
     # -- the cycle ------------------------------------------------------------------------
@@ -373,7 +458,8 @@ class LegCanMaster:
         for leg in LEGS:
             reading = self.sensors.reading(leg, now_s)
             self.supervisor.force_sample(leg, reading.valid, reading.stamp_s
-                                         if reading.stamp_s is not None else now_s)
+                                         if reading.stamp_s is not None else now_s,
+                                         reading.force_n if reading.valid else None)
             forces.append(reading.force_n if reading.valid else math.nan)
             reasons.append(reading.reason)
         # Heartbeats, state-machine errors -> supervisor.
@@ -400,6 +486,10 @@ class LegCanMaster:
             link = self._link_of[leg]
             if sdo is not None:
                 link.send(*sdo, cfg.send_timeout_s)
+            if drive.config is not None:
+                request = drive.config.step(now_s)
+                if request is not None:
+                    link.send(*request, cfg.send_timeout_s)
             link.send(*cia402.rpdo1(leg, controlword, target), cfg.send_timeout_s)
             drive.last_target_counts = target
             drive.last_controlword = controlword
@@ -407,6 +497,10 @@ class LegCanMaster:
         if self._recover and all(d.machine.goal != cia402.Goal.FAULT_RESET
                                  for d in self.drives.values()):
             self._recover = False
+        if self._nmt_start_pending and not any(
+                d.config is not None and d.config.active for d in self.drives.values()):
+            self._nmt_start_pending = False
+            self._nmt_start_all()
         for link in self.links:
             link.send(*cia402.sync(), cfg.send_timeout_s)
         self._prev_sync_s, self._last_sync_s = self._last_sync_s, now_s
@@ -443,6 +537,14 @@ class LegCanMaster:
                 stats.bus_off += 1
                 link.fail('bus-off', now_s, self.config)
                 events.append(f'bus {link.name}: bus-off')
+            return
+        # Plausibility: the legs' devices send 11-bit data frames only. A 29-bit or remote
+        # frame must never be decoded as a PDO, a heartbeat or a force sample.
+        if msg.is_extended_id:
+            stats.extended_frames += 1
+            return
+        if msg.is_remote_frame:
+            stats.remote_frames += 1
             return
         stats.frames_received += 1
         data = bytes(msg.data)
@@ -500,9 +602,13 @@ class LegCanMaster:
                 if state == cia402.HB_BOOTUP and previous is not None:
                     self.supervisor.drive_fault(leg, 'drive rebooted')
                     events.append(f'leg_{leg}: drive rebooted')
+                if state == cia402.HB_BOOTUP and drive.config is not None:
+                    drive.config.restart()    # a reboot forgets the guards: write them again
                 self._restart_node(link, leg, now_s)
         elif function == cia402.SDO_TX_BASE:
             drive.machine.on_sdo_response(data)
+            if drive.config is not None:
+                drive.config.on_reply(data)
 
     def _restart_node(self, link: BusLink, node: int, now_s: float) -> None:
         key = (link.name, node)
@@ -520,12 +626,29 @@ class LegCanMaster:
         return out
 
     def close(self) -> None:
-        """Send zero velocity with quick stop once, stop the readers, release owned buses."""
-        for leg, drive in self.drives.items():
-            link = self._link_of[leg]
-            link.send(*cia402.rpdo1(leg, cia402.CW_QUICK_STOP, 0), self.config.send_timeout_s)
+        """
+        Stop every drive, stop the readers, release owned buses.
+
+        Zero target velocity with quick stop (and SYNC), then, after ``close_stop_time_s``
+        of ramp (the master heartbeat kept going meanwhile), disable voltage (and SYNC).
+        Bounded: at most a few send time-outs plus ``close_stop_time_s``.
+        """
+        cfg = self.config
+        for leg in self.drives:
+            self._link_of[leg].send(*cia402.rpdo1(leg, cia402.CW_QUICK_STOP, 0),
+                                    cfg.send_timeout_s)
         for link in self.links:
-            link.send(*cia402.sync(), self.config.send_timeout_s)
+            link.send(*cia402.sync(), cfg.send_timeout_s)
+        end_s = time.monotonic() + max(0.0, cfg.close_stop_time_s)
+        while time.monotonic() < end_s:
+            for link in self.links:
+                link.send(*cia402.heartbeat(cfg.master_node_id), cfg.send_timeout_s)
+            time.sleep(max(0.0, min(0.02, end_s - time.monotonic())))
+        for leg in self.drives:
+            self._link_of[leg].send(*cia402.rpdo1(leg, cia402.CW_DISABLE_VOLTAGE, 0),
+                                    cfg.send_timeout_s)
+        for link in self.links:
+            link.send(*cia402.sync(), cfg.send_timeout_s)
             link.close(shutdown=self.owns_buses)
 
 

@@ -7,21 +7,32 @@ takes open ones from the constructor), runs the cycle from a timer (never blocki
 arrive through reader threads), subscribes to ``/leg_<i>/cylinder_command``, serves
 ``/legs/enable``, ``/legs/stop``, ``/legs/recover`` and publishes ``/legs/force``,
 ``/legs/cylinder_state`` and ``/diagnostics``.
+
+The drives guard themselves (see :mod:`bitnaza_drivers.leg_can_bus`): the heartbeat consumer
+time, the abort-connection option, the drives' producer heartbeat and extra vendor SDO
+writes are parameters, all read-only. ``cycle_thread_priority`` > 0 puts the thread that runs
+the cycle at SCHED_FIFO with that priority where the OS permits (CAP_SYS_NICE or an rtprio
+limit), with a warning otherwise. ``destroy_node`` (every way the process ends that runs
+Python) sends zero velocity with quick stop, then disable voltage, and releases the buses.
 """
+import os
 import time
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import can
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
+from bitnaza_drivers import cia402
 from bitnaza_drivers.can_emulator import default_dbc_path
 from bitnaza_drivers.force_sensor import ForceSensorBank
 from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.leg_services import (create_command_subscriptions, create_leg_services,
-                                          declare_safety_parameters, safety_config)
+                                          declare_safety_parameters, MAX_TIMEOUT_S, READ_ONLY,
+                                          safety_config)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces)
@@ -76,11 +87,38 @@ class LegCanDriverNode(Node):
         p.declare_string('mode', 'csv', 'drive mode of operation', choices=['csv', 'pv'],
                          read_only=True)
         declare_safety_parameters(p)
-        p.declare_float('heartbeat_timeout_s', 0.5, 'a drive heartbeat silent this long is a '
-                        'fault', 's', 0.01, 10.0, read_only=True)
-        p.declare_float('master_heartbeat_period_s', 0.1, 'period of our own heartbeat', 's',
-                        0.01, 5.0, read_only=True)
-        p.declare_int('master_node_id', 127, 'node id of our heartbeat', 1, 127,
+        p.declare_float('heartbeat_timeout_s', 0.5, f'a drive heartbeat silent this long is a '
+                        f'fault ({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.01,
+                        MAX_TIMEOUT_S, read_only=True)
+        p.declare_float('master_heartbeat_period_s', 0.05, f'period of our own heartbeat, sent '
+                        f'from the control cycle (at most once per cycle) ({READ_ONLY})', 's',
+                        0.001, 0.15, read_only=True)
+        p.declare_int('master_node_id', 127, 'node id of our heartbeat (the drives consume '
+                      'it)', 1, 127, read_only=True)
+        p.declare_float('heartbeat_consumer_time_s', 0.0, f'the drives stop (0x6007) when our '
+                        f'heartbeat is silent this long; written to 0x1016:1; 0 = three '
+                        f'master_heartbeat_period_s ({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)',
+                        's', 0.0, MAX_TIMEOUT_S, read_only=True)
+        p.declare_int('abort_connection_option', cia402.ABORT_QUICK_STOP,
+                      f'0x6007 written to every drive, what it does when our heartbeat is lost '
+                      f'(CiA 402: 1 fault, 2 disable voltage, 3 quick stop: ramp down, then '
+                      f'fault; 0 "no action" is not allowed) ({READ_ONLY})', 1, 3,
+                      read_only=True)
+        p.declare_float('drive_heartbeat_period_s', 0.1, f'producer heartbeat 0x1017 written to '
+                        f'every drive; must be < heartbeat_timeout_s / 2 ({READ_ONLY})', 's',
+                        0.01, 0.25, read_only=True)
+        self._declare_string_array('drive_sdo_writes', 'extra SDO writes to every drive after '
+                                   'the guards, "index,subindex,size,value" each (e.g. a '
+                                   'vendor RPDO timeout "0x2010,0,2,20"); written, read back '
+                                   'and compared; read-only')
+        p.declare_float('sdo_timeout_s', 0.1, 'time to wait for one SDO answer', 's', 0.005,
+                        1.0, read_only=True)
+        p.declare_int('sdo_retries', 3, 'retries of an unanswered SDO transfer before the '
+                      'drive counts as unconfigurable (it cannot be enabled)', 0, 20,
+                      read_only=True)
+        p.declare_int('cycle_thread_priority', 0, 'SCHED_FIFO priority of the thread running '
+                      'the control cycle (0: normal scheduling; needs CAP_SYS_NICE or an '
+                      'rtprio limit, else a warning) (read-only after start-up)', 0, 99,
                       read_only=True)
         p.declare_float('enable_timeout_s', 2.0, 'no enable progress this long is a fault',
                         's', 0.05, 30.0, read_only=True)
@@ -90,6 +128,7 @@ class LegCanDriverNode(Node):
                         0.05, 60.0, read_only=True)
         p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
                     if v['stroke_min_m'] >= v['stroke_max_m'] else None)
+        p.add_check(self._check_heartbeats)
         self.supervisor = LegSafetySupervisor(self._safety_config(p.values))
         p.finish()
         v = p.values
@@ -98,9 +137,14 @@ class LegCanDriverNode(Node):
             heartbeat_timeout_s=v['heartbeat_timeout_s'], master_node_id=v['master_node_id'],
             master_heartbeat_period_s=v['master_heartbeat_period_s'],
             enable_timeout_s=v['enable_timeout_s'], rated_torque_nm=v['rated_torque_nm'],
-            bitrate=v['bitrate'])
+            bitrate=v['bitrate'], heartbeat_consumer_time_s=v['heartbeat_consumer_time_s'],
+            abort_connection_option=v['abort_connection_option'],
+            drive_heartbeat_period_s=v['drive_heartbeat_period_s'],
+            extra_sdo_writes=self._sdo_writes(), sdo_timeout_s=v['sdo_timeout_s'],
+            sdo_retries=v['sdo_retries'])
         dbc = v['dbc_file'] or default_dbc_path()
-        self.sensors = ForceSensorBank(dbc, timeout_s=v['force_timeout_s'])
+        self.sensors = ForceSensorBank(dbc, timeout_s=v['force_timeout_s'],
+                                       range_n=(v['force_min_n'], v['force_max_n']))
         links, owned = self._links(buses)
         self.master = LegCanMaster(links, self.sensors, self.supervisor, self.config,
                                    owns_buses=owned)
@@ -111,19 +155,27 @@ class LegCanDriverNode(Node):
                                                 qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                 qos_for(contract.LEGS_CYLINDER_STATE))
-        create_command_subscriptions(self, self.master.command, self._count_bad_command)
+        self.intake = create_command_subscriptions(self, self.master.command,
+                                                   self._count_bad_command)
         create_leg_services(self, self.master.enable, self.master.quick_stop,
                             self.master.recover)
         self._diag = DiagnosticsPublisher(self)
         self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
                                             cycle_time_sum_s=0.0, bad_commands=0)
         self.last_result = None
+        self.priority_applied: Optional[bool] = None   # None: not asked for
         self._last_tick_s: Optional[float] = None
-        self._timer = self.create_timer(self._period_s, self._tick)
-        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag)
+        # The cycle is the drives' heartbeat: always on the steady clock, never on a simulated
+        # one (use_sim_time only changes the stamps).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = self.create_timer(self._period_s, self._tick, clock=steady)
+        self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag,
+                                             clock=steady)
         self.get_logger().info(
             f'leg CAN driver on {[link.name for link in links]} at {v["cycle_rate_hz"]} Hz, '
-            f'mode {v["mode"]}, DBC {self.sensors.dbc_path}')
+            f'mode {v["mode"]}, DBC {self.sensors.dbc_path}; drives stop '
+            f'{self.config.consumer_time_s:.3f} s after our last heartbeat (0x6007 = '
+            f'{self.config.abort_connection_option})')
 
     # -- set-up ---------------------------------------------------------------------------
     def _declare_string_array(self, name: str, description: str) -> None:
@@ -135,11 +187,52 @@ class LegCanDriverNode(Node):
     def _safety_config(v: Dict[str, object]) -> SafetyConfig:
         return safety_config(v)
 
+    @staticmethod
+    def _check_heartbeats(v: Dict[str, object]) -> Optional[str]:
+        period = max(float(v['master_heartbeat_period_s']), 1.0 / float(v['cycle_rate_hz']))
+        consumer = float(v['heartbeat_consumer_time_s']) or 3.0 * period
+        if consumer < 2.0 * period:
+            return (f'heartbeat_consumer_time_s = {consumer} s must be at least twice the '
+                    f'master heartbeat period ({period} s)')
+        if consumer > MAX_TIMEOUT_S:
+            return (f'the consumer time of the drives {consumer} s exceeds {MAX_TIMEOUT_S} s '
+                    f'(lower master_heartbeat_period_s or set heartbeat_consumer_time_s)')
+        if 2.0 * float(v['drive_heartbeat_period_s']) >= float(v['heartbeat_timeout_s']):
+            return 'drive_heartbeat_period_s must be < heartbeat_timeout_s / 2'
+        return None
+
+    def _sdo_writes(self) -> Tuple[cia402.SdoWrite, ...]:
+        texts = [t for t in self.get_parameter('drive_sdo_writes').value if t]
+        writes = []
+        for text in texts:
+            try:
+                writes.append(cia402.parse_sdo_write(text))
+            except cia402.CanOpenError as exc:
+                raise ValueError(f'drive_sdo_writes: {exc}') from exc
+        return tuple(writes)
+
+    def _apply_priority(self) -> None:
+        priority = int(self.params.values['cycle_thread_priority'])
+        if priority <= 0:
+            return
+        try:
+            # pid 0: the calling thread, the one that runs the cycle timer.
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            self.priority_applied = True
+            self.get_logger().info(f'cycle thread at SCHED_FIFO priority {priority}')
+        except (PermissionError, OSError, AttributeError) as exc:
+            self.priority_applied = False
+            self.get_logger().warning(
+                f'cycle_thread_priority {priority}: SCHED_FIFO not permitted ({exc}); the '
+                f'cycle runs at normal priority (grant CAP_SYS_NICE or an rtprio limit, see '
+                f'docs/leg_can_driver.md)')
+
     def _apply(self, values: Dict[str, object]) -> None:
         if hasattr(self, 'supervisor'):
             self.supervisor.config = self._safety_config(values)
         if hasattr(self, 'sensors'):
             self.sensors.timeout_s = float(values['force_timeout_s'])
+            self.sensors.range_n = (float(values['force_min_n']), float(values['force_max_n']))
 
     def _links(self, buses: Optional[BusSpec]) -> Tuple[List[BusLink], bool]:
         if isinstance(buses, can.BusABC):
@@ -173,6 +266,8 @@ class LegCanDriverNode(Node):
         self.stats['bad_commands'] += 1
 
     def _tick(self) -> None:
+        if self.priority_applied is None and self.params.values['cycle_thread_priority'] > 0:
+            self._apply_priority()
         start = time.monotonic()
         if self._last_tick_s is not None and start - self._last_tick_s > 1.5 * self._period_s:
             self.stats['overruns'] += 1
@@ -208,19 +303,34 @@ class LegCanDriverNode(Node):
              'cycle_time_mean_s': f'{s["cycle_time_sum_s"] / cycles:.6f}',
              'cycle_time_max_s': f'{s["cycle_time_max_s"]:.6f}',
              'bad_commands': s['bad_commands'],
+             'rejected_commands': ', '.join(
+                 f'leg_{leg} {rule} {n}' for leg, rules in self.intake.rejected.items()
+                 for rule, n in sorted(rules.items())),
+             'consumer_time_s': f'{self.config.consumer_time_s:.3f}',
+             'cycle_thread_priority': self.params.values['cycle_thread_priority'],
+             'priority_applied': self.priority_applied,
              'enabled': self.supervisor.enabled})]
         for leg, drive in self.master.drives.items():
             reading = self.sensors.reading(leg, now)
             hb_age = '' if drive.heartbeat_s is None else f'{now - drive.heartbeat_s:.3f}'
             ok = reading.valid and not drive.in_fault and not drive.heartbeat_lost
+            config = drive.config
+            config_error = config.error if config is not None else None
+            message = 'ok' if ok else (reading.reason or drive.last_emcy or 'drive fault')
+            level = 'OK' if ok else 'ERROR'
+            if config_error:
+                level, message = 'ERROR', f'guards not configured: {config_error}'
+            elif ok and not drive.configured:
+                level, message = 'WARN', config.status if config is not None else ''
             out.append(build_diagnostic_status(
-                f'leg_can_driver: leg_{leg}', 'OK' if ok else 'ERROR',
-                'ok' if ok else (reading.reason or drive.last_emcy or 'drive fault'),
+                f'leg_can_driver: leg_{leg}', level, message,
                 {'force_valid': reading.valid, 'force_reason': reading.reason,
                  'drive_state': drive.machine.state.value,
                  'drive_error': drive.machine.error or '',
                  'nmt_state': drive.nmt_state, 'heartbeat_age_s': hb_age,
                  'heartbeat_lost': drive.heartbeat_lost, 'last_emcy': drive.last_emcy,
+                 'configuration': config.status if config is not None else 'off',
+                 'rejected_commands': sum(self.intake.rejected[leg].values()),
                  **self.sensors.counts(leg)}, hardware_id=f'node {leg}'))
         loads = self.master.bus_load(now - self._start_s)
         for link in self.master.links:
@@ -230,7 +340,8 @@ class LegCanDriverNode(Node):
                 'up' if link.up else f'down: {st.last_error}',
                 {'legs': ','.join(map(str, link.legs)), 'frames_sent': st.frames_sent,
                  'frames_received': st.frames_received, 'send_errors': st.send_errors,
-                 'error_frames': st.error_frames, 'bus_off': st.bus_off,
+                 'error_frames': st.error_frames, 'extended_frames': st.extended_frames,
+                 'remote_frames': st.remote_frames, 'bus_off': st.bus_off,
                  'reopens': st.reopens, 'reopen_failures': st.reopen_failures,
                  'bus_load_estimate': f'{loads[link.name]:.3f}',
                  'last_error': st.last_error}, hardware_id=link.name))
@@ -240,7 +351,7 @@ class LegCanDriverNode(Node):
         self._diag.publish(self.diagnostics())
 
     def destroy_node(self) -> None:
-        """Quick-stop the drives, release the buses, destroy the node."""
+        """Zero velocity + quick stop, then disable voltage; release the buses; destroy."""
         master = getattr(self, 'master', None)
         if master is not None:
             master.close()

@@ -10,6 +10,11 @@ Rules:
 
 * the cylinders only move after ``set_enabled(True)`` and while every force sensor is fresh
   (a valid sample within ``force_timeout_s``) and valid;
+* force plausibility (when the owner passes the value, ``force_sample(..., force_n=F)``): a
+  value outside ``[force_min_n, force_max_n]`` (the sensor's rated range) is invalid
+  (rule ``force out of rated range``); a value that has not moved beyond
+  ``force_stuck_noise_n`` for ``force_stuck_time_s`` is invalid (rule ``force stuck``); both
+  name themselves in the stop reason, e.g. ``leg_3: force invalid (force stuck ...)``;
 * a command older than ``command_timeout_s`` (once one was received), a stale or invalid
   force, a drive fault or a lost heartbeat *trips* the supervisor: all legs get target
   velocity 0 at once, then ``quick_stop`` after ``quick_stop_delay_s`` (at least one cycle of
@@ -28,6 +33,8 @@ monotonic clock chosen by the owner.
 import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
+
+from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
 
 LEG_COUNT = 6
 LEGS: Tuple[int, ...] = tuple(range(1, LEG_COUNT + 1))
@@ -48,6 +55,10 @@ class SafetyConfig:
     :param stroke_max_m: soft upper stroke limit [m]
     :param max_velocity_m_per_s: velocity clamp [m/s]
     :param quick_stop_delay_s: time between the zero-velocity stop and the quick stop
+    :param force_min_n: lowest plausible force (the sensor's rated range) [N]
+    :param force_max_n: highest plausible force [N]
+    :param force_stuck_noise_n: a force must move by more than this ...
+    :param force_stuck_time_s: ... within this time, or the sensor is stuck
     """
 
     command_timeout_s: float = 0.1
@@ -56,6 +67,10 @@ class SafetyConfig:
     stroke_max_m: float = 0.158
     max_velocity_m_per_s: float = 0.1
     quick_stop_delay_s: float = 0.0
+    force_min_n: float = FORCE_SENSOR_RANGE_N[0]
+    force_max_n: float = FORCE_SENSOR_RANGE_N[1]
+    force_stuck_noise_n: float = 0.005
+    force_stuck_time_s: float = 0.5
 
     def __post_init__(self) -> None:
         """Reject inconsistent limits."""
@@ -70,6 +85,15 @@ class SafetyConfig:
                 and self.stroke_min_m < self.stroke_max_m):
             raise SafetyInputError(f'stroke limits must be finite with min < max, got '
                                    f'{self.stroke_min_m!r}, {self.stroke_max_m!r}')
+        if not (math.isfinite(self.force_min_n) and math.isfinite(self.force_max_n)
+                and self.force_min_n < self.force_max_n):
+            raise SafetyInputError(f'force range must be finite with min < max, got '
+                                   f'{self.force_min_n!r}, {self.force_max_n!r}')
+        if not (math.isfinite(self.force_stuck_noise_n) and self.force_stuck_noise_n >= 0.0
+                and math.isfinite(self.force_stuck_time_s) and self.force_stuck_time_s > 0.0):
+            raise SafetyInputError(f'force_stuck_noise_n must be >= 0 and force_stuck_time_s '
+                                   f'> 0, got {self.force_stuck_noise_n!r}, '
+                                   f'{self.force_stuck_time_s!r}')
 
 
 @dataclass(frozen=True)
@@ -129,6 +153,10 @@ class LegSafetySupervisor:
         self._commands: Dict[int, Tuple[float, float]] = {}     # leg -> (velocity, time)
         self._force_valid: Dict[int, bool] = {leg: False for leg in LEGS}
         self._force_time_s: Dict[int, Optional[float]] = {leg: None for leg in LEGS}
+        self._force_rule: Dict[int, str] = {leg: '' for leg in LEGS}
+        # leg -> (value, time) of the last sample that moved beyond the noise floor
+        self._force_moved: Dict[int, Optional[Tuple[float, float]]] = {
+            leg: None for leg in LEGS}
         self._rod_m: Dict[int, Optional[float]] = {leg: None for leg in LEGS}
 
     # -- inputs --------------------------------------------------------------------------
@@ -180,13 +208,45 @@ class LegSafetySupervisor:
         velocity = _check_finite('velocity_m_per_s', velocity_m_per_s)
         self._commands[leg] = (velocity, _check_finite('now_s', now_s))
 
-    def force_sample(self, leg: int, valid: bool, now_s: float) -> None:
-        """Record a force sample of ``leg`` (valid or not) taken at ``now_s``."""
+    def force_sample(self, leg: int, valid: bool, now_s: float,
+                     force_n: Optional[float] = None) -> None:
+        """
+        Record a force sample of ``leg`` (valid or not) taken at ``now_s``.
+
+        :param force_n: the value [N]; when given, the range and stuck rules apply to it
+        """
         leg = _check_leg(leg)
         now_s = _check_finite('now_s', now_s)
-        self._force_valid[leg] = bool(valid)
+        rule = ''
+        if valid and force_n is not None:
+            rule = self._force_rule_of(leg, force_n, now_s)
+        self._force_rule[leg] = rule
+        valid = bool(valid) and not rule
+        self._force_valid[leg] = valid
         if valid:
             self._force_time_s[leg] = now_s
+
+    def _force_rule_of(self, leg: int, force_n: float, now_s: float) -> str:
+        try:
+            force = float(force_n)
+        except (TypeError, ValueError):
+            return f'force not a number ({force_n!r})'
+        cfg = self.config
+        if not math.isfinite(force):
+            return f'non-finite force ({force!r})'
+        if not cfg.force_min_n <= force <= cfg.force_max_n:
+            self._force_moved[leg] = None
+            return (f'force out of rated range: {force:.6g} N outside '
+                    f'[{cfg.force_min_n:g}, {cfg.force_max_n:g}] N')
+        moved = self._force_moved[leg]
+        if moved is None or abs(force - moved[0]) > cfg.force_stuck_noise_n \
+                or now_s < moved[1]:
+            self._force_moved[leg] = (force, now_s)
+            return ''
+        if now_s - moved[1] > cfg.force_stuck_time_s:
+            return (f'force stuck: {force:.6g} N, not moved by more than '
+                    f'{cfg.force_stuck_noise_n:g} N for {now_s - moved[1]:.3f} s')
+        return ''
 
     def drive_fault(self, leg: int, reason: str) -> None:
         """Latch a fault of ``leg``'s drive (until :meth:`recover`)."""
@@ -275,8 +335,12 @@ class LegSafetySupervisor:
         for leg in LEGS:
             t = self._force_time_s[leg]
             if not self._force_valid[leg]:
-                problems.append(f'{_name(leg)}: force invalid'
-                                if t is not None else f'{_name(leg)}: no force sample')
+                rule = self._force_rule[leg]
+                if rule:
+                    problems.append(f'{_name(leg)}: force invalid ({rule})')
+                else:
+                    problems.append(f'{_name(leg)}: force invalid'
+                                    if t is not None else f'{_name(leg)}: no force sample')
             elif t is None or now_s - t > self.config.force_timeout_s:
                 problems.append(f'{_name(leg)}: force stale')
         return problems

@@ -5,8 +5,9 @@ The legs' operator services, one implementation for the CAN driver and the mock 
 answer and log the same way on the robot and on the mock, so that nothing above the driver
 can tell them apart.
 """
+import math
 import time
-from typing import Callable, Dict, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -17,32 +18,67 @@ from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
 from bitnaza_msgs_py.node_tools import ParameterSet
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_msgs_py.robot import STROKE_M
+from bitnaza_msgs_py.robot import (CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N,
+                                   STROKE_M)
 
 RECOVER_MESSAGE = 'faults reset; legs stay disabled until /legs/enable'
 SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
-               'max_velocity_m_per_s', 'quick_stop_delay_s')
+               'max_velocity_m_per_s', 'quick_stop_delay_s', 'force_min_n', 'force_max_n',
+               'force_stuck_noise_n', 'force_stuck_time_s')
+# Hard limits no parameter may exceed: the cylinders' top speed, timeouts of a few hundred ms.
+MAX_TIMEOUT_S = 0.5
+READ_ONLY = 'read-only after start-up'
+COMMAND_LOG_PERIOD_S = 1.0
 
 
 def declare_safety_parameters(p: ParameterSet) -> None:
-    """Declare the stop-rule parameters (the same names, ranges and defaults everywhere)."""
-    p.declare_float('command_timeout_s', 0.1, 'a command older than this stops all legs',
-                    's', 0.001, 10.0)
-    p.declare_float('force_timeout_s', 0.05, 'a force sensor silent this long is invalid',
-                    's', 0.001, 10.0)
-    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit', 'm',
-                    STROKE_M[0], STROKE_M[1])
-    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit', 'm',
-                    STROKE_M[0], STROKE_M[1])
-    p.declare_float('max_velocity_m_per_s', 0.3, 'rod velocity clamp', 'm/s', 0.0, 1.0,
-                    open_low=True)
-    p.declare_float('quick_stop_delay_s', 0.02, 'zero target this long, then quick stop',
-                    's', 0.0, 1.0)
+    """
+    Declare the stop-rule parameters (the same names, ranges and defaults everywhere).
+
+    The limits that could loosen the safety (timeouts, velocity, quick-stop delay, force
+    plausibility) are read-only after start-up and bounded by hard limits; the descriptor
+    says so (``ros2 param describe``).
+    """
+    p.declare_float('command_timeout_s', 0.1, f'a command older than this stops all legs '
+                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
+                    read_only=True)
+    p.declare_float('force_timeout_s', 0.05, f'a force sensor silent this long is invalid '
+                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
+                    read_only=True)
+    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit (live; '
+                    'bounded by the stroke)', 'm', STROKE_M[0], STROKE_M[1])
+    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit (live; '
+                    'bounded by the stroke)', 'm', STROKE_M[0], STROKE_M[1])
+    p.declare_float('max_velocity_m_per_s', CYLINDER_TOP_SPEED_M_PER_S,
+                    f'rod velocity clamp ({READ_ONLY}; hard limit: the top speed of the cylinders '
+                    f'{CYLINDER_TOP_SPEED_M_PER_S} m/s)', 'm/s', 0.0,
+                    CYLINDER_TOP_SPEED_M_PER_S, open_low=True, read_only=True)
+    p.declare_float('quick_stop_delay_s', 0.02, f'zero target this long, then quick stop '
+                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.0, MAX_TIMEOUT_S,
+                    read_only=True)
+    low, high = FORCE_SENSOR_RANGE_N
+    p.declare_float('force_min_n', low, f'a force below this is invalid and stops the legs '
+                    f'({READ_ONLY}; may only narrow the rated range of the sensors)', 'N', low,
+                    high, read_only=True)
+    p.declare_float('force_max_n', high, f'a force above this is invalid and stops the legs '
+                    f'({READ_ONLY}; may only narrow the rated range of the sensors)', 'N', low,
+                    high, read_only=True)
+    p.declare_float('force_stuck_noise_n', 0.005, f'a force that moves by no more than this '
+                    f'for force_stuck_time_s is stuck (invalid) ({READ_ONLY})', 'N', 0.0, 100.0,
+                    read_only=True)
+    p.declare_float('force_stuck_time_s', 0.5, f'time without movement beyond '
+                    f'force_stuck_noise_n that makes a sensor stuck ({READ_ONLY}; hard limit '
+                    f'5 s)', 's', 0.05, 5.0, read_only=True)
+    p.declare_float('command_stamp_tolerance_s', 0.1, f'a command stamped further than this '
+                    f'in the future or in the past is rejected and counted ({READ_ONLY}; hard '
+                    f'limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S, read_only=True)
+    p.add_check(lambda v: 'force_min_n must be < force_max_n'
+                if v['force_min_n'] >= v['force_max_n'] else None)
 
 
 def safety_config(values: Dict[str, object]) -> SafetyConfig:
     """Return the supervisor's settings from the stop-rule parameter values."""
-    return SafetyConfig(**{k: float(values[k]) for k in SAFETY_KEYS})
+    return SafetyConfig(**{k: float(values[k]) for k in SAFETY_KEYS if k in values})
 
 
 def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, str]],
@@ -77,24 +113,92 @@ def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, 
     node.create_service(Trigger, contract.LEGS_RECOVER.name, on_recover)
 
 
+class CommandIntake:
+    """
+    Per-leg counters and throttled logging of rejected cylinder commands.
+
+    :attr:`rejected` counts refusals per leg and rule ('contract', 'stamp_future',
+    'stamp_old', 'input'); each leg logs at most once per ``COMMAND_LOG_PERIOD_S`` with the
+    number of refusals since its last line (rclpy's throttle keys on the call site, so one
+    noisy leg would hide the others).
+    """
+
+    def __init__(self, node: Node) -> None:
+        """Create the counters of ``node``'s six legs."""
+        self._node = node
+        self.rejected: Dict[int, Dict[str, int]] = {leg: {} for leg in contract.LEG_NUMBERS}
+        self._logged_s: Dict[int, float] = {}
+        self._unlogged: Dict[int, int] = {}
+
+    def reject(self, leg: int, rule: str, text: str, now_s: float) -> None:
+        """Count one refusal of ``leg``'s command and log it (throttled per leg)."""
+        counts = self.rejected.setdefault(leg, {})
+        counts[rule] = counts.get(rule, 0) + 1
+        self._unlogged[leg] = self._unlogged.get(leg, 0) + 1
+        if now_s - self._logged_s.get(leg, -math.inf) >= COMMAND_LOG_PERIOD_S:
+            count = self._unlogged.pop(leg)
+            self._logged_s[leg] = now_s
+            more = f' ({count} rejected since the last report)' if count > 1 else ''
+            self._node.get_logger().warning(f'leg_{leg}: command rejected ({rule}): '
+                                            f'{text}{more}')
+
+    def total(self) -> int:
+        """Return the number of refused commands of all legs."""
+        return sum(sum(c.values()) for c in self.rejected.values())
+
+
+def _stamp_s(msg: JointState) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
 def create_command_subscriptions(node: Node, command: Callable[[int, float, float], None],
-                                 on_rejected: Callable[[], None]) -> None:
+                                 on_rejected: Callable[[], None],
+                                 stamp_tolerance_s: Optional[Callable[[], float]] = None
+                                 ) -> CommandIntake:
     """
     Subscribe ``/leg_<i>/cylinder_command`` of the six legs on ``node``.
 
     :param command: ``command(leg, velocity_m_per_s, now_s)``, the supervisor's intake
-    :param on_rejected: called for each message refused (wrong name, NaN, out of range);
-        the refusal is also logged (throttled)
+    :param on_rejected: called for each message refused (wrong name, NaN, out of range, stamp
+        too far in the future or the past); the refusal is counted per leg and rule in the
+        returned :class:`CommandIntake` and logged per leg (throttled)
+    :param stamp_tolerance_s: returns the stamp tolerance [s] (None: the node's
+        ``command_stamp_tolerance_s`` parameter if declared, else no stamp check); a command
+        whose stamp differs from the node's clock by more than this is rejected
+    :returns: the intake's counters
     """
+    intake = CommandIntake(node)
+    if stamp_tolerance_s is None and node.has_parameter('command_stamp_tolerance_s'):
+        def stamp_tolerance_s() -> float:
+            return float(node.get_parameter('command_stamp_tolerance_s').value)
+
     def on_command(leg: int, msg: JointState) -> None:
+        now_s = time.monotonic()
         try:
-            command(leg, parse_cylinder_command(msg, leg), time.monotonic())
-        except (ContractError, SafetyInputError) as exc:
+            velocity = parse_cylinder_command(msg, leg)
+            if stamp_tolerance_s is not None:
+                tolerance = stamp_tolerance_s()
+                ahead_s = _stamp_s(msg) - node.get_clock().now().nanoseconds * 1e-9
+                if ahead_s > tolerance:
+                    on_rejected()
+                    intake.reject(leg, 'stamp_future', f'stamp {ahead_s:.3f} s in the future '
+                                  f'(> command_stamp_tolerance_s = {tolerance} s)', now_s)
+                    return
+                if -ahead_s > tolerance:
+                    on_rejected()
+                    intake.reject(leg, 'stamp_old', f'stamp {-ahead_s:.3f} s old '
+                                  f'(> command_stamp_tolerance_s = {tolerance} s)', now_s)
+                    return
+            command(leg, velocity, now_s)
+        except ContractError as exc:
             on_rejected()
-            node.get_logger().warning(f'leg_{leg}: command rejected: {exc}',
-                                      throttle_duration_sec=1.0)
+            intake.reject(leg, 'contract', str(exc), now_s)
+        except SafetyInputError as exc:
+            on_rejected()
+            intake.reject(leg, 'input', str(exc), now_s)
 
     for leg in contract.LEG_NUMBERS:
         node.create_subscription(JointState, contract.cylinder_command_topic(leg),
                                  lambda msg, leg=leg: on_command(leg, msg),
                                  qos_for(contract.CYLINDER_COMMAND))
+    return intake

@@ -40,6 +40,12 @@ class Rig:
         self.master.start(time.monotonic())
         self.result = None
 
+    def ready(self, result=None):
+        """Return True once every force is valid and every drive's guards are configured."""
+        result = result or self.result
+        return result is not None and all(math.isfinite(f) for f in result.forces_n) and all(
+            d.configured for d in self.master.drives.values())
+
     def emu(self, leg):
         return next(e for e in self.emulators if leg in e.legs)
 
@@ -72,8 +78,8 @@ def rig(request, no_leaked_buses):  # noqa: F811
 
 
 def test_enable_track_and_stop_on_fault(rig):
-    assert rig.run(3.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n))
-    assert rig.result.forces_n == pytest.approx([100.0 * leg for leg in LEGS])
+    assert rig.run(3.0, until=rig.ready)
+    assert rig.result.forces_n == pytest.approx([100.0 * leg for leg in LEGS], abs=0.5)
     assert rig.result.extension_m == pytest.approx([0.08] * 6)
     ok, message = rig.master.enable(True, time.monotonic())
     assert ok, message
@@ -110,7 +116,7 @@ def test_bus_load_counts_frames(rig):
 def test_slcan_over_pty(no_leaked_buses):  # noqa: F811
     rig = Rig([LEGS], slcan=True)
     try:
-        assert rig.run(5.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n))
+        assert rig.run(5.0, until=rig.ready)
         ok, message = rig.master.enable(True, time.monotonic())
         assert ok, message
         start = rig.result.extension_m
