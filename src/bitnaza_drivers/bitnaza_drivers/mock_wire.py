@@ -359,10 +359,12 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
         from bitnaza_drivers.leg_can_node import LegCanDriverNode
         from bitnaza_drivers.mti300_node import Mti300DriverNode
         imu_rate = int(round(mock.params.values['imu_rate_hz']))
+        # The drivers stamp on the mock's simulated clock when it publishes one.
+        clock = [Parameter('use_sim_time', value=True)] if mock.sim_clock is not None else []
         nodes.append(Mti300DriverNode(
             context=context, cli_args=_params_file('mti300_driver.yaml'),
             parameter_overrides=[Parameter('port', value=mock.imu_port),
-                                 Parameter('rate_hz', value=imu_rate)]))
+                                 Parameter('rate_hz', value=imu_rate)] + clock))
         # The driver opens (and owns) its own Bus object on the emulator's channel.
         driver = LegCanDriverNode(
             context=context, cli_args=_params_file('leg_can_driver.yaml'),
@@ -370,7 +372,7 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
                 Parameter('interface', value='virtual'),
                 Parameter('channel', value=mock.can_channel),
                 Parameter('buses.channels', Parameter.Type.STRING_ARRAY, ['']),
-                Parameter('buses.legs', Parameter.Type.STRING_ARRAY, [''])])
+                Parameter('buses.legs', Parameter.Type.STRING_ARRAY, [''])] + clock)
         nodes.append(driver)
         mock.match_driver(driver.get_parameter('counts_per_metre').value)
     except BaseException:

@@ -1,6 +1,7 @@
 """MockHardwareNode in one process: topics and rates, enable, commands, stop rules, faults."""
 import math
 import time
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -8,11 +9,12 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool, Trigger
 
 from bitnaza_drivers.courses import load_course
-from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+from bitnaza_drivers.mock_hardware_node import clock_message, MockHardwareNode, SimClock
 from bitnaza_drivers.physics import RobotSimulator
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_command, parse_imu, parse_leg_forces,
@@ -244,5 +246,192 @@ def test_invalid_parameters_are_rejected(ros_context):
         assert not result.successful
         result = node.set_parameters([Parameter('stroke_min_m', value=0.159)])[0]
         assert not result.successful
+    finally:
+        node.destroy_node()
+
+
+# -- sim time (/clock) ------------------------------------------------------------------------
+STEP_S = 0.004          # 1 / force_rate_hz at real_time_factor 1
+
+
+def _sim_harness(ros_context, overrides=()):
+    h = Harness(ros_context, overrides=[('sim_time', True), *overrides])
+    h.clock = []
+    h.probe.create_subscription(ClockMsg, '/clock', h.clock.append, 10)
+    assert wait_for(h.executor, lambda: len(h.clock) > 5, 5.0), 'no /clock'
+    return h
+
+
+def _ns(stamp):
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def test_sim_time_publishes_clock_and_steps_a_fixed_amount_per_tick(ros_context):
+    h = _sim_harness(ros_context)
+    try:
+        node = h.node
+        assert node.get_parameter('use_sim_time').value is True
+        for received in h.got.values():
+            received.clear()
+        h.clock.clear()
+        ticks0, sim0 = node.stats['ticks'], node.simulator.time_s
+        h.spin(1.5)
+        ticks = node.stats['ticks'] - ticks0
+        assert ticks > 100
+        # The physics moved exactly one fixed step per tick, whatever the wall time did.
+        assert node.simulator.time_s - sim0 == pytest.approx(ticks * STEP_S, abs=1e-9)
+        clock = [_ns(m.clock) for m in h.clock]
+        assert len(clock) > 50
+        steps = np.diff(clock)
+        assert (steps > 0).all() and (steps % 4_000_000 == 0).all(), steps[:10]
+        # Every message is stamped on the simulated clock: forces on every tick, the IMU
+        # every 50 ms and the foot trajectory every 20 ms of simulated time.
+        force = [_ns(m.header.stamp) for m in h.got['force']]
+        assert set(force) <= set(range(clock[0] - 40_000_000, clock[-1] + 8_000_000,
+                                       4_000_000))
+        imu = np.diff([_ns(m.header.stamp) for m in h.got['imu']])
+        assert len(imu) > 5 and (imu % 4_000_000 == 0).all()
+        assert (np.abs(imu - 50_000_000) <= 4_000_000).all(), imu
+        foot = np.diff([_ns(m.header.stamp) for m in h.got['foot']])
+        assert len(foot) > 20 and (np.abs(foot - 20_000_000) <= 4_000_000).all(), foot
+        # The stop rules and the node clock tell the simulated time.
+        assert node.now_s() == pytest.approx(node.sim_clock.now_ns * 1e-9)
+        assert node.get_clock().ros_time_is_active
+        assert abs(node.get_clock().now().nanoseconds - node.sim_clock.now_ns) <= 50_000_000
+        status = node.diagnostics()[0]
+        assert {kv.key: kv.value for kv in status.values}['clock'] == 'sim (/clock)'
+        # use_sim_time cannot be turned off while the mock is the clock.
+        result = node.set_parameters([Parameter('use_sim_time', value=False)])[0]
+        assert not result.successful and 'sim_time' in result.reason
+    finally:
+        h.close()
+
+
+def _stall(h, stall_s):
+    """Starve the whole process for ``stall_s`` (nothing spins, no command is sent)."""
+    time.sleep(stall_s)
+    h.spin(0.1, velocity_m_per_s=0.01)
+
+
+def test_sim_time_a_starved_process_slows_simulated_time_instead_of_stopping(ros_context):
+    h = _sim_harness(ros_context)
+    try:
+        assert h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
+        h.spin(0.3, velocity_m_per_s=0.01)
+        assert h.node.last_decision.enabled
+        sim_before, ticks_before = h.node.simulator.time_s, h.node.stats['ticks']
+        _stall(h, 0.6)          # six command timeouts of wall time
+        decision = h.node.last_decision
+        assert decision.enabled and not decision.stop_all, decision.reasons
+        assert h.node.stats['overruns'] >= 1             # the stall is still counted
+        advanced = h.node.simulator.time_s - sim_before
+        assert advanced == pytest.approx((h.node.stats['ticks'] - ticks_before) * STEP_S,
+                                         abs=1e-9)
+        assert advanced < 0.3       # the 0.6 s stall cost no simulated time
+    finally:
+        h.close()
+
+
+def test_wall_time_the_same_stall_trips_the_command_timeout(harness):
+    h = harness         # the contrast: without sim_time the world does not wait
+    assert h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
+    h.spin(0.3, velocity_m_per_s=0.01)
+    assert h.node.last_decision.enabled
+    _stall(h, 0.6)
+    decision = h.node.last_decision
+    assert decision.stop_all and any('command stale' in r for r in decision.reasons), \
+        decision.reasons
+
+
+def test_sim_clock_is_exact_and_refuses_a_zero_step():
+    clock = SimClock(0.004)
+    assert clock.now_ns == 1_000_000_000            # SIM_CLOCK_START_S: never stamp 0
+    for _ in range(900_000):                        # an hour at 250 Hz
+        clock.advance()
+    assert clock.now_ns == 1_000_000_000 + 900_000 * 4_000_000
+    assert clock_message(clock.now_ns).clock.sec == 3601
+    for bad in (0.0, -0.004, 1e-12, float('nan'), float('inf')):
+        with pytest.raises(ValueError):
+            SimClock(bad)
+
+
+# -- diagnostics: waiting is not an error -----------------------------------------------------
+def test_diagnostics_waiting_is_warn_or_ok_and_a_stop_is_error(harness):
+    h = harness
+    node = h.node
+    levels = {b'\x00': 'OK', b'\x01': 'WARN', b'\x02': 'ERROR'}
+
+    def published():
+        """Publish the diagnostics now; return (level, message) as received on the topic."""
+        h.got['diag'].clear()
+        node._publish_diag()
+        assert wait_for(h.executor, lambda: h.got['diag'], 3.0)
+        status = h.got['diag'][-1].status[0]
+        return levels[status.level], status.message
+
+    h.spin(0.3)
+    assert published() == ('WARN', 'waiting for /legs/enable')
+    assert h.call(h.enable, SetBool.Request(data=True)).success
+    h.spin(0.2)
+    assert published() == ('OK', 'enabled: waiting for the first command')
+    h.spin(0.3, velocity_m_per_s=0.01)
+    assert published() == ('OK', 'moving')
+    h.spin(0.4)                     # the commands stop: a flowing stream stopped
+    level, message = published()
+    assert level == 'ERROR' and 'command stale' in message, message
+    # Disabled on purpose after recovering: WARN again, not ERROR.
+    assert h.call(h.recover, Trigger.Request()).success
+    assert h.call(h.enable, SetBool.Request(data=True)).success
+    assert h.call(h.enable, SetBool.Request(data=False)).success
+    h.spin(0.1)
+    assert published() == ('WARN', 'disabled')
+
+
+def test_diagnostics_before_the_first_tick_are_a_warning(ros_context):
+    node = MockHardwareNode(context=ros_context)
+    try:
+        assert node.status() == ('WARN', 'starting: no tick yet')
+        assert node.diagnostics()[0].level == b'\x01'
+    finally:
+        node.destroy_node()
+
+
+# -- bounded buffers -------------------------------------------------------------------------
+def test_nothing_grows_per_tick(ros_context):
+    """Thousands of ticks (enabled, commanded, IMU due, faults toggled) keep memory flat."""
+    node = MockHardwareNode(context=ros_context, parameter_overrides=[
+        Parameter('sim_time', value=True), Parameter('course', value='rough'),
+        Parameter('drive_after_enable', value=True)])
+    try:
+        def run(ticks):
+            for i in range(ticks):
+                for leg in contract.LEG_NUMBERS:
+                    node._on_command(leg, 0.01 if (i // 500) % 2 else -0.01, 0.0)
+                node._tick()
+                if i % 250 == 0:
+                    node.diagnostics()
+        for _ in range(3):
+            node._tick()
+        assert node._enable(True)[0]
+        run(2000)
+        node.set_parameters([Parameter('fault.force_stuck_leg', value=2)])
+        run(500)
+        node.set_parameters([Parameter('fault.force_stuck_leg', value=0)])
+        # A leak of one small object per tick would be >= 500 kB per window of 10 000
+        # ticks; caches and free lists settle in the first window and do not grow after.
+        tracemalloc.start()
+        try:
+            run(5000)
+            first = tracemalloc.take_snapshot()
+            run(10000)              # 40 s of simulated time
+            second = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        diff = second.compare_to(first, 'lineno')
+        growth = sum(s.size_diff for s in diff)
+        assert node.last_decision.enabled, node.last_decision.reasons
+        assert node.stats['imu_samples'] >= 17500 // 12.5 - 2
+        assert node.simulator.x_m > 4.0           # it really drove the rough course
+        assert growth < 128 * 1024, [str(s) for s in diff[:5]]
     finally:
         node.destroy_node()
