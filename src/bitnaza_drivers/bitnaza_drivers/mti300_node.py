@@ -305,7 +305,7 @@ class Mti300DriverNode(Node):
             return
         if msg.mid == xbus.MID_MTDATA2:
             self._last_frame_s = now
-            self._publish(msg, receive_s)
+            self._publish(msg, receive_s, now)
         elif msg.mid == xbus.MID_WAKEUP and self.params.values['configure_device']:
             self.get_logger().warning('device restarted (WakeUp): reconfiguring')
             self._plausibility.reset()
@@ -326,7 +326,7 @@ class Mti300DriverNode(Node):
             f'streaming at {self.params.values["rate_hz"]} Hz')
 
     # -- data ------------------------------------------------------------------------------
-    def _publish(self, msg: xbus.Message, receive_s: float) -> None:
+    def _publish(self, msg: xbus.Message, receive_s: float, now: float) -> None:
         baudrate = self.params.values['baudrate']
         try:
             packet = xbus.decode_mtdata2(msg.payload)
@@ -342,8 +342,10 @@ class Mti300DriverNode(Node):
                 or packet.euler_deg is not None:
             if not packet.orientation_valid:
                 self.counters['invalid_orientation'] += 1
-        # Plausibility on the host receive time (the payload's own time may be corrupted).
-        verdict = self._plausibility.check(packet, end_s)
+        # Plausibility ages from the monotonic time of the read: not from the payload (it
+        # may be the corrupted part), nor from the wire-time correction (a long corrupt
+        # candidate held in the parser would make a frame look old and loosen the limit).
+        verdict = self._plausibility.check(packet, now)
         if not verdict.accepted:
             self._rejected(verdict.rule, verdict.detail)
             return

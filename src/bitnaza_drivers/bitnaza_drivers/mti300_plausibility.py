@@ -143,8 +143,8 @@ class ImuPlausibility:
         Decide on one decoded packet.
 
         :param packet: the decoded MTData2 packet
-        :param time_s: its host receive time [s] (monotonic enough; not from the payload,
-            which may be the corrupted part)
+        :param time_s: its host receive time [s], monotonic (not from the payload, which
+            may be the corrupted part); frames of one read may share it
         :returns: the verdict; when accepted, ``values`` holds what to publish
         """
         rule, detail, values = self._static_checks(packet, time_s)
@@ -237,10 +237,11 @@ class ImuPlausibility:
                         _vector_distance(a.rate_of_turn_rad_per_s, b.rate_of_turn_rad_per_s),
                         lim.spike_rate_rad_per_s))
         if a.orientation is not None:
-            age = min(lim.max_age_s, abs(a.time_s - b.time_s))
+            age = min(lim.max_age_s, max(0.0, a.time_s - b.time_s))
             rates = [math.sqrt(sum(v * v for v in w)) for w in
                      (a.rate_of_turn_rad_per_s, b.rate_of_turn_rad_per_s) if w is not None]
-            rate = max(rates) if len(rates) == 2 else lim.rate_range_rad_per_s
+            # A packet without rates is bounded by the history's rate, not the gyro range.
+            rate = max(rates) if rates else lim.rate_range_rad_per_s
             limit = lim.spike_orientation_rad + (rate + lim.spike_rate_rad_per_s) * age
             out.append(('orientation', None if b.orientation is None else
                         _angle(a.orientation, b.orientation), limit))
