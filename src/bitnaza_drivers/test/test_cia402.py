@@ -124,3 +124,107 @@ def test_state_machine_total(statusword, goal):
     sm.set_goal(goal, 0.0)
     cw, sdo = sm.step(statusword, 0.0)
     assert 0 <= cw <= 0xFFFF
+
+
+# -- SDO upload and the non-blocking configurator ------------------------------------------
+def test_sdo_upload_golden_frames():
+    assert cia402.sdo_upload(2, 0x1016, 1) == (0x602, bytes.fromhex('4016100100000000'))
+    assert cia402.sdo_upload_response(2, 0x6007, 0, 3, 2) == (
+        0x582, bytes.fromhex('4b07600003000000'))
+    reply = cia402.decode_sdo_reply(bytes.fromhex('431610010a007f00'))
+    assert (reply.kind, reply.index, reply.subindex, reply.value, reply.size) == (
+        'upload', 0x1016, 1, 0x007F000A, 4)
+    assert cia402.decode_sdo_reply(cia402.sdo_download_response(2, 0x1017, 0)[1]).kind == \
+        'download'
+    abort = cia402.decode_sdo_reply(cia402.sdo_abort(2, 0x6007, 0, 0x06090030)[1])
+    assert (abort.kind, abort.code) == ('abort', 0x06090030)
+    with pytest.raises(cia402.CanOpenError):
+        cia402.decode_sdo_reply(b'\x43\x00')
+    # A read-back reply of 0x6060 is not a refusal of the mode write.
+    machine = DriveStateMachine(1)
+    machine.on_sdo_response(cia402.sdo_upload_response(1, 0x6060, 0, 9, 1)[1])
+    assert machine.error is None and not machine.mode_confirmed
+
+
+def test_sdo_write_parse_and_compare():
+    w = cia402.parse_sdo_write('0x2010, 0, 2, -20')
+    assert (w.index, w.subindex, w.size, w.value) == (0x2010, 0, 2, -20)
+    assert w.matches(0xFFEC) and not w.matches(20)
+    for bad in ('0x2010,0,2', '0x2010,0,3,1', 'x,0,2,1', '0x2010,0,1,300', '0x12345,0,1,1'):
+        with pytest.raises(cia402.CanOpenError):
+            cia402.parse_sdo_write(bad)
+
+
+WRITES = (cia402.SdoWrite(0x6007, 0, 2, 3, 'abort connection'),
+          cia402.SdoWrite(0x1016, 1, 4, (127 << 16) | 150, 'heartbeat consumer'))
+
+
+class FakeServer:
+    """An SDO server that stores what it gets (or refuses, or stays silent)."""
+
+    def __init__(self, refuse=None, offset=0):
+        self.od, self.refuse, self.offset = {}, refuse, offset
+
+    def answer(self, frame):
+        cob, data = frame
+        command, index, sub, value = cia402.decode_sdo_request(data)
+        node = cob - cia402.SDO_RX_BASE
+        if (index, sub) == self.refuse:
+            return cia402.sdo_abort(node, index, sub, 0x08000020)[1]
+        if command == 0x40:
+            value, size = self.od[(index, sub)]
+            return cia402.sdo_upload_response(node, index, sub, value + self.offset, size)[1]
+        self.od[(index, sub)] = (value, 4 - ((command >> 2) & 3))
+        return cia402.sdo_download_response(node, index, sub)[1]
+
+
+def _run(config, server, cycles=40, dt=0.004):
+    sent = []
+    for i in range(cycles):
+        frame = config.step(i * dt)
+        if frame is not None:
+            sent.append(frame)
+            if server is not None:
+                config.on_reply(server.answer(frame))
+    return sent
+
+
+def test_configurator_writes_reads_back_and_compares():
+    config = cia402.SdoConfigurator(3, WRITES)
+    assert config.status == 'not configured' and config.step(0.0) is None   # idle
+    config.restart()
+    server = FakeServer()
+    sent = _run(config, server)
+    assert config.done and config.error is None and config.status == 'configured'
+    assert [d[0] for _, d in sent] == [0x2B, 0x40, 0x23, 0x40]   # write, read, write, read
+    assert all(cob == 0x603 for cob, _ in sent)
+    assert server.od[(0x1016, 1)] == ((127 << 16) | 150, 4)
+
+
+def test_configurator_abort_names_the_object():
+    config = cia402.SdoConfigurator(3, WRITES)
+    config.restart()
+    _run(config, FakeServer(refuse=(0x1016, 1)))
+    assert not config.done and not config.active
+    assert '0x1016:1 (heartbeat consumer): write refused (SDO abort 0x08000020' in config.error
+
+
+def test_configurator_read_back_mismatch():
+    config = cia402.SdoConfigurator(3, WRITES)
+    config.restart()
+    _run(config, FakeServer(offset=1))
+    assert config.error == '0x6007:0 (abort connection): read back 4 instead of 3'
+
+
+def test_configurator_times_out_after_retries_without_waiting():
+    config = cia402.SdoConfigurator(3, WRITES, timeout_s=0.05, retries=2)
+    config.restart()
+    sent = _run(config, None, cycles=100)      # 0.4 s of cycles, nobody answers
+    assert len(sent) == 3                       # first try + 2 retries, spaced by the timeout
+    assert config.timeouts == 3 and not config.done
+    assert config.error.startswith('0x6007:0 (abort connection): no SDO answer (write)')
+    config.restart()                            # e.g. after recover: tries again
+    assert config.error is None and config.step(1.0) is not None
+    # Replies of other objects or other kinds are ignored.
+    config.on_reply(cia402.sdo_download_response(3, 0x1017, 0)[1])
+    assert config.status.startswith('configuring 0x6007:0') and config.error is None

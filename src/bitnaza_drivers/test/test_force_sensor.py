@@ -98,3 +98,17 @@ def test_random_frames_never_raise(arbitration_id, data):
     for leg in range(1, 7):
         r = bank.reading(leg, 0.0)
         assert r.valid or math.isnan(r.force_n)
+
+
+def test_force_outside_rated_range_is_invalid():
+    bank = ForceSensorBank(default_dbc_path())
+    bank.handle(0x192, bank.encode(2, 20000.0, 1), 0.0)
+    r = bank.reading(2, 0.0)
+    assert not r.valid and math.isnan(r.force_n) and r.reason == 'out of rated range (20000 N)'
+    bank.handle(0x192, bank.encode(2, -10000.5, 2), 0.001)
+    assert not bank.reading(2, 0.001).valid
+    bank.handle(0x192, bank.encode(2, 9999.0, 3), 0.002)
+    assert bank.reading(2, 0.002).valid and bank.reading(2, 0.002).force_n == 9999.0
+    narrowed = ForceSensorBank(default_dbc_path(), range_n=(0.0, 5000.0))
+    narrowed.handle(0x192, narrowed.encode(2, -1.0, 1), 0.0)
+    assert 'out of rated range' in narrowed.reading(2, 0.0).reason

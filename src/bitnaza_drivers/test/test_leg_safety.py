@@ -208,3 +208,84 @@ def test_config_validation():
         SafetyConfig(stroke_min_m=0.1, stroke_max_m=0.05)
     with pytest.raises(SafetyInputError):
         SafetyConfig(command_timeout_s=0.0)
+
+
+# -- force plausibility: rated range and stuck sensors (both faces) ----------------------
+def _feed_forces(sup, now_s, forces):
+    for leg, force in zip(LEGS, forces):
+        sup.force_sample(leg, True, now_s, force_n=force)
+        sup.rod_position(leg, 0.08)
+        sup.command(leg, 0.01, now_s)
+
+
+def test_force_outside_rated_range_stops_all_and_names_the_rule():
+    sup = LegSafetySupervisor(CFG)
+    _feed_forces(sup, 0.0, [700.0 + leg for leg in LEGS])
+    assert sup.set_enabled(True, 0.0)[0]
+    forces = [700.0 + leg for leg in LEGS]
+    forces[2] = 20000.0                       # +20 kN on leg_3 (issue 7, item 7)
+    _feed_forces(sup, 0.004, forces)
+    d = sup.evaluate(0.004)
+    assert d.stop_all and d.velocities_m_per_s == (0.0,) * 6
+    assert any(r.startswith('leg_3: force invalid (force out of rated range: 20000 N outside '
+                            '[-10000, 10000] N)') for r in d.reasons), d.reasons
+    assert sup.evaluate(0.008).quick_stop
+    ok, message = sup.set_enabled(True, 0.01)
+    assert not ok and 'force out of rated range' in message
+    # Exactly at the bound is still plausible.
+    sup2 = LegSafetySupervisor(CFG)
+    _feed_forces(sup2, 0.0, [10000.0, -10000.0, 0.0, 1.0, 2.0, 3.0])
+    assert sup2.set_enabled(True, 0.0)[0]
+
+
+def test_force_range_may_be_narrowed():
+    cfg = SafetyConfig(force_min_n=-100.0, force_max_n=2000.0)
+    sup = LegSafetySupervisor(cfg)
+    _feed_forces(sup, 0.0, [2500.0] + [700.0] * 5)
+    ok, message = sup.set_enabled(True, 0.0)
+    assert not ok and 'leg_1: force invalid (force out of rated range: 2500 N' in message
+
+
+def test_stuck_force_sensor_stops_all():
+    cfg = SafetyConfig(force_stuck_noise_n=0.005, force_stuck_time_s=0.5)
+    sup = LegSafetySupervisor(cfg)
+    t = 0.0
+    _feed_forces(sup, t, [700.0] * 6)
+    assert sup.set_enabled(True, t)[0]
+    enabled_until = None
+    while t < 1.0:
+        t += 0.004
+        # Legs 2..6 move by 0.01 N (one DBC step) every sample; leg_1 repeats 712.5 N.
+        _feed_forces(sup, t, [712.5] + [700.0 + 0.01 * (int(t / 0.004) % 2)] * 5)
+        d = sup.evaluate(t)
+        if d.stop_all and enabled_until is None:
+            enabled_until = t
+    assert enabled_until is not None and 0.5 <= enabled_until <= 0.51, enabled_until
+    assert any(r.startswith('leg_1: force invalid (force stuck: 712.5 N, not moved by more than '
+                            '0.005 N for 0.5') for r in d.reasons), d.reasons
+    assert not any(r.startswith('leg_2') for r in d.reasons)
+
+
+def test_noisy_sensors_never_look_stuck():
+    import random
+    rng = random.Random(1)
+    sup = LegSafetySupervisor(SafetyConfig())        # defaults, as the mock runs
+    t = 0.0
+    _feed_forces(sup, t, [712.86] * 6)
+    assert sup.set_enabled(True, t)[0]
+    for _ in range(2500):                             # 10 s at 250 Hz, mock noise 5 N
+        t += 0.004
+        _feed_forces(sup, t, [round(712.86 + rng.gauss(0.0, 5.0), 2) for _ in LEGS])
+        assert not sup.evaluate(t).stop_all
+    # Without a value (validity only, the old call) the rules do not apply.
+    sup.force_sample(1, True, t)
+    assert not sup.evaluate(t).stop_all
+
+
+def test_force_config_validation():
+    with pytest.raises(SafetyInputError):
+        SafetyConfig(force_min_n=10.0, force_max_n=10.0)
+    with pytest.raises(SafetyInputError):
+        SafetyConfig(force_stuck_time_s=0.0)
+    with pytest.raises(SafetyInputError):
+        SafetyConfig(force_stuck_noise_n=math.nan)
