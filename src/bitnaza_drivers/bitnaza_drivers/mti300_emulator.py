@@ -18,6 +18,8 @@ import argparse
 import math
 import os
 import select
+import shutil
+import signal
 import tempfile
 import threading
 import time
@@ -82,6 +84,7 @@ class Mti300Emulator:
                  firmware: Tuple[int, int, int] = (1, 8, 2),
                  start_in_measurement: bool = True,
                  configuration: Sequence[Tuple[int, int]] = DEFAULT_CONFIGURATION):
+        self._tmpdir: Optional[str] = None
         if link_path is None:
             self._tmpdir = tempfile.mkdtemp(prefix='mti300_')
             link_path = os.path.join(self._tmpdir, 'ttyMTi300')
@@ -170,13 +173,15 @@ class Mti300Emulator:
         return self
 
     def stop(self) -> None:
-        """Stop the thread and unplug."""
+        """Stop the thread, unplug (the symlink is removed) and remove an own temp dir."""
         self._running = False
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         with self._lock:
             self._close_pty()
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)     # recreated by a restart
 
     def __enter__(self) -> 'Mti300Emulator':
         return self.start()
@@ -185,6 +190,8 @@ class Mti300Emulator:
         self.stop()
 
     def _open_pty(self) -> None:
+        if self._tmpdir is not None:
+            os.makedirs(self._tmpdir, exist_ok=True)
         master, slave = os.openpty()
         tty.setraw(slave)               # no echo or line discipline before a driver opens it
         os.set_blocking(master, False)
@@ -370,8 +377,16 @@ class Mti300Emulator:
         return bytes(items)
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+
+
 def main(args=None) -> int:
-    """Run the emulator as a process; print the pty symlink path; Ctrl-C ends it."""
+    """
+    Run the emulator as a process; print the pty symlink path.
+
+    SIGINT, SIGTERM, SIGHUP and SIGQUIT all end it the same clean way: the thread stops,
+    the pty closes, the symlink is removed, exit code 0.
+    """
     parser = argparse.ArgumentParser(description='Xsens MTi-300 emulator on a pty.')
     parser.add_argument('--link', default='/tmp/ttyMTi300', help='symlink path to create')
     parser.add_argument('--roll-deg', type=float, default=0.0)
@@ -406,15 +421,24 @@ def main(args=None) -> int:
         precision=None if opts.precision is None else xbus.PRECISION_NAMES[opts.precision],
         frame=None if opts.frame is None else xbus.FRAME_NAMES[opts.frame],
         configuration=xbus.driver_output_configuration(opts.rate_hz))
-    emulator.start()
-    print(emulator.link_path, flush=True)
+    stop = threading.Event()
+    previous = {}
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+    for signum in STOP_SIGNALS:
+        previous[signum] = signal.signal(signum, on_signal)
     try:
-        while True:
-            time.sleep(1.0)
+        emulator.start()
+        print(emulator.link_path, flush=True)
+        while not stop.wait(1.0):
+            pass
     except KeyboardInterrupt:
         pass
     finally:
         emulator.stop()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     return 0
 
 

@@ -1,5 +1,6 @@
 """The MTi-300 emulator answers like the device, over a real pty opened with pyserial."""
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -150,3 +151,43 @@ def test_standalone_process_prints_the_path(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT, signal.SIGHUP,
+                                    signal.SIGQUIT])
+def test_standalone_process_ends_cleanly_on_signals(tmp_path, signum):
+    link = str(tmp_path / 'mti')
+    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_emulator',
+                             '--link', link], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    try:
+        assert proc.stdout.readline().strip() == link
+        assert os.path.islink(link)
+        port = Link(link)
+        port.read_until(xbus.MID_MTDATA2)          # it streams: the pty is live
+        proc.send_signal(signum)
+        code = proc.wait(timeout=10)
+        _, err = proc.communicate(timeout=5)
+        port.port.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+    assert code == 0, err
+    assert 'Traceback' not in err, err
+    assert not os.path.lexists(link), 'the pty symlink was left behind'
+
+
+def test_own_temp_dir_is_removed_and_recreated_on_restart():
+    emu = Mti300Emulator()
+    folder = os.path.dirname(emu.link_path)
+    emu.start()
+    assert os.path.islink(emu.link_path)
+    emu.stop()
+    assert not os.path.exists(folder)
+    emu.start()
+    try:
+        assert os.path.islink(emu.link_path)
+    finally:
+        emu.stop()
+    assert not os.path.exists(folder)
