@@ -73,7 +73,7 @@ PARAMETERS = [
     ('sim_time', 'bool', False, 'mock hardware only: the mock is the clock of the graph '
      '(publishes /clock, one fixed physics step per tick) and every node runs with '
      'use_sim_time, so a starved process slows simulated time instead of starving the '
-     'controllers; the run time of bringup stays wall time', RO),
+     'controllers; duration_s then counts simulated time', RO),
     ('progress_period_s', 'float', 1.0, 'progress line period (0: none)',
      dict(unit='s', low=0.0, high=60.0)),
     ('executor', 'string', 'auto', 'rclpy executor (auto: the EventsExecutor)',
@@ -625,6 +625,14 @@ class BringupSession:
                 print(f'[bringup] legs not enabled after {ENABLE_TIMEOUT_S:.0f} s: stopping',
                       flush=True)
                 return
+        if self.bringup.value['sim_time'] and not math.isinf(self.duration_s):
+            # (helper D) duration_s is simulated time: a starved run lasts longer in wall
+            # time but crosses the whole course. The mock's clock is the simulated one.
+            clock = self.nodes[0].get_clock()
+            end_ns = clock.now().nanoseconds + int(self.duration_s * 1e9)
+            self.spin_for(20.0 * self.duration_s + 60.0,
+                          until=lambda: clock.now().nanoseconds >= end_ns)
+            return
         self.spin_for(self.duration_s)
 
     def elapsed_s(self) -> float:
