@@ -33,3 +33,13 @@ docs: setup
 
 clean:
 	rm -rf build install log .venv results
+
+# Soak (issue 7): the mock robot's graph for SOAK_S seconds per mode (bringup in one process,
+# then one process per node); RSS, late cycles, latency and stops per process.
+.PHONY: soak load
+soak: setup
+	@$(ENV) && python scripts/soak.py --duration-s $${SOAK_S:-1800} --domain $${SOAK_DOMAIN_ID:-68}
+
+# Load (issue 7): 60 s at 250 Hz with every core kept busy; overruns and stops, sim and wall clock.
+load: setup
+	@$(ENV) && python scripts/load_run.py --domain $${LOAD_DOMAIN_ID:-69}
