@@ -11,10 +11,16 @@ loop, v = x_preset' + k_pos (x_target - x_measured), clamped to a maximum speed.
 
 The filter is the state-space model discretised exactly for a zero-order-hold input (matrix
 exponential of the augmented system), so it is stable for every step dt > 0.
+
+Guards: m, c, k, the output unit and the gains have hard ranges (``PARAMETER_LIMITS``);
+``ImpedanceConfig.validate`` returns the reasons a set is invalid and never raises. A step
+whose discretisation or state is not finite (a dt of 1e300, say) gives zero velocity with
+``numeric_fault`` set and resets the filter, never a clamped NaN; the velocity never
+exceeds the configured maximum nor the cylinders' top speed.
 """
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -22,10 +28,23 @@ from bitnaza_msgs_py import robot
 
 PAPER_IMPEDANCE = (114.0, 62.5, 109.0)   # [m, c, k]
 
+# Hard ranges (low, high, low_open): beyond them k/m or c/m over- or underflow, or the
+# numbers are not a leg (the node's descriptors use the same numbers).
+PARAMETER_LIMITS: Dict[str, Tuple[float, float, bool]] = {
+    'm': (0.01, 1e5, False),
+    'c': (0.01, 1e5, False),
+    'k': (0.01, 1e5, False),
+    'output_unit_m': (1e-6, 1.0, False),
+    'position_gain_per_s': (0.0, 200.0, False),
+    'max_velocity_m_per_s': (0.0, robot.CYLINDER_TOP_SPEED_M_PER_S, True),
+}
+
 
 def _expm(a: np.ndarray) -> np.ndarray:
     """Return exp(a) for a small matrix (scaling and squaring with a Taylor series)."""
     norm = float(np.abs(a).sum(axis=1).max())
+    if not math.isfinite(norm) or norm > 1e12:
+        raise OverflowError(f'matrix norm {norm!r} too large for the exponential')
     squarings = max(0, int(math.ceil(math.log2(norm))) + 1) if norm > 0.5 else 0
     scaled = a / (2.0 ** squarings)
     result = np.eye(a.shape[0])
@@ -125,6 +144,25 @@ class ImpedanceConfig:
     max_velocity_m_per_s: float = 0.28
     stroke_m: Tuple[float, float] = robot.STROKE_M
 
+    def validate(self) -> List[str]:
+        """Return the reasons this set is invalid (empty: valid); never raises."""
+        reasons = []
+        for name, (low, high, low_open) in PARAMETER_LIMITS.items():
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)
+                    and (value > low if low_open else value >= low) and value <= high):
+                reasons.append(f'{name} must be finite and in {"(" if low_open else "["}'
+                               f'{low:g}, {high:g}], got {value!r}')
+        if not (len(self.stroke_m) == 2 and all(math.isfinite(v) for v in self.stroke_m)
+                and self.stroke_m[0] < self.stroke_m[1]):
+            reasons.append('stroke_m must be (low, high) with low < high')
+        if not reasons:
+            for what, value in (('k/m', self.k / self.m), ('c/m', self.c / self.m),
+                                ('1/m', 1.0 / self.m)):
+                if not (math.isfinite(value) and value > 0.0):
+                    reasons.append(f'{what} = {value!r} must be finite and > 0')
+        return reasons
+
 
 @dataclass(frozen=True)
 class ImpedanceOutput:
@@ -136,24 +174,22 @@ class ImpedanceOutput:
     delta_force_n: float
     saturated: bool
     valid: bool
+    numeric_fault: bool = False
 
 
 class ImpedanceLegController:
     """Impedance filter plus the rod position loop of one leg (ROS-free)."""
 
     def __init__(self, config: ImpedanceConfig = ImpedanceConfig()):
+        self._check(config)
         self._config = config
         self.filter = ImpedanceFilter(config.m, config.c, config.k)
-        self._check(config)
 
     @staticmethod
     def _check(config: ImpedanceConfig) -> None:
-        if not config.output_unit_m > 0.0:
-            raise ValueError('output_unit_m must be > 0')
-        if config.position_gain_per_s < 0.0 or config.max_velocity_m_per_s <= 0.0:
-            raise ValueError('need position_gain_per_s >= 0 and max_velocity_m_per_s > 0')
-        if not config.stroke_m[0] < config.stroke_m[1]:
-            raise ValueError('stroke_m must be (low, high) with low < high')
+        reasons = config.validate()
+        if reasons:
+            raise ValueError('; '.join(reasons))
 
     @property
     def config(self) -> ImpedanceConfig:
@@ -189,12 +225,20 @@ class ImpedanceLegController:
             return ImpedanceOutput(0.0, -c.output_unit_m * self.filter.displacement,
                                    math.nan, math.nan, False, False)
         delta = force_measured_n - force_reference_n
-        u = self.filter.step(dt_s, delta)
+        try:
+            u = self.filter.step(dt_s, delta)
+        except (ArithmeticError, ValueError):      # e.g. the ZOH of an absurd dt overflows
+            u = math.nan
         displacement_m = -c.output_unit_m * u      # more force than wanted: retract
         target = min(max(preset_position_m + displacement_m, c.stroke_m[0]), c.stroke_m[1])
         v = preset_velocity_m_per_s + c.position_gain_per_s * (target - rod_position_m)
-        saturated = abs(v) > c.max_velocity_m_per_s
-        v = max(-c.max_velocity_m_per_s, min(c.max_velocity_m_per_s, v))
+        if not (math.isfinite(delta) and math.isfinite(displacement_m) and math.isfinite(v)):
+            # Never clamp a NaN into a full-speed command: zero, flagged, filter restarted.
+            self.filter.reset()
+            return ImpedanceOutput(0.0, 0.0, math.nan, delta, False, False, True)
+        limit = min(c.max_velocity_m_per_s, robot.CYLINDER_TOP_SPEED_M_PER_S)
+        saturated = abs(v) > limit
+        v = max(-limit, min(limit, v))
         return ImpedanceOutput(float(v), displacement_m, target, delta, saturated, True)
 
     def displacement_m(self) -> float:

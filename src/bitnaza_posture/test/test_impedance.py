@@ -3,7 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
+from bitnaza_msgs_py import robot
 from bitnaza_posture.impedance import (ImpedanceConfig, ImpedanceFilter,
                                        ImpedanceLegController)
 
@@ -121,3 +123,59 @@ def test_configure_keeps_displacement():
     assert ctrl.filter.m == 50.0
     with pytest.raises(ValueError):
         ctrl.configure(ImpedanceConfig(output_unit_m=0.0))
+
+
+# -- guards (issue 7) ----------------------------------------------------------------------
+@pytest.mark.parametrize('changes, name', [
+    (dict(m=1e-300), 'm'), (dict(k=1.7e308), 'k'), (dict(c=5e-324), 'c'),
+    (dict(output_unit_m=5e-324), 'output_unit_m'), (dict(max_velocity_m_per_s=1.0),
+                                                    'max_velocity_m_per_s'),
+    (dict(position_gain_per_s=math.nan), 'position_gain_per_s'),
+])
+def test_meaningless_settings_are_rejected_with_reasons(changes, name):
+    config = ImpedanceConfig(**changes)
+    reasons = config.validate()
+    assert reasons and any(name in r for r in reasons)
+    with pytest.raises(ValueError, match=name):
+        ImpedanceLegController(config)
+
+
+def test_absurd_dt_gives_zero_velocity_and_a_flag_not_a_crash():
+    ctrl = ImpedanceLegController()
+    out = ctrl.step(1e300, 900.0, 700.0, 0.08, 0.0, 0.08)
+    assert out.numeric_fault and not out.valid and out.velocity_m_per_s == 0.0
+    out = ctrl.step(0.004, 1.7e308, -1.7e308, 0.08, 0.0, 0.08)     # delta overflows
+    assert out.numeric_fault and out.velocity_m_per_s == 0.0
+    out = ctrl.step(0.004, 800.0, 700.0, 0.08, 0.0, 0.08)            # and recovers
+    assert out.valid and math.isfinite(out.velocity_m_per_s)
+
+
+def test_velocity_never_exceeds_the_cylinder_top_speed():
+    ctrl = ImpedanceLegController(ImpedanceConfig(position_gain_per_s=200.0,
+                                                  max_velocity_m_per_s=0.3))
+    out = ctrl.step(0.004, 700.0, 700.0, 0.16, 1e300, 0.0)
+    assert out.velocity_m_per_s == robot.CYLINDER_TOP_SPEED_M_PER_S
+    out = ctrl.step(0.004, 700.0, 700.0, 0.0, -1e300, 0.16)
+    assert out.velocity_m_per_s == -robot.CYLINDER_TOP_SPEED_M_PER_S
+
+
+def _log_uniform(low, high):
+    return st.floats(math.log(low), math.log(high)).map(math.exp)
+
+
+@settings(max_examples=200, deadline=None)
+@given(m=_log_uniform(0.01, 1e5), c=_log_uniform(0.01, 1e5), k=_log_uniform(0.01, 1e5),
+       unit=_log_uniform(1e-6, 1.0), gain=st.floats(0.0, 200.0), vmax=st.floats(1e-3, 0.3),
+       samples=st.lists(st.tuples(st.floats(0.0, 0.5), st.floats(-1e4, 1e4),
+                                  st.floats(100.0, 3000.0), st.floats(-0.05, 0.21),
+                                  st.floats(-1.0, 1.0), st.floats(-0.05, 0.21)),
+                        min_size=1, max_size=30))
+def test_any_accepted_set_gives_finite_bounded_velocities(m, c, k, unit, gain, vmax, samples):
+    config = ImpedanceConfig(m=m, c=c, k=k, output_unit_m=unit, position_gain_per_s=gain,
+                             max_velocity_m_per_s=vmax)
+    if config.validate():
+        return
+    ctrl = ImpedanceLegController(config)
+    for sample in samples:
+        out = ctrl.step(*sample)
+        assert math.isfinite(out.velocity_m_per_s) and abs(out.velocity_m_per_s) <= vmax
