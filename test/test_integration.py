@@ -4,7 +4,9 @@ Launch-free integration tests: the full graph on the mock robot.
 Bringup starts the mock robot, the posture planner and six funnel (or impedance)
 controllers in one process on one executor, exactly as ``make demo`` does; each crossing
 runs in a bringup process of its own, as on the robot: on the topic face, and once on the
-wire face (the real ``mti300_driver`` and ``leg_can_driver`` over the device emulators).
+wire face (the real ``mti300_driver`` and ``leg_can_driver`` over the device emulators), and
+once on the simulated clock (``sim_time``: the mock publishes ``/clock``, every node follows
+it) with both cores kept busy by two other processes.
 Stated bounds, on the IMU's 20 Hz roll and pitch: standing level within +-0.3 deg; crossing
 the slope courses with the funnel controllers, every angle within +-1.5 deg and each range
 under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are real time, 20-25 s each.
@@ -33,6 +35,7 @@ TOP = os.path.abspath(os.path.join(os.path.dirname(__file__), '..'))
 ANGLE_LIMIT_DEG = 1.5
 RANGE_LIMIT_DEG = 2.0
 LEVEL_LIMIT_DEG = 0.3
+SIM_CROSSING_S = 20.0     # run time of the sim-time crossing (3 s stand, 15 s course, rest)
 
 
 def _context(domain_id):
@@ -54,6 +57,12 @@ def _bringup_process(domain_id, report_path, **params):
     sources = [os.path.join(TOP, 'src', pkg) for pkg in
                ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers')]
     env['PYTHONPATH'] = os.pathsep.join(sources + [env.get('PYTHONPATH', '')])
+    # The code comes from src/, so do the parameter files: drop this workspace's install/
+    # from the ament index (config_file then falls back to config/).
+    install = os.path.join(TOP, 'install')
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
+         if p and not os.path.abspath(p).startswith(install)] or [TOP])   # TOP: no index
     args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
             os.path.join(TOP, 'config', 'bringup.yaml'), '-p', f'report_json:={report_path}']
     for key, value in params.items():
@@ -212,3 +221,50 @@ def test_standing_tuning_and_a_dying_force_sensor(ros_domain):
     finally:
         session.close()
         rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture
+def busy_cores():
+    """Keep both cores busy with two other processes (killed afterwards)."""
+    hogs = [subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+            for _ in range(2)]
+    try:
+        yield hogs
+    finally:
+        for hog in hogs:
+            hog.kill()
+        for hog in hogs:
+            hog.wait(timeout=10.0)
+
+
+def test_crossing_on_sim_time_with_both_cores_busy(busy_cores, ros_domain, tmp_path):
+    """
+    The funnel crossing of the parallel slopes passes on the simulated clock under load.
+
+    Two busy-loop processes take both cores; bringup runs with ``sim_time``: the mock
+    publishes ``/clock`` and steps a fixed 4 ms per tick, every node follows it, so a
+    starved process slows simulated time instead of tripping the watchdogs. The crossing must
+    meet the same bounds as the unloaded crossings: no violation, no latched stop, control
+    for >= 95 % of the force samples, every angle within the bound.
+    """
+    s = _bringup_process(ros_domain, str(tmp_path / 'sim-time-busy.json'),
+                         controller='funnel', course='parallel', hardware='mock',
+                         progress_period_s=0.0, seed=3, sim_time='true',
+                         duration_s=SIM_CROSSING_S)
+    assert all(hog.poll() is None for hog in busy_cores), 'the load did not run throughout'
+    assert s['legs_enabled'], _why(s)
+    # The stamps are simulated time: 20 Hz of it over the whole crossing (the slopes are
+    # behind the rear legs after ~15 s of simulated time).
+    assert s['imu_samples'] > 0.9 * 20.0 * (SIM_CROSSING_S - 2.0), _why(s)
+    for axis in ('roll', 'pitch'):
+        assert abs(s[f'{axis}_min_deg']) < ANGLE_LIMIT_DEG, _why(s)
+        assert abs(s[f'{axis}_max_deg']) < ANGLE_LIMIT_DEG, _why(s)
+        assert s[f'{axis}_range_deg'] < RANGE_LIMIT_DEG, _why(s)
+    assert all(n > 0 for n in s['events']), s['events']
+    assert sum(s['violations']) == 0, _why(s)
+    assert not s['hardware_stops'], _why(s)
+    assert not s['watchdog_stops'], _why(s)
+    for ticks in s['funnel_ticks']:
+        assert ticks >= 0.95 * s['force_samples'], _why(s)
+    for lo, hi in zip(s['force_error_min_n'], s['force_error_max_n']):
+        assert lo is not None and -1000.0 < lo <= hi < 1000.0
