@@ -8,6 +8,9 @@
     impedance.k: 109.0            # [N/mm]
     output_unit_m: 0.001          # filter output in millimetres
     position_gain_per_s: 10.0
-    max_velocity_m_per_s: 0.28    # k_p * U_hat / K of the funnel set
-    watchdog_timeout_s: 0.1
+    max_velocity_m_per_s: 0.28    # k_p * U_hat / K of the funnel set (at most 0.3 m/s)
+    watchdog_timeout_s: 0.1       # [s] hard maximum 0.5 s
+    stamp_tolerance_s: 0.05       # [s] largest stamp lead over the node clock
+    force_desired_min_n: 100.0    # [N] accepted F* range: the planner's
+    force_desired_max_n: 3000.0   #     force_min_n / force_max_n
     force_reference: planner      # planner (/legs/force_desired) | static (m*g/6)
