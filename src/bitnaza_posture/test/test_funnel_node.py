@@ -449,3 +449,35 @@ def test_random_parameter_sets_through_the_services_keep_commands_finite_and_bou
         assert check() is None
     finally:
         h.close()
+
+
+def test_use_sim_time_judges_stamps_and_ages_on_the_clock_topic(ros_context):
+    from rosgraph_msgs.msg import Clock
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.5), ('use_sim_time', True)])
+    try:
+        clock_pub = h.probe.create_publisher(Clock, '/clock', 10)
+
+        def set_clock(seconds):
+            msg = Clock()
+            msg.clock = rclpy.time.Time(seconds=seconds).to_msg()
+            clock_pub.publish(msg)
+            assert wait_for(h.executor, lambda: abs(
+                h.node.get_clock().now().nanoseconds * 1e-9 - seconds) < 1e-6, 5.0)
+
+        def sim(seconds):      # stamps unlike the watchdog's zero commands (stamped now)
+            return rclpy.time.Time(seconds=seconds).to_msg()
+
+        set_clock(100.0)
+        h.send_desired(900.0)                                 # stamped 100 s (sim)
+        v = _velocity(h.send_force(800.0, stamp=sim(99.99)))  # 10 ms old on the sim clock
+        assert v > 0.0, h.node.stop_reason
+        h.spin_for(0.7)                                       # wall time passes, sim not
+        assert _velocity(h.send_force(800.0, stamp=sim(99.995))) > 0.0   # no desired_age
+        wall = rclpy.time.Time(nanoseconds=time.time_ns()).to_msg()
+        assert _velocity(h.send_force(800.0, stamp=wall)) == 0.0
+        assert 'future' in h.node.stop_reason
+        set_clock(101.0)                                      # 1 s of sim time later
+        assert _velocity(h.send_force(800.0, stamp=sim(100.999))) == 0.0
+        assert 'desired force is 1.000 s old' in h.node.stop_reason
+    finally:
+        h.close()
