@@ -449,8 +449,18 @@ class LegCanEmulator:
                 time.sleep(0.01)
                 continue
             now = time.monotonic()
-            if msg is not None:
+            # Everything already queued first (after a stall of this thread, the master's
+            # last heartbeat may be waiting): only then judge the consumer.
+            count = 0
+            while msg is not None:
                 self.process(msg, now)
+                count += 1
+                if count >= 256:
+                    break
+                try:
+                    msg = self.bus.recv(0.0)
+                except (can.CanError, OSError, ValueError):
+                    break
             self.tick(now)
 
     def tick(self, now_s: float) -> None:

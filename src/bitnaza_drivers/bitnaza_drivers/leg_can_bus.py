@@ -507,7 +507,9 @@ class LegCanMaster:
         if now_s >= self._next_heartbeat_s:
             for link in self.links:
                 link.send(*cia402.heartbeat(cfg.master_node_id), cfg.send_timeout_s)
-            self._next_heartbeat_s = now_s + cfg.master_heartbeat_period_s
+            # Drift-free: the gap between two heartbeats is the period plus at most one cycle.
+            self._next_heartbeat_s = max(self._next_heartbeat_s + cfg.master_heartbeat_period_s,
+                                         now_s)
         self.cycles += 1
         return CycleResult(
             now_s, tuple(forces), tuple(reasons),

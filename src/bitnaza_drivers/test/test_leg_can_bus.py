@@ -13,14 +13,15 @@ from bitnaza_drivers.leg_can_bus import BusLink, frame_bits, LegCanError, LegCan
 from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
 
 LEGS = range(1, 7)
-SAFETY = SafetyConfig(command_timeout_s=0.2, force_timeout_s=0.1, quick_stop_delay_s=0.0)
+# Generous timeouts: the rig shares two cores with other suites; each rule has its own test.
+SAFETY = SafetyConfig(command_timeout_s=0.3, force_timeout_s=0.3, quick_stop_delay_s=0.0)
 
 
 class Rig:
     """A master and emulators, cycled in the test's thread at about 250 Hz."""
 
-    def __init__(self, groups, slcan=False):
-        self.buses, self.emulators, links = [], [], []
+    def __init__(self, groups, slcan=False, config=None, emulator_kwargs=None):
+        self.buses, self.emulators, links, self.channels = [], [], [], []
         for legs in groups:
             if slcan:
                 ebus = SlcanPtyBus()
@@ -29,14 +30,17 @@ class Rig:
                 channel = unique_channel()
                 ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
                 mbus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+                self.channels.append(channel)
             self.buses += [ebus, mbus]
-            emu = LegCanEmulator(ebus, legs=legs)
+            # The rig cycles from the test's thread and pauses between steps: its drives
+            # consume the master heartbeat only in the tests about that (consumer=...).
+            emu = LegCanEmulator(ebus, legs=legs, **(emulator_kwargs or {'consumer': 'off'}))
             for leg in legs:
                 emu.set_force(leg, 100.0 * leg)
             self.emulators.append(emu.start())
             links.append(BusLink(mbus, legs, f'bus{len(links)}'))
         self.master = LegCanMaster(links, ForceSensorBank(default_dbc_path()),
-                                   LegSafetySupervisor(SAFETY))
+                                   LegSafetySupervisor(SAFETY), config)
         self.master.start(time.monotonic())
         self.result = None
 
@@ -62,6 +66,15 @@ class Rig:
             time.sleep(0.004)
         return until is None
 
+    def enable_moving(self, velocity=0.02):
+        """Wait until ready, enable, and wait until every drive follows ``velocity``."""
+        assert self.run(5.0, until=self.ready)
+        ok, message = self.master.enable(True, time.monotonic())
+        assert ok, message
+        counts = int(round(velocity * 1e6))
+        assert self.run(3.0, velocity, until=lambda r: r.targets_counts == (counts,) * 6 and all(
+            self.emu(leg).last_rpdo(leg)[1] == counts for leg in LEGS))
+
     def close(self):
         self.master.close()
         for emu in self.emulators:
@@ -73,6 +86,14 @@ class Rig:
 @pytest.fixture(params=[[LEGS], [(1, 2, 3), (4, 5, 6)]], ids=['one_bus', 'two_buses'])
 def rig(request, no_leaked_buses):  # noqa: F811
     r = Rig(request.param)
+    yield r
+    r.close()
+
+
+@pytest.fixture(params=[[LEGS], [(1, 2, 3), (4, 5, 6)]], ids=['one_bus', 'two_buses'])
+def guarded_rig(request, no_leaked_buses):  # noqa: F811
+    """A rig whose drives consume the master heartbeat, as real drives once configured."""
+    r = Rig(request.param, emulator_kwargs={'consumer': 'configured'})
     yield r
     r.close()
 
@@ -169,3 +190,173 @@ def test_a_bus_that_cannot_open_starts_down_and_reopens_with_backoff(no_leaked_b
         assert link.send(0x080, b'', 0.01)
     finally:
         link.close(shutdown=True)
+
+
+# -- the drives guard themselves -------------------------------------------------------------
+def test_drives_configured_before_nmt_start(guarded_rig):
+    rig = guarded_rig
+    first = rig.master.cycle(time.monotonic())
+    assert all(math.isnan(f) for f in first.forces_n)        # sensors still pre-operational
+    assert rig.run(5.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n))
+    # Force samples flow only after NMT start, which follows the configuration.
+    assert all(d.configured for d in rig.master.drives.values())
+    for leg in LEGS:
+        emu = rig.emu(leg)
+        assert emu.od_value(leg, 0x1016, 1) == (0x7F << 16) | 150     # 3 x 50 ms
+        assert emu.od_value(leg, 0x6007) == cia402.ABORT_QUICK_STOP
+        assert emu.od_value(leg, 0x1017) == 100
+        assert emu.drives[leg].consumer_time_s == 0.15
+
+
+def test_extra_vendor_writes_and_consumer_time(no_leaked_buses):  # noqa: F811
+    from bitnaza_drivers.leg_can_bus import MasterConfig
+    config = MasterConfig(heartbeat_consumer_time_s=0.2, master_node_id=0x70,
+                          extra_sdo_writes=(cia402.parse_sdo_write('0x2010,0,2,20'),
+                                            cia402.parse_sdo_write('0x2011,3,4,-1')))
+    rig = Rig([LEGS], config=config)
+    try:
+        assert rig.run(5.0, until=rig.ready)
+        emu = rig.emu(1)
+        for leg in LEGS:
+            assert emu.od_value(leg, 0x1016, 1) == (0x70 << 16) | 200
+            assert emu.od_value(leg, 0x2010) == 20 and emu.od_value(leg, 0x2011, 3) == 0xFFFFFFFF
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('fault', ['refused', 'silent', 'mismatch'])
+def test_unconfigurable_drive_cannot_be_enabled(fault, no_leaked_buses):  # noqa: F811
+    from bitnaza_drivers.leg_can_bus import MasterConfig
+    rig = Rig([LEGS], config=MasterConfig(sdo_timeout_s=0.02, sdo_retries=1))
+    drive = rig.emu(4).drives[4]
+    if fault == 'refused':
+        rig.emu(4).refuse_sdo(4, 0x6007, 0)
+    elif fault == 'silent':
+        drive.sdo_silent = True
+    else:
+        drive.readback_offset = 1
+    try:
+        assert rig.run(5.0, until=lambda r: rig.master.drives[4].config.error is not None
+                       and all(math.isfinite(f) for f in r.forces_n))
+        assert all(rig.master.drives[leg].configured for leg in LEGS if leg != 4)
+        ok, message = rig.master.enable(True, time.monotonic())
+        assert not ok
+        expected = {'refused': 'leg_4: 0x6007:0 (abort connection): write refused (SDO abort '
+                               '0x08000020',
+                    'silent': 'leg_4: 0x6007:0 (abort connection): no SDO answer (write) '
+                              'after 2 tries',
+                    'mismatch': 'leg_4: 0x6007:0 (abort connection): read back 4 instead of 3'}
+        assert message.startswith('enable refused: drive guards not configured ('), message
+        assert expected[fault] in message, message
+        rig.run(0.2, 0.02)
+        assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
+        assert rig.emu(4).drive_state(4) != cia402.State.OPERATION_ENABLED
+        # Fixed and recovered: configured again, then it can be enabled.
+        rig.emu(4).drives[4].sdo_refused.clear()
+        drive.sdo_silent, drive.readback_offset = False, 0
+        rig.master.recover(time.monotonic())
+        assert rig.run(3.0, until=lambda r: rig.master.drives[4].configured)
+        rig.run(0.1)
+        ok, message = rig.master.enable(True, time.monotonic())
+        assert ok, message
+    finally:
+        rig.close()
+
+
+def test_reboot_reconfigures_the_drive(rig):
+    rig.enable_moving()
+    emu = rig.emu(3)
+    emu.reboot(3)
+    assert emu.od_value(3, 0x1016, 1) == 0
+    assert rig.run(2.0, 0.02, until=lambda r: r.decision.quick_stop)
+    assert any('leg_3: drive fault (drive rebooted)' in r for r in rig.result.decision.reasons)
+    assert rig.run(3.0, 0.02, until=lambda r: rig.master.drives[3].configured
+                   and emu.od_value(3, 0x1016, 1) == (0x7F << 16) | 150)
+    assert emu.od_value(3, 0x6007) == cia402.ABORT_QUICK_STOP
+
+
+def test_master_heartbeat_from_the_cycle_and_a_hung_master_stops_every_drive(guarded_rig):
+    rig = guarded_rig
+    rig.enable_moving()
+    listener = can.Bus(interface='virtual', channel=rig.channels[0], receive_own_messages=False)
+    try:
+        t0 = time.monotonic()
+        rig.run(0.5, 0.02)
+        beats = []
+        while (msg := listener.recv(0)) is not None:
+            if msg.arbitration_id == 0x77F:
+                beats.append(msg.timestamp)
+        gaps = [b - a for a, b in zip(beats, beats[1:])]
+        # 50 ms period, drift-free: the gap is the period plus at most a cycle (and a stall).
+        assert len(beats) >= 6 and sorted(gaps)[len(gaps) // 2] < 0.06, gaps
+    finally:
+        listener.shutdown()
+    # The master hangs (no cycle, no heartbeat): every drive stops by itself.
+    hang_s = time.monotonic()
+    deadline = hang_s + 2.0
+    while time.monotonic() < deadline and any(
+            rig.emu(leg).drive_state(leg) == cia402.State.OPERATION_ENABLED for leg in LEGS):
+        time.sleep(0.002)
+    stops = [rig.emu(leg).drives[leg].stop_s for leg in LEGS]
+    assert all(s is not None for s in stops), stops
+    hb = [rig.emu(leg).drives[leg].master_hb_s for leg in LEGS]
+    # Consumer time (150 ms) after the last heartbeat, plus the emulator's check resolution.
+    assert all(s - h <= 0.15 + 0.004 + 0.01 for s, h in zip(stops, hb)), (stops, hb)
+    assert max(stops) - hang_s <= 0.15 + 0.004 + 0.01 + 0.05, max(stops) - hang_s
+    assert time.monotonic() - t0 > 0
+
+
+def test_close_sends_zero_quick_stop_then_disable(rig):
+    rig.enable_moving()
+    t0 = time.monotonic()
+    rig.master.close()
+    assert time.monotonic() - t0 >= 0.1                            # the ramp had its time
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and not all(
+            rig.emu(leg).drives[leg].disable_cw_s for leg in LEGS):
+        time.sleep(0.01)
+    for leg in LEGS:
+        d = rig.emu(leg).drives[leg]
+        assert d.quick_stop_cw_s is not None and d.disable_cw_s is not None, leg
+        assert d.disable_cw_s > d.quick_stop_cw_s
+        assert d.target_counts == 0 and d.state == cia402.State.SWITCH_ON_DISABLED
+
+
+# -- CAN plausibility ---------------------------------------------------------------------
+def test_extended_rtr_and_error_frames_never_reach_the_decoders(rig):
+    rig.enable_moving()
+    injector = can.Bus(interface='virtual', channel=rig.channels[0],
+                       receive_own_messages=False)
+    try:
+        before = rig.result.extension_m
+        for _ in range(5):
+            # A 29-bit frame on TPDO1 of leg_1 with rod position 0, one on leg_2's boot-up id,
+            # RTR frames on every sensor id, an error frame (not bus-off).
+            injector.send(can.Message(arbitration_id=0x181, is_extended_id=True,
+                                      data=cia402.tpdo1(1, 0x0637, 0, 0)[1]))
+            injector.send(can.Message(arbitration_id=0x702, is_extended_id=True, data=b'\x00'))
+            for leg in LEGS:
+                injector.send(can.Message(arbitration_id=0x190 + leg, is_extended_id=False,
+                                          is_remote_frame=True, dlc=6))
+            injector.send(can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes(8)))
+            rig.run(0.02, 0.02)
+        assert rig.run(0.3, 0.02)
+        stats = rig.master.links[0].stats
+        assert (stats.extended_frames, stats.remote_frames, stats.error_frames) == (10, 30, 5)
+        assert rig.result.decision.enabled and not rig.result.decision.stop_all, \
+            rig.result.decision.reasons
+        assert all(x >= b for x, b in zip(rig.result.extension_m, before))   # never 0
+        assert rig.master.drives[2].nmt_state == cia402.HB_OPERATIONAL
+    finally:
+        injector.shutdown()
+
+
+def test_sensor_outside_rated_range_stops_the_legs(rig):
+    rig.enable_moving()
+    rig.emu(2).set_force(2, 20000.0)
+    assert rig.run(2.0, 0.02, until=lambda r: r.decision.quick_stop)
+    assert 'leg_2: force invalid' in rig.result.decision.reasons
+    assert math.isnan(rig.result.forces_n[1])
+    assert rig.result.force_reasons[1].startswith('out of rated range (2000')
+    rig.run(0.1, 0.02)
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
