@@ -23,6 +23,6 @@ mti300_driver:
     plausibility:                      # read-only safety limits (docs/mti300_driver.md)
       spike_acceleration_m_per_s2: 15.0  # jump from the median of the last samples
       spike_rate_rad_per_s: 1.5
-      spike_orientation_rad: 0.05        # plus (|w| + spike_rate) * dt
+      spike_orientation_rad: 0.05        # plus 1.5 |w| dt
       quaternion_norm_tolerance: 0.01
-      history: 5                         # samples in the median
+      history: 3                         # samples in the median

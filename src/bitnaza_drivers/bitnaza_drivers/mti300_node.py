@@ -118,15 +118,15 @@ class Mti300DriverNode(Node):
                         'm/s^2', 0.5, 400.0, read_only=True)
         p.declare_float('plausibility.spike_rate_rad_per_s', 1.5,
                         'largest jump of any rate-of-turn axis from the median of the last '
-                        'samples (also added to |w| in the orientation limit)', 'rad/s',
+                        'samples', 'rad/s',
                         0.05, 15.7, read_only=True)
         p.declare_float('plausibility.spike_orientation_rad', 0.05,
-                        'orientation jump allowed on top of (|w| + spike_rate) * dt', 'rad',
+                        'orientation jump allowed on top of 1.5 |w| dt', 'rad',
                         0.001, 3.1416, read_only=True)
         p.declare_float('plausibility.quaternion_norm_tolerance', 0.01,
                         'largest deviation of the quaternion norm from 1 (also the '
                         'orthonormality of a rotation matrix)', '1', 1e-6, 0.5, read_only=True)
-        p.declare_int('plausibility.history', 5,
+        p.declare_int('plausibility.history', 3,
                       'accepted samples whose median distance the jump test uses', 3, 15,
                       read_only=True)
         p.add_check(lambda v: xbus.rate_error(v['rate_hz']))

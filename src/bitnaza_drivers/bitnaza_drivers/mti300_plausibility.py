@@ -26,8 +26,10 @@ sample to each of the last ``history`` accepted samples is taken, and the median
 distances must stay within the channel's jump limit (a single wrong sample in the history
 cannot move a median). Acceleration and rates use the largest per-axis difference and a
 fixed limit; orientation uses the rotation angle and a limit that grows with the time
-between the samples, ``spike_orientation_rad + (|w| + spike_rate_rad_per_s) * age``, so
-that a fast real rotation at a low output rate is not mistaken for a spike. A sample that
+between the samples, ``spike_orientation_rad + 1.5 * max(|w|) * age`` (|w| the larger
+rate-of-turn norm of the two samples, the gyro range when neither has one; age capped at
+``max_age_s``), so that a fast real rotation at a low output rate is not mistaken for a
+spike while the gyro confirms it. A sample that
 fails is held back (not published) as the candidate of a step; when the next packet (its
 counter 1..3 ahead) agrees with the candidate within the same limits, the step is real:
 that packet is published and the history restarts from the two. A real step is therefore
@@ -50,6 +52,7 @@ FREE_ACCELERATION_RANGE_M_PER_S2 = IMU_ACCELERATION_RANGE_M_PER_S2 + STANDARD_GR
 MAGNETIC_FIELD_RANGE = 40.0                  # normalised units (1 = the calibration field)
 TEMPERATURE_RANGE_C = (-60.0, 125.0)
 EULER_MARGIN_DEG = 1e-3
+ORIENTATION_RATE_MARGIN = 1.5                # the rate may vary between two samples
 
 RULES = ('non_finite', 'acceleration_range', 'rate_range', 'free_acceleration_range',
          'magnetic_field_range', 'temperature_range', 'quaternion_norm', 'rotation_matrix',
@@ -69,8 +72,8 @@ class PlausibilityLimits:
     spike_acceleration_m_per_s2: float = 15.0
     spike_rate_rad_per_s: float = 1.5
     spike_orientation_rad: float = 0.05
-    history: int = 5
-    max_age_s: float = 1.0
+    history: int = 3
+    max_age_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -242,7 +245,7 @@ class ImuPlausibility:
                      (a.rate_of_turn_rad_per_s, b.rate_of_turn_rad_per_s) if w is not None]
             # A packet without rates is bounded by the history's rate, not the gyro range.
             rate = max(rates) if rates else lim.rate_range_rad_per_s
-            limit = lim.spike_orientation_rad + (rate + lim.spike_rate_rad_per_s) * age
+            limit = lim.spike_orientation_rad + ORIENTATION_RATE_MARGIN * rate * age
             out.append(('orientation', None if b.orientation is None else
                         _angle(a.orientation, b.orientation), limit))
         return out
