@@ -22,6 +22,7 @@ trajectory are published when due on that clock, and the stop rules run on it. A
 process then slows simulated time instead of starving the controllers (which follow
 ``/clock`` with ``use_sim_time``). The node's own timers always run on the steady clock.
 """
+import math
 import time
 from dataclasses import fields
 from typing import Dict, Optional, Tuple
@@ -411,9 +412,12 @@ class MockHardwareNode(Node):
         sim.step(dt, self._allowed_velocities)
         forces = sim.force_sample(out=self._forces)
         silent = sim.force_model.silent
-        for leg in contract.LEG_NUMBERS:
+        for leg, force in zip(contract.LEG_NUMBERS, forces.tolist()):
             if not silent[leg - 1]:       # a silent sensor sends nothing: it goes stale
-                sup.force_sample(leg, bool(np.isfinite(forces[leg - 1])), now)
+                # The value too: the supervisor's range and stuck rules apply to it, as on
+                # the CAN driver.
+                finite = math.isfinite(force)
+                sup.force_sample(leg, finite, now, force_n=force if finite else None)
         for leg, extension in zip(contract.LEG_NUMBERS, sim.rod_extension_m().tolist()):
             sup.rod_position(leg, extension)
         decision = sup.evaluate(now)

@@ -415,8 +415,12 @@ def test_nothing_grows_per_tick(ros_context):
         assert node._enable(True)[0]
         run(2000)
         node.set_parameters([Parameter('fault.force_stuck_leg', value=2)])
-        run(500)
+        run(500)                    # 2 s: the stuck rule stops the legs
+        assert any('force stuck' in r for r in node.last_decision.reasons)
         node.set_parameters([Parameter('fault.force_stuck_leg', value=0)])
+        run(5)
+        node._recover()
+        assert node._enable(True)[0]
         # A leak of one small object per tick would be >= 500 kB per window of 10 000
         # ticks; caches and free lists settle in the first window and do not grow after.
         tracemalloc.start()
@@ -435,3 +439,46 @@ def test_nothing_grows_per_tick(ros_context):
         assert growth < 128 * 1024, [str(s) for s in diff[:5]]
     finally:
         node.destroy_node()
+
+
+# -- force plausibility on the topic face (the CAN driver's rules, leg_safety) -------------
+def test_stuck_force_sensor_stops_every_leg(harness):
+    h = harness
+    assert h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
+    h.spin(0.3, velocity_m_per_s=0.01)
+    assert h.node.last_decision.enabled
+    h.set_parameter('fault.force_stuck_leg', 4)
+    h.spin(0.25, velocity_m_per_s=0.01)          # stuck for less than force_stuck_time_s
+    assert h.node.last_decision.enabled, h.node.last_decision.reasons
+    h.got['force'].clear()
+    h.spin(0.6, velocity_m_per_s=0.01)
+    decision = h.node.last_decision
+    assert decision.stop_all
+    assert any(r.startswith('leg_4') and 'force stuck' in r for r in decision.reasons), \
+        decision.reasons
+    stuck = {parse_leg_forces(m)[3] for m in h.got['force']}
+    assert len(stuck) == 1                         # the value really repeated
+    assert not h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
+
+
+def test_force_outside_the_rated_range_stops_every_leg(harness):
+    h = harness
+    assert h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
+    h.spin(0.3, velocity_m_per_s=0.01)
+    assert h.node.last_decision.enabled
+    sim = h.node.simulator
+    real = sim.force_sample
+
+    def overloaded(out=None):
+        forces = real(out=out)
+        forces[0] = 20000.0                          # +20 kN on leg 1
+        return forces
+    sim.force_sample = overloaded
+    h.spin(0.2, velocity_m_per_s=0.01)
+    decision = h.node.last_decision
+    assert decision.stop_all
+    assert any(r.startswith('leg_1') and 'range' in r for r in decision.reasons), \
+        decision.reasons
+    held = h.extension()
+    h.spin(0.2, velocity_m_per_s=0.01)
+    assert h.extension() == pytest.approx(held, abs=1e-4)
