@@ -17,6 +17,8 @@ from bitnaza_drivers.mti300_node import Mti300DriverNode
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import DIAGNOSTICS_QOS, SENSOR_QOS
+from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
+                                   IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
 from bitnaza_msgs_py.testing import wait_for
 
 pytestmark = pytest.mark.ros
@@ -249,3 +251,87 @@ def test_config_file_keys_are_declared(ros_context, config_dir):
 
 def _no_port(path, baudrate):
     raise OSError('no port in this test')
+
+
+def _published_ok(rig):
+    """Every published Imu is finite and within the MTi-300's measuring ranges."""
+    for _, msg in rig.imu:
+        a = (msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z)
+        w = (msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z)
+        assert all(math.isfinite(v) for v in a + w)
+        assert max(abs(v) for v in a) <= IMU_ACCELERATION_RANGE_M_PER_S2, a
+        assert max(abs(v) for v in w) <= IMU_ANGULAR_RATE_RANGE_RAD_PER_S, w
+
+
+def test_out_of_range_acceleration_is_never_published_and_named(rig_factory):
+    rig = rig_factory(rate_hz=50)
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    rig.emulator.set_state(acceleration_m_per_s2=(0.0, 0.0, 1e6))   # issue 7 item 8
+    assert rig.wait(lambda: rig.node._plausibility.counters['acceleration_range'] >= 10, 5.0)
+    assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.ERROR
+                    and 'acceleration_range' in rig.last_status().message, 5.0), \
+        rig.last_status()
+    values = rig.last_values()
+    assert int(values['rejected_acceleration_range']) >= 10
+    assert values['last_rejection'].startswith('acceleration_range')
+    _published_ok(rig)
+    rig.emulator.set_state(acceleration_m_per_s2=(0.0, 0.0, 9.80665))
+    count = len(rig.imu)
+    assert rig.wait(lambda: len(rig.imu) >= count + 5, 5.0)
+    assert rig.wait(lambda: rig.last_status().level == DiagnosticStatus.OK, 5.0)
+    _published_ok(rig)
+
+
+def test_single_spike_is_rejected_and_a_real_step_passes(rig_factory):
+    plan = {'n': 0, 'spike_at': None, 'az': 9.80665}
+
+    def source():
+        plan['n'] += 1
+        az = 40.0 if plan['n'] == plan['spike_at'] else plan['az']
+        return ImuState(rate_of_turn_rad_per_s=(0.0, 0.0, 0.0),
+                        acceleration_m_per_s2=(0.0, 0.0, az))
+    rig = rig_factory(Mti300Emulator(source=source), rate_hz=50)
+    assert rig.wait(lambda: len(rig.imu) >= 5)
+    plan['spike_at'] = plan['n'] + 3
+    assert rig.wait(lambda: rig.node._plausibility.counters['spike'] >= 1, 5.0)
+    rig.spin_for(0.3)
+    assert all(m.linear_acceleration.z < 10.0 for _, m in rig.imu), 'the spike was published'
+    plan['az'] = 30.0                                       # a real, sustained step
+    assert rig.wait(lambda: rig.imu[-1][1].linear_acceleration.z == pytest.approx(30.0), 5.0)
+    assert rig.node._plausibility.counters['confirmed_steps'] >= 2      # start + the step
+    assert rig.node._plausibility.counters['spike'] >= 2               # held one sample
+    _published_ok(rig)
+
+
+def test_packets_without_a_valid_field_are_not_published(rig_factory):
+    # A device streaming only counters, time and status (like a GNSS-only packet).
+    config = [(xbus.XDI_PACKET_COUNTER, 20), (xbus.XDI_SAMPLE_TIME_FINE, 20),
+              (xbus.XDI_STATUS_WORD, 20)]
+    rig = rig_factory(Mti300Emulator(configuration=config), configure_device=False)
+    assert rig.wait(lambda: rig.node._plausibility.counters['no_valid_field'] >= 5, 5.0)
+    assert rig.wait(lambda: rig.diag and rig.last_values().get('session') == 'measuring', 5.0)
+    assert rig.imu == []
+    assert rig.node.counters['imu_published'] == 0
+    assert rig.last_status().level == DiagnosticStatus.WARN
+    assert rig.last_status().message == 'waiting for the first sample'
+    assert int(rig.last_values()['rejected_no_valid_field']) >= 5
+
+
+def test_waiting_for_the_device_at_start_up_is_warn_not_error(ros_context):
+    node = Mti300DriverNode(context=ros_context, port_factory=_no_port)
+    probe = rclpy.create_node('probe', context=ros_context)
+    diag = []
+    probe.create_subscription(DiagnosticArray, '/diagnostics', diag.append, DIAGNOSTICS_QOS)
+    executor = make_executor('events', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    try:
+        assert wait_for(executor, lambda: len(diag) >= 2, 10.0)
+        status = diag[-1].status[0]
+        assert status.level == DiagnosticStatus.WARN
+        assert status.message.startswith('waiting for the device')
+        assert 'no port in this test' in status.message
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
