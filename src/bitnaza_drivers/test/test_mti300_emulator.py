@@ -154,7 +154,7 @@ def test_standalone_process_prints_the_path(tmp_path):
 
 
 @pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT, signal.SIGHUP,
-                                    signal.SIGQUIT])
+                                    signal.SIGQUIT], ids=lambda s: signal.Signals(s).name)
 def test_standalone_process_ends_cleanly_on_signals(tmp_path, signum):
     link = str(tmp_path / 'mti')
     proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_emulator',

@@ -1,6 +1,9 @@
 """The driver node against the MTi-300 emulator on a real pty, launch-free."""
 import math
 import os
+import signal
+import subprocess
+import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -335,3 +338,45 @@ def test_waiting_for_the_device_at_start_up_is_warn_not_error(ros_context):
         executor.shutdown()
         node.destroy_node()
         probe.destroy_node()
+
+
+def _open_fds(pid):
+    fds = []
+    for fd in os.listdir(f'/proc/{pid}/fd'):
+        try:
+            fds.append(os.readlink(f'/proc/{pid}/fd/{fd}'))
+        except OSError:
+            pass
+    return fds
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM, signal.SIGHUP,
+                                    signal.SIGQUIT], ids=lambda s: signal.Signals(s).name)
+def test_driver_process_ends_cleanly_on_each_signal(ros_domain, signum):
+    emulator = Mti300Emulator().start()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), ROS_DOMAIN_ID=str(ros_domain),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'bitnaza_drivers.mti300_node', '--ros-args',
+         '-p', f'port:={emulator.link_path}', '-p', 'rate_hz:=50'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        tty = os.readlink(emulator.link_path)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not (
+                emulator.rate_hz == 50 and emulator.measuring and proc.poll() is None):
+            time.sleep(0.05)
+        assert emulator.rate_hz == 50 and emulator.measuring, 'the driver never configured'
+        assert tty in _open_fds(proc.pid), 'the driver does not hold the port'
+        time.sleep(0.5)                              # streaming for a while
+        proc.send_signal(signum)
+        code = proc.wait(timeout=20)
+        out = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+        emulator.stop()
+    assert code == 0, out
+    assert 'Traceback' not in out and 'FATAL' not in out, out
+    assert f'closed {emulator.link_path}' in out, out      # destroy_node released the port
