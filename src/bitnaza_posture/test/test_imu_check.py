@@ -118,3 +118,26 @@ def test_every_accepted_sample_is_in_range_and_the_check_never_raises(samples):
                 assert all(abs(a) <= robot.IMU_ACCELERATION_RANGE_M_PER_S2 for a in accel)
         else:
             assert verdict.rule in check.counts and verdict.detail
+
+
+@pytest.mark.parametrize('course', ['parallel', 'rough'])
+def test_no_false_rejection_over_the_mock_courses(course, monkeypatch):
+    """The simulated MTi-300 over the courses (fast path) never trips a rule."""
+    from bitnaza_posture import closed_loop
+    check = ImuPlausibility()
+    verdicts = []
+    original = closed_loop.RobotSimulator.imu_sample
+
+    def checked(sim):
+        reading = original(sim)
+        verdicts.append(check.check(reading.roll_rad, reading.pitch_rad,
+                                    reading.angular_velocity_rad_per_s,
+                                    reading.linear_acceleration_m_per_s2))
+        return reading
+
+    monkeypatch.setattr(closed_loop.RobotSimulator, 'imu_sample', checked)
+    closed_loop.run_posture(course=course, controller='funnel')
+    assert len(verdicts) > 200
+    assert [v for v in verdicts if not v.accepted] == []
+    angles = [v.gravity_angle_rad for v in verdicts if math.isfinite(v.gravity_angle_rad)]
+    assert angles and max(angles) < math.radians(1.0)      # quasi-static samples compared
