@@ -63,7 +63,7 @@ def bench_graph(executor_kind: str, rate_hz: float, duration_s: float,
             nodes.append(FunnelControllerNode(
                 context=context, namespace=contract.leg_namespace(leg),
                 parameter_overrides=[Parameter('leg', value=leg),
-                                     Parameter('watchdog_timeout_s', value=1.0)]))
+                                     Parameter('watchdog_timeout_s', value=0.5)]))
         source = rclpy.create_node('bench_source', context=context)
         probe = rclpy.create_node('bench_probe', context=context)
         nodes += [source, probe]
