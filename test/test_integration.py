@@ -9,7 +9,8 @@ once on the simulated clock (``sim_time``: the mock publishes ``/clock``, every 
 it) with both cores kept busy by two other processes.
 Stated bounds, on the IMU's 20 Hz roll and pitch: standing level within +-0.3 deg; crossing
 the slope courses with the funnel controllers, every angle within +-1.5 deg and each range
-under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The runs are real time, 20-25 s each.
+under 2.0 deg (the paper's hardware: 0.69-1.06 deg). The topic-face crossings run on the
+simulated clock (about real time on an idle machine: 20-25 s each), the wire face on wall time.
 """
 import json
 import os
@@ -50,6 +51,19 @@ def _overrides(**values):
     return [Parameter(k.replace('__', '.'), value=v) for k, v in values.items()]
 
 
+def _source_tree_prefix_path(env):
+    """
+    Return AMENT_PREFIX_PATH without this workspace's install/.
+
+    The code comes from src/, so do the parameter files: config_file then falls back to
+    config/ (a stale install/ would pair new code with old files).
+    """
+    install = os.path.join(TOP, 'install')
+    return os.pathsep.join(
+        [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
+         if p and not os.path.abspath(p).startswith(install)] or [TOP])   # TOP: no index
+
+
 def _bringup_process(domain_id, report_path, **params):
     """Run bringup as its own process, as on the robot; return its posture report."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
@@ -57,12 +71,7 @@ def _bringup_process(domain_id, report_path, **params):
     sources = [os.path.join(TOP, 'src', pkg) for pkg in
                ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers')]
     env['PYTHONPATH'] = os.pathsep.join(sources + [env.get('PYTHONPATH', '')])
-    # The code comes from src/, so do the parameter files: drop this workspace's install/
-    # from the ament index (config_file then falls back to config/).
-    install = os.path.join(TOP, 'install')
-    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
-        [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep)
-         if p and not os.path.abspath(p).startswith(install)] or [TOP])   # TOP: no index
+    env['AMENT_PREFIX_PATH'] = _source_tree_prefix_path(env)
     args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
             os.path.join(TOP, 'config', 'bringup.yaml'), '-p', f'report_json:={report_path}']
     for key, value in params.items():
@@ -84,9 +93,13 @@ def course_runs(tmp_path_factory):
             ('funnel-separated', 'funnel', 'separated', 'mock'),
             ('impedance-parallel', 'impedance', 'parallel', 'mock'),
             ('wire-parallel', 'funnel', 'parallel', 'mock_wire'))):
+        # The topic face runs on the mock's simulated clock: a busy machine slows simulated
+        # time instead of starving the controllers, so the bounds hold under load. The wire
+        # face stays on wall time: the drivers' timeouts are monotonic, as on the robot.
+        sim_time = 'true' if hardware == 'mock' else 'false'
         runs[key] = _bringup_process(20 + domain, str(folder / f'{key}.json'),
                                      controller=controller, course=course, hardware=hardware,
-                                     progress_period_s=0.0, seed=3)
+                                     progress_period_s=0.0, seed=3, sim_time=sim_time)
     return runs
 
 
@@ -136,11 +149,17 @@ def test_funnel_beats_impedance_on_the_angle_range(course_runs):
 
 
 class _Probe:
-    """Records commands, cylinder states and leg 2's funnel state in the session."""
+    """
+    Records commands, cylinder states and leg 2's funnel state in the session.
+
+    Times are the mock's clock (simulated with ``sim_time``) at reception.
+    """
 
     def __init__(self, session):
         self.node = rclpy.create_node('integration_probe', context=session.context)
         session.executor.add_node(self.node)
+        clock = session.node('mock_hardware').get_clock()
+        self.now_s = lambda: clock.now().nanoseconds * 1e-9
         self.commands = {leg: [] for leg in contract.LEG_NUMBERS}
         self.rods = []
         self.funnel_2 = []
@@ -148,15 +167,15 @@ class _Probe:
             self.node.create_subscription(
                 JointState, contract.cylinder_command_topic(leg),
                 lambda msg, leg=leg: self.commands[leg].append(
-                    (session.elapsed_s(), msg.velocity[0])), qos_for(contract.CYLINDER_COMMAND))
+                    (self.now_s(), msg.velocity[0])), qos_for(contract.CYLINDER_COMMAND))
         self.node.create_subscription(
             JointState, contract.LEGS_CYLINDER_STATE.name,
-            lambda msg: self.rods.append((session.elapsed_s(), joint_values(msg, 'position'),
+            lambda msg: self.rods.append((self.now_s(), joint_values(msg, 'position'),
                                           joint_values(msg, 'velocity'))),
             qos_for(contract.LEGS_CYLINDER_STATE))
         self.node.create_subscription(
             Float64MultiArray, contract.funnel_state_topic(2),
-            lambda msg: self.funnel_2.append((session.elapsed_s(), parse_funnel_state(msg))),
+            lambda msg: self.funnel_2.append((self.now_s(), parse_funnel_state(msg))),
             qos_for(contract.FUNNEL_STATE))
 
     def set_parameter(self, session, node_name, name, value):
@@ -167,21 +186,29 @@ class _Probe:
         assert session.spin_for(10.0, until=future.done)
         return future.result().results[0]
 
+    def spin(self, session, seconds):
+        """Spin ``seconds`` of the mock's (simulated) clock; a starved run takes longer."""
+        end_s = self.now_s() + seconds
+        session.spin_for(20.0 * seconds + 30.0, until=lambda: self.now_s() >= end_s)
 
-def test_standing_tuning_and_a_dying_force_sensor(ros_domain):
+
+def test_standing_tuning_and_a_dying_force_sensor(ros_domain, monkeypatch):
     """
     Level standing, a live ``ros2 param set``, then a force sensor dies.
 
-    One session on flat ground (the robot stands still for the whole test).
+    One session on flat ground (the robot stands still for the whole test), on the mock's
+    simulated clock: every time window below is simulated time.
     """
+    monkeypatch.setenv('AMENT_PREFIX_PATH', _source_tree_prefix_path(os.environ))
     context = _context(ros_domain)
     session = BringupSession(context, _overrides(course='flat', speed_m_per_s=0.0,
-                                                 duration_s=60.0, progress_period_s=0.0))
+                                                 duration_s=60.0, progress_period_s=0.0,
+                                                 sim_time=True))
     try:
         probe = _Probe(session)
         bringup = session.bringup
         assert session.spin_for(20.0, until=lambda: bringup.enabled), 'legs never enabled'
-        session.spin_for(4.0)
+        probe.spin(session, 4.0)
         # 1. The robot stands level.
         s = session.summary()
         assert s['imu_samples'] >= 40
@@ -193,10 +220,10 @@ def test_standing_tuning_and_a_dying_force_sensor(ros_domain):
         # 2. `ros2 param set /leg_2/funnel_controller funnel.xi 350` takes effect next tick.
         result = probe.set_parameter(session, '/leg_2/funnel_controller', 'funnel.xi', 350.0)
         assert result.successful, result.reason
-        changed_at = session.elapsed_s()
+        changed_at = probe.now_s()
         result = probe.set_parameter(session, '/leg_2/funnel_controller', 'funnel.xi', -5.0)
         assert not result.successful and 'funnel.xi' in result.reason
-        session.spin_for(2.0)
+        probe.spin(session, 2.0)
         after = [rec for t, rec in probe.funnel_2 if t > changed_at + 0.05]
         assert len(after) > 200, 'leg 2 funnel state not streaming'
         assert min(rec['funnel_n'] for rec in after) >= 350.0 - 1e-6
@@ -205,8 +232,8 @@ def test_standing_tuning_and_a_dying_force_sensor(ros_domain):
         #    nothing moves after it.
         result = probe.set_parameter(session, '/mock_hardware', 'fault.force_silent_leg', 3)
         assert result.successful, result.reason
-        died_at = session.elapsed_s()
-        session.spin_for(3.0)
+        died_at = probe.now_s()
+        probe.spin(session, 3.0)
         watchdog_s = 0.1 + 0.05        # command/force timeouts of config/*.yaml
         late = [c for c in probe.commands[3] if c[0] > died_at + watchdog_s + 0.1]
         assert late and all(v == 0.0 for _, v in late), late[:5]
