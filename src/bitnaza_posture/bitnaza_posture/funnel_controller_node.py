@@ -48,7 +48,7 @@ STAMP_TOLERANCE_RANGE_S = (0.001, 0.5)
 DEFAULT_FORCE_DESIRED_RANGE_N = (100.0, 3000.0)
 
 # Stop rules whose cause is a stream not started yet: WARN, not ERROR (startup is quiet).
-WAITING_RULES = ('waiting_force', 'waiting_desired')
+WAITING_RULES = ('waiting_force', 'waiting_desired', 'waiting_clock')
 # Counted input rules (diagnostics key rejected.<rule>).
 INPUT_RULES = ('force_invalid', 'force_range', 'stamp_future', 'stamp_old',
                'stamp_backwards', 'desired_range', 'desired_invalid', 'desired_stamp_future',
@@ -239,6 +239,10 @@ class FunnelControllerNode(Node):
         """Return the node clock's time [s] (the /clock time with use_sim_time)."""
         return self._clock.now().nanoseconds * 1e-9
 
+    def _waiting_for_clock(self, now_s: float) -> bool:
+        """Return whether use_sim_time is on and no /clock message has arrived yet."""
+        return now_s == 0.0 and self._clock.ros_time_is_active
+
     def _own_force(self, msg: JointState) -> float:
         """Return this leg's force of a /legs/force message; raise ContractError if bad."""
         names = msg.name
@@ -287,6 +291,8 @@ class FunnelControllerNode(Node):
                                  f'limits [{low:g}, {high:g}] N')
             return
         now_s = self._now_s()
+        if self._waiting_for_clock(now_s):
+            return          # no time to judge the stamp by yet; the planner sends again
         ahead_s = seconds_from_time(msg.header.stamp) - now_s
         if ahead_s > self._stamp_tolerance_s:
             self._reject_desired('desired_stamp_future', f'stamp {ahead_s:.3f} s in the future '
@@ -319,6 +325,9 @@ class FunnelControllerNode(Node):
         if not sensor_low <= force_n <= sensor_high:
             self._stop('force_range', f'force {force_n:.6g} N of {self._leg_name} is outside '
                        f'the sensor rated range [{sensor_low:g}, {sensor_high:g}] N', stamp)
+            return
+        if self._waiting_for_clock(now_s):
+            self._stop('waiting_clock', 'use_sim_time: waiting for the first /clock', stamp)
             return
         stamp_s = seconds_from_time(stamp)
         age_s = now_s - stamp_s

@@ -198,6 +198,8 @@ class ImpedanceControllerNode(Node):
                                   throttle_duration_sec=1.0)
 
     def _stamp_rule(self, stamp, now: float) -> Optional[Tuple[str, str]]:
+        if now == 0.0 and self.get_clock().ros_time_is_active:
+            return 'waiting', 'use_sim_time: waiting for the first /clock'
         ahead = messages.seconds_from_time(stamp) - now
         tolerance = self.params.values['stamp_tolerance_s']
         timeout = self.params.values['watchdog_timeout_s']
@@ -228,6 +230,8 @@ class ImpedanceControllerNode(Node):
             return
         now = self._now_s()
         rule = self._stamp_rule(msg.header.stamp, now)
+        if rule is not None and rule[0] == 'waiting':
+            return          # no time to judge the stamp by yet; the planner sends again
         if rule is not None:
             self._reject('desired_stamp', f'desired force {rule[1]}')
             return

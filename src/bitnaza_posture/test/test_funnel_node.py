@@ -467,6 +467,13 @@ def test_use_sim_time_judges_stamps_and_ages_on_the_clock_topic(ros_context):
         def sim(seconds):      # stamps unlike the watchdog's zero commands (stamped now)
             return rclpy.time.Time(seconds=seconds).to_msg()
 
+        # Before the first /clock: nothing to judge a stamp by, a WARN and zero, no ERROR.
+        assert _velocity(h.send_force(800.0, stamp=sim(50.0))) == 0.0
+        assert 'waiting for the first /clock' in h.node.stop_reason
+        assert wait_for(h.executor, lambda: h.statuses() and 'clock' in h.statuses()[-1].message,
+                        5.0)
+        assert all(s.level == DiagnosticStatus.WARN for s in h.statuses())
+        assert h.node.stops == 0
         set_clock(100.0)
         h.send_desired(900.0)                                 # stamped 100 s (sim)
         v = _velocity(h.send_force(800.0, stamp=sim(99.99)))  # 10 ms old on the sim clock

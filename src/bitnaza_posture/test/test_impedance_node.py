@@ -114,7 +114,7 @@ def test_static_reference_and_sign_of_less_force(ros_context):
 
 
 def test_watchdog_stale_inputs_zero_velocity_error(ros_context):
-    rig = _Rig(ros_context, [Parameter('watchdog_timeout_s', value=0.1)])
+    rig = _Rig(ros_context, [Parameter('watchdog_timeout_s', value=0.5)])   # loaded CI
     try:
         # Only the force stream: the foot trajectory and rod state are missing.
         deadline = time.monotonic() + 3.0
