@@ -20,6 +20,7 @@ from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_command, parse_imu, parse_leg_forces,
                                       seconds_from_time)
 from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.param_fuzz import fuzz_parameters
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for, wait_for_matched
 
@@ -482,3 +483,78 @@ def test_force_outside_the_rated_range_stops_every_leg(harness):
     held = h.extension()
     h.spin(0.2, velocity_m_per_s=0.01)
     assert h.extension() == pytest.approx(held, abs=1e-4)
+
+
+# -- parameter fuzz through the real services --------------------------------------------------
+def _finite(values):
+    return all(math.isfinite(v) for v in values)
+
+
+@pytest.mark.parametrize('sim_time,seed', [(False, 1), (True, 2)])
+def test_parameter_fuzz_survives_answers_and_publishes_only_finite_values(
+        ros_context, sim_time, seed):
+    """
+    Random sets of every parameter through ``/mock_hardware/set_parameters``.
+
+    Tiny, huge, boundary, out-of-range, non-finite and wrongly typed values; between the
+    cases the legs are kept enabled and commanded. The node must survive and answer, keep
+    ticking, and publish finite values only (NaN effort only for a leg that was made silent),
+    rods inside the stroke and no faster than the cylinders' top speed.
+    """
+    h = Harness(ros_context, overrides=[('sim_time', sim_time), ('course', 'rough')])
+    try:
+        node = h.node
+        silent_legs = set()
+        direction = [1.0]
+
+        def check():
+            v = node.params.values
+            if v['fault.force_silent_leg']:
+                silent_legs.add(int(v['fault.force_silent_leg']))
+            for msg in h.got['force']:
+                for leg, effort in zip(contract.LEG_NUMBERS, msg.effort):
+                    if not math.isfinite(effort) and leg not in silent_legs:
+                        return f'leg_{leg} force {effort} (never silent)'
+            for msg in h.got['state']:
+                if not (_finite(msg.position) and _finite(msg.velocity)):
+                    return f'non-finite cylinder state {list(msg.position)}'
+                if not all(-1e-9 <= p <= 0.160 + 1e-9 for p in msg.position):
+                    return f'rod outside the stroke: {list(msg.position)}'
+                if not all(abs(x) <= 0.3 + 1e-9 for x in msg.velocity):
+                    return f'rod faster than the top speed: {list(msg.velocity)}'
+            for msg in h.got['imu']:
+                values = [msg.orientation.x, msg.orientation.y, msg.orientation.z,
+                          msg.orientation.w, msg.angular_velocity.x, msg.angular_velocity.y,
+                          msg.angular_velocity.z, msg.linear_acceleration.x,
+                          msg.linear_acceleration.y, msg.linear_acceleration.z]
+                if not _finite(values):
+                    return f'non-finite IMU sample {values}'
+            for msg in h.got['foot']:
+                if not (_finite(msg.position) and _finite(msg.velocity)):
+                    return 'non-finite foot trajectory'
+            for key in ('force', 'state', 'imu', 'foot', 'rpy', 'diag'):
+                h.got[key].clear()      # checked: keep the probe's buffers small
+            sim = node.simulator
+            if not _finite([sim.roll_rad, sim.pitch_rad, sim.heave_m, sim.x_m]):
+                return 'non-finite simulator state'
+            # Keep the legs moving: command, and re-enable after a stop (refusals are fine).
+            if node.stats['ticks'] % 200 < 8:
+                direction[0] = -direction[0]
+            stamp = node.get_clock().now().to_msg()
+            for leg, pub in zip(contract.LEG_NUMBERS, h.command_pubs):
+                pub.publish(build_cylinder_command(stamp, leg, 0.2 * direction[0]))
+            if not node.supervisor.enabled:
+                h.enable.call_async(SetBool.Request(data=True))
+            return None
+
+        ticks_before = node.stats['ticks']
+        report = fuzz_parameters(h.executor, node, cases=150, seed=seed, check=check)
+        assert report.exceptions == [], report.exceptions[:3]
+        assert report.failures == [], report.failures[:5]
+        assert report.unanswered == 0
+        assert report.accepted > 10 and report.rejected > 10, str(report)
+        assert node.stats['ticks'] > ticks_before + 100          # it kept ticking
+        h.spin(0.2)
+        assert h.got['force'], 'no force samples after the fuzz'
+    finally:
+        h.close()
