@@ -133,6 +133,9 @@ class Mti300DriverNode(Node):
         p.add_check(lambda v: 'reconnect_backoff_min_s must not exceed reconnect_backoff_max_s'
                     if v['reconnect_backoff_min_s'] > v['reconnect_backoff_max_s'] else None)
         p.add_check(self._link_check)
+        p.add_check(lambda v: None if _valid_frame_id(v['frame_id']) else
+                    f'frame_id = {v["frame_id"]!r} must be a non-empty name without a '
+                    'leading slash or spaces (REP-103)')
         p.finish()
         v = p.values
         self._plausibility = ImuPlausibility(PlausibilityLimits(
@@ -499,6 +502,11 @@ class Mti300DriverNode(Node):
             else:
                 self.get_logger().info(f'closed {self.params.values["port"]}')
         super().destroy_node()
+
+
+def _valid_frame_id(frame_id: str) -> bool:
+    return bool(frame_id) and not frame_id.startswith('/') and not any(
+        c.isspace() for c in frame_id)
 
 
 def main(args=None) -> int:

@@ -19,6 +19,7 @@ from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.mti300_node import Mti300DriverNode
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
 from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.param_fuzz import fuzz_parameters
 from bitnaza_msgs_py.qos import DIAGNOSTICS_QOS, SENSOR_QOS
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
@@ -188,6 +189,13 @@ def test_rate_parameter_validation_and_live_change(rig_factory):
     (result,) = rig.node.set_parameters([Parameter('rate_hz', value=50)])
     assert result.successful
     assert rig.wait(lambda: rig.emulator.rate_hz == 50 and rig.node.session == 'measuring')
+    for frame_id in ('', '/imu_link', 'imu link'):
+        (result,) = rig.node.set_parameters([Parameter('frame_id', value=frame_id)])
+        assert not result.successful and 'frame_id' in result.reason
+    for name in ('plausibility.spike_acceleration_m_per_s2', 'plausibility.history'):
+        value = 1000.0 if name.endswith('s2') else 15
+        (result,) = rig.node.set_parameters([Parameter(name, value=value)])
+        assert not result.successful               # read-only: cannot be loosened live
     start = len(rig.imu)
     t0 = time.monotonic()
     rig.spin_for(1.0)
@@ -380,3 +388,40 @@ def test_driver_process_ends_cleanly_on_each_signal(ros_domain, signum):
     assert code == 0, out
     assert 'Traceback' not in out and 'FATAL' not in out, out
     assert f'closed {emulator.link_path}' in out, out      # destroy_node released the port
+
+
+def test_random_parameter_sets_never_crash_or_publish_bad_values(rig_factory):
+    rig = rig_factory(rate_hz=50)
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+
+    def check():
+        for _, msg in rig.imu:
+            values = (msg.linear_acceleration.x, msg.linear_acceleration.y,
+                      msg.linear_acceleration.z, msg.angular_velocity.x,
+                      msg.angular_velocity.y, msg.angular_velocity.z,
+                      *msg.orientation_covariance, *msg.angular_velocity_covariance,
+                      *msg.linear_acceleration_covariance)
+            if not all(math.isfinite(v) for v in values):
+                return f'non-finite value published: {values}'
+            if max(abs(v) for v in values[:3]) > IMU_ACCELERATION_RANGE_M_PER_S2 \
+                    or max(abs(v) for v in values[3:6]) > IMU_ANGULAR_RATE_RANGE_RAD_PER_S:
+                return f'value out of range published: {values[:6]}'
+        rig.imu.clear()
+        return None
+    report = fuzz_parameters(rig.executor, rig.node, cases=200, seed=3, check=check)
+    assert report.exceptions == [], report.exceptions
+    assert report.failures == [], report.failures
+    assert report.unanswered == 0
+    assert report.accepted > 20 and report.rejected > 20, str(report)
+    # Every safety limit stayed where it was (read-only), and the node still streams.
+    for name, value in (('plausibility.spike_acceleration_m_per_s2', 15.0),
+                        ('plausibility.history', 3), ('poll_period_s', 0.01)):
+        assert rig.node.get_parameter(name).value == value
+    rig.node.set_parameters([Parameter('read_timeout_s', value=0.5),
+                             Parameter('reconnect_backoff_min_s', value=0.1),
+                             Parameter('reconnect_backoff_max_s', value=0.5)])
+    (result,) = rig.node.set_parameters([Parameter('rate_hz', value=50)])
+    assert result.successful
+    rig.imu.clear()
+    assert rig.wait(lambda: len(rig.imu) >= 10, 15.0), 'the driver stopped streaming'
+    assert check() is None
