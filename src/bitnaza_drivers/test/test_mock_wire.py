@@ -9,13 +9,15 @@ import pytest
 import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool
 
-from bitnaza_drivers.mock_wire import build_mock_wire_graph, MockWireNode
+from bitnaza_drivers.mock_wire import build_mock_wire_graph, EMULATOR_LOG_LENGTH, MockWireNode
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_imu, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.param_fuzz import fuzz_parameters
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for, wait_for_matched
 
@@ -28,9 +30,10 @@ EMULATOR_THREADS = ('mti300_emulator', 'leg-can-emulator', 'can-rx-')
 class WireHarness:
     """The wire graph, a probe node publishing commands, one executor."""
 
-    def __init__(self, context):
+    def __init__(self, context, overrides=()):
         self.nodes = build_mock_wire_graph(
-            context=context, mock_overrides=[Parameter('course', value='flat')])
+            context=context, mock_overrides=[Parameter('course', value='flat'),
+                                             *[Parameter(k, value=v) for k, v in overrides]])
         self.mock = self.nodes[0]
         assert isinstance(self.mock, MockWireNode)
         self.tmpdir = os.path.dirname(self.mock.imu_port)
@@ -60,7 +63,7 @@ class WireHarness:
         next_command = 0.0
         while time.monotonic() < deadline:
             if self.velocities is not None and time.monotonic() >= next_command:
-                stamp = self.probe.get_clock().now().to_msg()
+                stamp = self.mock.get_clock().now().to_msg()    # simulated with sim_time
                 for leg, pub, v in zip(contract.LEG_NUMBERS, self.command_pubs,
                                        self.velocities):
                     pub.publish(build_cylinder_command(stamp, leg, v))
@@ -168,3 +171,67 @@ def test_silent_force_sensor_set_through_the_parameter_service_stops_every_leg(w
     h.spin(0.3)
     assert h.extension() == pytest.approx(held, abs=2e-4)
     assert not h.call(h.enable, SetBool.Request(data=True)).success
+
+
+def _ns(stamp):
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def test_sim_time_wire_face_publishes_clock_and_the_drivers_stamp_on_it(ros_context):
+    h = WireHarness(ros_context, overrides=[('sim_time', True)])
+    try:
+        mock = h.mock
+        assert mock.sim_clock is not None
+        for node in h.nodes:
+            assert node.get_parameter('use_sim_time').value is True, node.get_name()
+        clock = []
+        h.probe.create_subscription(ClockMsg, '/clock', clock.append, 10)
+        assert wait_for(h.executor, lambda: h.force and clock and np.isfinite(
+            parse_leg_forces(h.force[-1])).all(), 15.0), 'drivers publish nothing'
+        h.velocities = [0.02] * 6
+        assert h.call(h.enable, SetBool.Request(data=True)).success
+        h.force.clear()
+        ticks0, sim0 = mock.stats['ticks'], mock.simulator.time_s
+        h.spin(1.5)
+        ticks = mock.stats['ticks'] - ticks0
+        # One fixed 4 ms step per tick; the drivers' stamps are the simulated clock.
+        assert mock.simulator.time_s - sim0 == pytest.approx(ticks * 0.004, abs=1e-9)
+        assert len(h.force) > 100
+        stamps = [_ns(m.header.stamp) for m in h.force]
+        assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+        assert abs(stamps[-1] - mock.sim_clock.now_ns) < 200_000_000
+        assert (h.extension() > 0.080 + 0.01).all()           # the drives moved the rods
+        # The emulators' test logs stay bounded (1.5 s is ~2000 RPDOs).
+        assert len(mock.can_emulator.received) <= EMULATOR_LOG_LENGTH
+        assert len(mock.imu_emulator.received) <= EMULATOR_LOG_LENGTH
+    finally:
+        h.close()
+
+
+def test_parameter_fuzz_of_the_wire_face(wire):
+    """Random sets of the mock's parameters: it survives, answers, keeps ticking; the
+    drives never get a target beyond the cylinders' top speed."""
+    h = wire
+    mock = h.mock
+    assert wait_for(h.executor, lambda: h.force, 15.0)
+    h.velocities = [0.02] * 6
+
+    def check():
+        sim = mock.simulator
+        if not all(math.isfinite(x) for x in (sim.roll_rad, sim.pitch_rad, sim.heave_m)):
+            return 'non-finite simulator state'
+        targets = h.targets()
+        if not (np.isfinite(targets).all() and np.abs(targets).max() <= 0.3 + 1e-9):
+            return f'drive targets {targets.tolist()}'
+        h.force.clear()
+        h.imu.clear()
+        h.spin(0.005)
+        return None
+
+    ticks_before = mock.stats['ticks']
+    report = fuzz_parameters(h.executor, mock, cases=60, seed=3, check=check)
+    assert report.exceptions == [], report.exceptions[:3]
+    assert report.failures == [], report.failures[:5]
+    assert report.unanswered == 0
+    assert report.accepted > 5 and report.rejected > 5, str(report)
+    assert mock.stats['ticks'] > ticks_before + 50
