@@ -194,9 +194,6 @@ class LegCanDriverNode(Node):
         if consumer < 2.0 * period:
             return (f'heartbeat_consumer_time_s = {consumer} s must be at least twice the '
                     f'master heartbeat period ({period} s)')
-        if consumer > MAX_TIMEOUT_S:
-            return (f'the consumer time of the drives {consumer} s exceeds {MAX_TIMEOUT_S} s '
-                    f'(lower master_heartbeat_period_s or set heartbeat_consumer_time_s)')
         if 2.0 * float(v['drive_heartbeat_period_s']) >= float(v['heartbeat_timeout_s']):
             return 'drive_heartbeat_period_s must be < heartbeat_timeout_s / 2'
         return None

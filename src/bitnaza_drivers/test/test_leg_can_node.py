@@ -6,8 +6,12 @@ import time
 import can
 import pytest
 import rclpy
+import rclpy.duration
+import rclpy.time
 import yaml
 from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import DescribeParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
@@ -15,7 +19,7 @@ from std_srvs.srv import SetBool, Trigger
 from bitnaza_drivers import cia402
 from bitnaza_drivers.can_emulator import LegCanEmulator, SlcanPtyBus
 from bitnaza_drivers.leg_can_node import LegCanDriverNode
-from bitnaza_msgs_py import contract
+from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
@@ -29,24 +33,28 @@ FORCES = [650.0 + 10.0 * leg for leg in LEGS]
 class Harness:
     """Emulator + driver node + a probe node that commands and listens."""
 
-    def __init__(self, context, slcan=False):
+    def __init__(self, context, slcan=False, overrides=(), emulator_kwargs=None, refuse=None):
         if slcan:
             self.ebus = SlcanPtyBus()
             self.mbus = can.Bus(interface='slcan', channel=self.ebus.slave_name,
                                 sleep_after_open=0)
         else:
             channel = unique_channel()
+            self.ebus_channel = channel
             self.ebus = can.Bus(interface='virtual', channel=channel,
                                 receive_own_messages=False)
             self.mbus = can.Bus(interface='virtual', channel=channel,
                                 receive_own_messages=False)
-        self.emu = LegCanEmulator(self.ebus)
+        self.emu = LegCanEmulator(self.ebus, **(emulator_kwargs or {}))
         for leg, force in zip(LEGS, FORCES):
             self.emu.set_force(leg, force)
+        if refuse is not None:
+            self.emu.refuse_sdo(*refuse)
         self.emu.start()
         self.node = LegCanDriverNode(self.mbus, context=context, parameter_overrides=[
             Parameter('command_timeout_s', value=0.2), Parameter('force_timeout_s', value=0.1),
-            Parameter('diagnostics_period_s', value=0.2)])
+            Parameter('diagnostics_period_s', value=0.2)] + [
+                Parameter(name, value=value) for name, value in overrides])
         self.probe = rclpy.create_node('probe', context=context)
         self.executor = make_executor('single', context=context)
         self.executor.add_node(self.node)
@@ -54,6 +62,7 @@ class Harness:
         self.forces = None
         self.state = None
         self.velocity = 0.0
+        self.stamp_offset_s = 0.0
         self.commanding = True
         self.probe.create_subscription(JointState, contract.LEGS_FORCE.name,
                                        lambda m: setattr(self, 'forces', m),
@@ -73,7 +82,11 @@ class Harness:
 
     def _command(self):
         if self.commanding:
-            stamp = self.probe.get_clock().now().to_msg()
+            if self.stamp_offset_s == -math.inf:
+                stamp = rclpy.time.Time().to_msg()
+            else:
+                stamp = (self.probe.get_clock().now()
+                         + rclpy.duration.Duration(seconds=self.stamp_offset_s)).to_msg()
             for leg, pub in self.pubs.items():
                 pub.publish(build_cylinder_command(stamp, leg, self.velocity))
 
@@ -225,3 +238,283 @@ def test_parameter_file_keys_are_declared(ros_context, config_dir, no_leaked_bus
     finally:
         node.destroy_node()
         bus.shutdown()
+
+
+# -- command stamps (issue 7, item 6) -------------------------------------------------------
+@pytest.mark.parametrize('offset_s, rule', [(1000.0, 'stamp_future'), (-1000.0, 'stamp_old'),
+                                            (-math.inf, 'stamp_old'), (0.5, 'stamp_future')],
+                         ids=['plus_1000_s', 'minus_1000_s', 'zero_stamp', 'plus_0_5_s'])
+def test_commands_with_implausible_stamps_are_rejected_and_counted(harness, offset_s, rule):
+    h = harness
+    h.enable()
+    h.velocity = 0.02
+    assert wait_for(h.executor, lambda: all(
+        h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+    h.stamp_offset_s = offset_s
+    # Every such command is refused: the legs stop on the stale-command rule.
+    assert wait_for(h.executor, h.targets_zero, 3.0)
+    assert any('command stale' in r for r in h.node.last_result.decision.reasons)
+    counts = h.node.intake.rejected
+    assert all(counts[leg].get(rule, 0) > 3 for leg in LEGS), counts
+    assert h.node.stats['bad_commands'] >= 6 * 3
+    values = {kv.key: kv.value for kv in h.node.diagnostics()[0].values}
+    assert f'leg_3 {rule}' in values['rejected_commands']
+    assert not h.call(h.enable_client, SetBool.Request(data=True)).success or \
+        wait_for(h.executor, h.targets_zero, 1.0)
+    # Fresh stamps drive the legs again once enabled.
+    h.stamp_offset_s = 0.0
+    h.enable()
+    assert wait_for(h.executor, lambda: all(
+        h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+
+
+def test_rejected_commands_are_logged_per_leg():
+    from bitnaza_drivers.leg_services import CommandIntake
+
+    class Logger:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    class FakeNode:
+        logger = Logger()
+
+        def get_logger(self):
+            return self.logger
+
+    node = FakeNode()
+    intake = CommandIntake(node)
+    for i in range(100):                        # leg_1 floods, leg_2 once: both are logged
+        intake.reject(1, 'stamp_old', 'old', i * 0.001)
+    intake.reject(2, 'stamp_future', 'ahead', 0.1)
+    intake.reject(1, 'stamp_old', 'old', 1.05)
+    assert [line.split(':')[0] for line in node.logger.lines] == ['leg_1', 'leg_2', 'leg_1']
+    assert node.logger.lines[2].endswith('(100 rejected since the last report)')
+    assert intake.total() == 102 and intake.rejected[1] == {'stamp_old': 101}
+
+
+# -- the drives guard themselves: refused configuration ------------------------------------
+def test_drive_refusing_its_guards_cannot_be_enabled_reason_everywhere(ros_context,
+                                                                       no_leaked_buses):  # noqa
+    h = Harness(ros_context, refuse=(4, cia402.OD_CONSUMER_HEARTBEAT, 1))
+    try:
+        diags = []
+        h.probe.create_subscription(DiagnosticArray, contract.DIAGNOSTICS.name, diags.append,
+                                    qos_for(contract.DIAGNOSTICS))
+        assert wait_for(h.executor, lambda: h.node.master.drives[4].config.error is not None
+                        and h.forces is not None and all(
+                            h.node.master.drives[leg].configured for leg in LEGS if leg != 4),
+                        10.0)
+        response = h.call(h.enable_client, SetBool.Request(data=True))
+        assert not response.success
+        assert 'leg_4: 0x1016:1 (heartbeat consumer): write refused (SDO abort 0x08000020' \
+            in response.message, response.message
+        assert 'leg_1' not in response.message
+
+        def leg_4_error():
+            for array in diags:
+                for status in array.status:
+                    if status.name == 'leg_can_driver: leg_4' and status.level == b'\x02' \
+                            and status.message.startswith('guards not configured: 0x1016:1'):
+                        return True
+            return False
+        assert wait_for(h.executor, leg_4_error, 5.0), [
+            (st.name, st.level, st.message) for a in diags[-1:] for st in a.status]
+        assert h.targets_zero()
+        assert all(h.emu.drive_state(leg) != cia402.State.OPERATION_ENABLED for leg in LEGS)
+    finally:
+        h.close()
+
+
+def test_drives_configured_with_the_parameters(ros_context, no_leaked_buses):  # noqa: F811
+    h = Harness(ros_context, overrides=[
+        ('heartbeat_consumer_time_s', 0.2), ('abort_connection_option', 1),
+        ('drive_heartbeat_period_s', 0.05), ('master_node_id', 100)], emulator_kwargs={
+            'master_node_id': 100})
+    try:
+        h.enable()
+        for leg in LEGS:
+            assert h.emu.od_value(leg, 0x1016, 1) == (100 << 16) | 200
+            assert h.emu.od_value(leg, 0x6007) == 1
+            assert h.emu.od_value(leg, 0x1017) == 50
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize('overrides, reason', [
+    ([('heartbeat_consumer_time_s', 0.05)], 'at least twice the master heartbeat period'),
+    ([('master_heartbeat_period_s', 0.15), ('heartbeat_consumer_time_s', 0.2)],
+     'at least twice'),
+    ([('drive_heartbeat_period_s', 0.25)], 'drive_heartbeat_period_s must be < '),
+])
+def test_inconsistent_heartbeats_refused_at_start_up(ros_context, overrides, reason,
+                                                     no_leaked_buses):  # noqa: F811
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    try:
+        with pytest.raises(ValueError, match=reason):
+            LegCanDriverNode(bus, context=ros_context, parameter_overrides=[
+                Parameter(n, value=v) for n, v in overrides])
+    finally:
+        bus.shutdown()
+
+
+def test_bad_extra_sdo_write_refused_at_start_up(ros_context, no_leaked_buses):  # noqa: F811
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    try:
+        with pytest.raises(ValueError, match='drive_sdo_writes: .*needs index,subindex'):
+            LegCanDriverNode(bus, context=ros_context, parameter_overrides=[
+                Parameter('drive_sdo_writes', Parameter.Type.STRING_ARRAY, ['0x2010,0,2'])])
+    finally:
+        bus.shutdown()
+
+
+# -- safety limits cannot be loosened while running (issue 7, item 10) ---------------------
+LIMITS = {'command_timeout_s': 10.0, 'force_timeout_s': 10.0, 'max_velocity_m_per_s': 1.0,
+          'quick_stop_delay_s': 1.0, 'heartbeat_timeout_s': 5.0,
+          'heartbeat_consumer_time_s': 0.4, 'abort_connection_option': 1,
+          'force_max_n': 20000.0, 'force_stuck_time_s': 5.0,
+          'command_stamp_tolerance_s': 0.5, 'cycle_thread_priority': 50}
+
+
+def test_safety_limits_are_read_only_and_bounded(harness):
+    h = harness
+    for name, value in LIMITS.items():
+        result = h.node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful, name
+        assert 'read-only' in result.reason or 'read only' in result.reason, result.reason
+    assert h.node.supervisor.config.command_timeout_s == 0.2
+    assert h.node.supervisor.config.max_velocity_m_per_s == 0.3
+    client = h.probe.create_client(DescribeParameters, '/leg_can_driver/describe_parameters')
+    response = h.call(client, DescribeParameters.Request(names=sorted(LIMITS)))
+    for d in response.descriptors:
+        assert d.read_only, d.name
+        assert 'read-only after start-up' in d.description, (d.name, d.description)
+    by_name = {d.name: d for d in response.descriptors}
+    assert by_name['max_velocity_m_per_s'].floating_point_range[0].to_value == \
+        robot.CYLINDER_TOP_SPEED_M_PER_S
+    assert 'top speed' in by_name['max_velocity_m_per_s'].description
+    for name in ('command_timeout_s', 'force_timeout_s', 'quick_stop_delay_s',
+                 'heartbeat_timeout_s', 'heartbeat_consumer_time_s'):
+        assert by_name[name].floating_point_range[0].to_value <= 0.5, name
+
+
+@pytest.mark.parametrize('name, value', [('max_velocity_m_per_s', 0.31),
+                                         ('command_timeout_s', 0.51),
+                                         ('force_timeout_s', 10.0),
+                                         ('quick_stop_delay_s', 0.6),
+                                         ('force_min_n', -20000.0)])
+def test_start_up_values_beyond_hard_limits_refused(ros_context, name, value,
+                                                    no_leaked_buses):  # noqa: F811
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    try:
+        with pytest.raises(Exception, match=name):
+            LegCanDriverNode(bus, context=ros_context,
+                             parameter_overrides=[Parameter(name, value=value)])
+    finally:
+        bus.shutdown()
+
+
+@pytest.mark.parametrize('config', ['leg_can_driver.yaml', 'mock_hardware.yaml'])
+def test_config_file_values_are_valid(ros_context, config_dir, config,
+                                      no_leaked_buses):  # noqa: F811
+    """Every shipped value of the stop rules is within the new bounds (node starts)."""
+    from bitnaza_drivers.leg_services import SAFETY_KEYS
+    section = yaml.safe_load(open(os.path.join(config_dir, config)))
+    params = next(iter(section.values()))['ros__parameters']
+    keys = [k for k in params if k in SAFETY_KEYS or k in (
+        'heartbeat_timeout_s', 'master_heartbeat_period_s', 'heartbeat_consumer_time_s',
+        'abort_connection_option', 'drive_heartbeat_period_s', 'command_stamp_tolerance_s',
+        'cycle_thread_priority', 'sdo_timeout_s', 'sdo_retries', 'cycle_rate_hz')]
+    assert 'max_velocity_m_per_s' in keys and 'command_timeout_s' in keys
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    node = LegCanDriverNode(bus, context=ros_context, parameter_overrides=[
+        Parameter(k, value=params[k]) for k in keys])
+    try:
+        for k in keys:
+            assert node.get_parameter(k).value == params[k], k
+    finally:
+        node.destroy_node()
+        bus.shutdown()
+
+
+# -- real-time priority ---------------------------------------------------------------------
+@pytest.mark.parametrize('permitted', [True, False])
+def test_cycle_thread_priority(ros_context, monkeypatch, permitted,
+                               no_leaked_buses):  # noqa: F811
+    import threading
+    calls = []
+
+    def fake_setscheduler(pid, policy, param):
+        calls.append((pid, policy, param.sched_priority, threading.get_ident()))
+        if not permitted:
+            raise PermissionError(1, 'Operation not permitted')
+    monkeypatch.setattr(os, 'sched_setscheduler', fake_setscheduler)
+    h = Harness(ros_context, overrides=[('cycle_thread_priority', 80)])
+    try:
+        assert wait_for(h.executor, lambda: h.node.priority_applied is not None, 5.0)
+        assert calls == [(0, os.SCHED_FIFO, 80, threading.get_ident())]  # the cycle's thread
+        assert h.node.priority_applied is permitted
+        values = {kv.key: kv.value for kv in h.node.diagnostics()[0].values}
+        assert values['priority_applied'] == str(permitted)
+        h.enable()                                  # the driver works either way
+    finally:
+        h.close()
+
+
+# -- CAN plausibility on /diagnostics ---------------------------------------------------------
+def test_dropped_frames_counted_on_diagnostics(harness):
+    h = harness
+    h.enable()
+    injector = can.Bus(interface='virtual', channel=h.ebus_channel, receive_own_messages=False)
+    try:
+        for _ in range(3):
+            injector.send(can.Message(arbitration_id=0x183, is_extended_id=True, data=bytes(8)))
+            injector.send(can.Message(arbitration_id=0x193, is_remote_frame=True, dlc=6,
+                                      is_extended_id=False))
+        assert wait_for(h.executor, lambda: h.node.master.links[0].stats.remote_frames == 3,
+                        3.0)
+        values = {kv.key: kv.value for kv in h.node.diagnostics()[-1].values}
+        assert (values['extended_frames'], values['remote_frames']) == ('3', '3')
+        assert h.node.last_result.decision.enabled
+    finally:
+        injector.shutdown()
+
+
+# -- parameter fuzz through the real services (issue 7, item 9) ----------------------------
+def test_parameter_fuzz_node_survives_and_never_commands_out_of_range(harness):
+    from bitnaza_msgs_py.param_fuzz import fuzz_parameters
+    h = harness
+    h.enable()
+    h.velocity = 0.35                      # above the top speed: the clamp must hold
+    limit = int(robot.CYLINDER_TOP_SPEED_M_PER_S * 1e6)
+    applied = []
+
+    def check():
+        rpdos = [h.emu.last_rpdo(leg)[1] for leg in LEGS]
+        applied.extend(rpdos)
+        bad = [t for t in rpdos if abs(t) > limit]
+        if bad:
+            return f'targets {bad} counts > {limit}'
+        result = h.node.last_result
+        if not all(math.isfinite(v) and abs(v) <= robot.CYLINDER_TOP_SPEED_M_PER_S
+                   for v in result.decision.velocities_m_per_s):
+            return f'decision {result.decision.velocities_m_per_s}'
+        return None
+
+    cycles = h.node.stats['cycles']
+    report = fuzz_parameters(h.executor, h.node, cases=150, seed=1, check=check)
+    assert report.exceptions == [], report.exceptions[:2]
+    assert report.failures == [], report.failures[:5]
+    assert report.unanswered == 0
+    assert report.accepted >= 1 and report.rejected > 50, str(report)
+    # The parameters that stay live (soft stroke limits) and the bounded ones, harder.
+    live = fuzz_parameters(h.executor, h.node, cases=60, seed=2, check=check, names=[
+        'stroke_min_m', 'stroke_max_m', 'max_velocity_m_per_s', 'command_timeout_s'])
+    assert live.exceptions == [] and live.failures == [] and live.unanswered == 0, str(live)
+    assert live.accepted > 10 and live.rejected > 10, str(live)
+    assert max(abs(t) for t in applied) == limit          # it moved, at the clamp
+    assert h.node.stats['cycles'] > cycles + 50            # the cycle kept running
+    assert h.node.supervisor.config.max_velocity_m_per_s == 0.3
+    assert h.node.supervisor.config.command_timeout_s == 0.2
