@@ -21,7 +21,8 @@ mock's 250 Hz ticks that came late, from its diagnostics), the force-sample-to-c
 latency (the probe's receive time of a command minus its receive time of the force sample
 it answers, so it holds on the wall and on the simulated clock alike: worst, p99 and the
 commands later than one period) and every stop (an ERROR on ``/diagnostics`` after the
-enable, the legs disabled, a process that ended). Then it ends every process with SIGINT and
+enable, the legs disabled, a process that ended). Then it ends every process with SIGINT
+(bringup ends by itself at its ``duration_s``, a few seconds after the measurement) and
 prints its exit code. Targets (issue 7): RSS growth < 5 MB in 30 minutes, late cycles < 1 %.
 
 ``python scripts/soak.py --duration-s 1800`` (``SOAK_S`` in ``make soak``; CI: 120);
@@ -48,6 +49,7 @@ SOURCES = [os.path.join(TOP, 'src', pkg) for pkg in
 PERIOD_S = 0.004                 # the 250 Hz force loop
 SPEED_M_PER_S = 0.3
 START_DELAY_S = 3.0
+OWN_END_MARGIN_S = 10.0         # bringup runs this much longer than the measurement
 LATENCY_BINS_S = [k * 1e-4 for k in range(1, 2001)]     # 0.1 ms bins up to 200 ms
 
 # (name, package, executable, module, parameter file, extra --ros-args)
@@ -156,8 +158,18 @@ class Child:
         """Return whether the process still runs."""
         return self.proc.poll() is None
 
-    def stop(self, timeout_s: float = 30.0) -> Optional[int]:
-        """End the process with SIGINT (kill after ``timeout_s``); return its exit code."""
+    def stop(self, timeout_s: float = 30.0, own_end_s: float = 0.0) -> Optional[int]:
+        """
+        End the process; return its exit code.
+
+        :param timeout_s: after SIGINT, wait this long, then kill
+        :param own_end_s: first wait this long for the process to end by itself
+        """
+        if own_end_s > 0.0:
+            try:
+                self.proc.wait(timeout=own_end_s)
+            except subprocess.TimeoutExpired:
+                pass
         if self.alive():
             self.proc.send_signal(signal.SIGINT)
         try:
@@ -327,7 +339,9 @@ def start_children(mode: str, args, course_path: str, log_dir: str) -> List[Chil
     env = child_env(args.domain, args.from_source)
     clock = ['-p', 'use_sim_time:=true'] if args.sim_time else []
     if mode == 'single':
-        run_s = min(3600.0, args.warmup_s + args.duration_s + 120.0)
+        # Bringup ends by itself just after the measurement (its duration counts from the
+        # enable), so the soak's result does not depend on the signal path (tested apart).
+        run_s = min(3600.0, args.warmup_s + args.duration_s + OWN_END_MARGIN_S)
         argv = executable('bitnaza_posture', 'bringup', 'bitnaza_posture.bringup',
                           args.from_source)
         argv += ['--ros-args', '--params-file', config('bringup.yaml'),
@@ -427,7 +441,8 @@ def run_mode(mode: str, args, log_dir: str) -> dict:
             child.sample(time.monotonic() - t0)
     finally:
         for child in children:
-            child.stop()
+            child.stop(own_end_s=(max(60.0, 0.5 * args.duration_s) if child.name == 'bringup'
+                                  and child.alive() and probe.counting else 0.0))
         report['stops'] = dict(probe.stops)
         late = probe.late_cycles()
         latency = {leg: stats.figures() for leg, stats in probe.latency.items()}
