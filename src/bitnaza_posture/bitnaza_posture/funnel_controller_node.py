@@ -332,12 +332,15 @@ class FunnelControllerNode(Node):
         stamp_s = seconds_from_time(stamp)
         age_s = now_s - stamp_s
         if -age_s > self._stamp_tolerance_s:
+            # The zero command carries the node clock's stamp: a receiver that checks stamps
+            # must not discard the stop because of the sample's bad one.
             self._stop('stamp_future', f'force sample stamped {-age_s:.3f} s in the future '
-                       f'(> stamp_tolerance_s = {self._stamp_tolerance_s} s)', stamp)
+                       f'(> stamp_tolerance_s = {self._stamp_tolerance_s} s)',
+                       self._clock.now().to_msg())
             return
         if age_s > self._timeout_s:
             self._stop('stamp_old', f'force sample is {age_s:.3f} s old '
-                       f'(> {self._timeout_s} s)', stamp)
+                       f'(> {self._timeout_s} s)', self._clock.now().to_msg())
             return
         if self._desired_n is None:
             self._stop('waiting_desired', 'waiting for the first desired force', stamp)

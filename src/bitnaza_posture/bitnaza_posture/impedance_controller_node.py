@@ -285,7 +285,9 @@ class ImpedanceControllerNode(Node):
                 fault = self._stale_input(now)
         if fault:
             self._set_fault(*fault)
-            self._send(msg.header.stamp, 0.0)
+            # A bad stamp is not copied into the stop: a receiver checking stamps keeps it.
+            bad_stamp = fault[0] in ('stamp_future', 'stamp_old')
+            self._send(self.get_clock().now().to_msg() if bad_stamp else msg.header.stamp, 0.0)
             return
         reference = (self._force_desired_n if self.params.values['force_reference'] == 'planner'
                      else robot.STATIC_LEG_FORCE_N)

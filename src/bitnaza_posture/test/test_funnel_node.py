@@ -78,6 +78,18 @@ class Harness:
             c.header.stamp == stamp for c in self.commands[count:]), 5.0), 'no command'
         return next(c for c in self.commands[count:] if c.header.stamp == stamp)
 
+    def send_rejected(self, force_n, stamp, rule):
+        """Publish a sample with a bad stamp; return the zero command (node-clock stamp)."""
+        forces = [700.0] * 6
+        forces[LEG - 1] = force_n
+        before, count = self.node.rejected[rule], len(self.commands)
+        self.force_pub.publish(build_leg_forces(stamp, forces))
+        assert wait_for(self.executor, lambda: self.node.rejected[rule] > before, 5.0), rule
+        assert wait_for(self.executor, lambda: len(self.commands) > count, 5.0)
+        replies = [c for c in self.commands[count:] if c.header.stamp == stamp]
+        assert replies == [], 'the stop must not carry the bad stamp'
+        return self.commands[-1]
+
     def set(self, name, value):
         request = SetParameters.Request(
             parameters=[Parameter(name, value=value).to_parameter_msg()])
@@ -188,7 +200,7 @@ def test_watchdog_stops_on_silence_old_samples_and_old_desired(ros_context):
         # An old sample (stamp 1 s in the past) is answered with zero.
         h.send_desired(900.0)
         old = (h.now() - rclpy.duration.Duration(seconds=1.0)).to_msg()
-        assert _velocity(h.send_force(800.0, stamp=old)) == 0.0
+        assert _velocity(h.send_rejected(800.0, old, 'stamp_old')) == 0.0
         assert 'old' in h.node.stop_reason
         # Fresh again: control resumes (reset from the measured force).
         h.send_desired(900.0)
@@ -287,7 +299,7 @@ def test_future_stamp_is_rejected_counted_and_does_not_freeze_the_funnel(harness
     h.send_desired(900.0)
     assert _velocity(h.send_force(800.0)) > 0.0
     diag_count = len(h.diagnostics)
-    assert _velocity(h.send_force(800.0, stamp=_offset(h, 1000.0))) == 0.0
+    assert _velocity(h.send_rejected(800.0, _offset(h, 1000.0), 'stamp_future')) == 0.0
     assert 'future' in h.node.stop_reason and h.node.rejected['stamp_future'] == 1
     assert wait_for(h.executor, lambda: any(
         s.level == DiagnosticStatus.ERROR and 'stamp_future' in s.message
@@ -481,7 +493,7 @@ def test_use_sim_time_judges_stamps_and_ages_on_the_clock_topic(ros_context):
         h.spin_for(0.7)                                       # wall time passes, sim not
         assert _velocity(h.send_force(800.0, stamp=sim(99.995))) > 0.0   # no desired_age
         wall = rclpy.time.Time(nanoseconds=time.time_ns()).to_msg()
-        assert _velocity(h.send_force(800.0, stamp=wall)) == 0.0
+        assert _velocity(h.send_rejected(800.0, wall, 'stamp_future')) == 0.0
         assert 'future' in h.node.stop_reason
         set_clock(101.0)                                      # 1 s of sim time later
         assert _velocity(h.send_force(800.0, stamp=sim(100.999))) == 0.0

@@ -219,10 +219,8 @@ def test_future_and_old_force_stamps_stop_the_rod_and_are_counted(ros_context):
             bad = _offset(rig, seconds)
             rig.force.publish(messages.build_leg_forces(bad, forces))
             assert wait_for(rig.executor, lambda: rig.node.rejected[rule] == 1, 5.0), rule
-            assert wait_for(rig.executor, lambda: any(m.header.stamp == bad
-                                                      for m in rig.commands), 5.0)
-            reply = next(m for m in rig.commands if m.header.stamp == bad)
-            assert messages.parse_cylinder_command(reply, LEG) == 0.0
+            assert wait_for(rig.executor, lambda: rig.velocities()[-1] == 0.0, 5.0)
+            assert not any(m.header.stamp == bad for m in rig.commands)   # node-clock stamp
             assert rule in rig.node._fault_rule
         _prime(rig)                                        # fresh samples: control again
     finally:
