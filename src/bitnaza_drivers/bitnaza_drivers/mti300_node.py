@@ -73,6 +73,7 @@ class Mti300DriverNode(Node):
             device_errors=0, decode_errors=0, configuration_failures=0, invalid_orientation=0)
         self.last_device_error = ''
         self._ever_streamed = False          # an accepted sample since the process started
+        self._device_fault = False           # the last handshake failed on a device fault
         self._streaming = False              # an accepted sample since this connection
         self._period_start = (0, {})         # MTData2 frames, rejections at the last status
 
@@ -226,6 +227,13 @@ class Mti300DriverNode(Node):
                 self._lost(f'no data for {self.params.values["read_timeout_s"]} s', now)
         except xbus.XbusError as exc:
             self.counters['configuration_failures'] += 1
+            # A device that answers with an error or applies another configuration is a
+            # fault (ERROR); a device that does not answer yet is waited for (WARN).
+            self._device_fault = isinstance(exc, (xbus.DeviceError,
+                                                  xbus.ConfigurationMismatchError))
+            if self._device_fault:
+                self.get_logger().error(f'device fault while configuring: {exc}',
+                                        throttle_duration_sec=5.0)
             self._lost(f'configuration failed: {exc}', now)
 
     def _connect(self, now: float) -> None:
@@ -317,6 +325,7 @@ class Mti300DriverNode(Node):
     def _configured(self, now: float) -> None:
         hs = self._handshake
         self._session = 'measuring'
+        self._device_fault = False
         self._last_frame_s = now
         self._backoff_s = 0.0
         self._last_counter = None
@@ -473,6 +482,8 @@ class Mti300DriverNode(Node):
             # ERROR only for a stream that was flowing; before that we wait for the device.
             if self._ever_streamed:
                 level, message = 'ERROR', f'IMU stream lost: {self.last_error}'
+            elif self._device_fault:
+                level, message = 'ERROR', f'device fault: {self.last_error}'
             else:
                 level, message = 'WARN', f'waiting for the device: {self.last_error}'
         elif self._session == 'configuring':

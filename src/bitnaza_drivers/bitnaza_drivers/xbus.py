@@ -134,6 +134,10 @@ class HandshakeError(XbusError):
     """The configuration handshake failed (timeout, refused or mismatched configuration)."""
 
 
+class ConfigurationMismatchError(HandshakeError):
+    """The device applied another output configuration than the one requested (a fault)."""
+
+
 def error_name(code: int) -> str:
     """Return the name of a device error code (MID 0x42 payload)."""
     return ERROR_NAMES.get(int(code), f'unknown error 0x{int(code):02X}')
@@ -788,7 +792,7 @@ class Handshake:
         Process one received message; return bytes to write (possibly empty).
 
         :raises DeviceError: the device answered a configuration request with an error
-        :raises HandshakeError: the configuration ack differs from the request
+        :raises ConfigurationMismatchError: the configuration ack differs from the request
         :raises PayloadError: a malformed reply
         """
         if self.step is None:
@@ -812,7 +816,7 @@ class Handshake:
                 (xdi, rate) for xdi, rate in decode_output_configuration(msg.payload)]
             self.applied_configuration = applied
             if applied != self.output_configuration:
-                raise HandshakeError(
+                raise ConfigurationMismatchError(
                     f'device applied output configuration {_format_config(applied)} '
                     f'instead of {_format_config(self.output_configuration)}')
         return self._next(now_s)

@@ -425,3 +425,20 @@ def test_random_parameter_sets_never_crash_or_publish_bad_values(rig_factory):
     rig.imu.clear()
     assert rig.wait(lambda: len(rig.imu) >= 10, 15.0), 'the driver stopped streaming'
     assert check() is None
+
+
+class _RefusingEmulator(Mti300Emulator):
+    """A device that answers SetOutputConfiguration with error 0x28 (device error)."""
+
+    def _set_output(self, payload):
+        self._reply(xbus.MID_ERROR, b'\x28')
+
+
+def test_device_fault_at_start_up_is_an_error_but_a_silent_port_is_not(rig_factory):
+    rig = rig_factory(_RefusingEmulator())
+    assert rig.wait(lambda: rig.node.counters['configuration_failures'] >= 1, 10.0)
+    assert rig.wait(lambda: rig.diag and rig.node.session == 'disconnected'
+                    and rig.last_status().level == DiagnosticStatus.ERROR, 5.0)
+    assert 'device fault' in rig.last_status().message
+    assert '0x28' in rig.last_status().message
+    assert rig.imu == []
