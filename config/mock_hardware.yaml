@@ -11,6 +11,7 @@ mock_hardware:
     imu_rate_hz: 20.0           # MTi-300 in the paper's tests
     foot_trajectory_rate_hz: 50.0
     real_time_factor: 1.0
+    sim_time: false             # true: publish /clock, fixed step per tick (nodes: use_sim_time)
     auto_enable: false          # call /legs/enable (std_srvs/SetBool) to move
     force_noise_stddev_n: 5.0
     force_bias_stddev_n: 0.0
