@@ -435,3 +435,17 @@ def test_bringup_ends_cleanly_on_signal(name, ros_domain, tmp_path):
     assert f'[bringup] {NODE_COUNT} nodes destroyed' in text, text[-4000:]
     assert 'FAILED' not in text.split('nodes destroyed')[-1]
     assert report.exists()     # the report is still written on the way out
+
+
+def test_demo_figure_from_the_bounded_records(tmp_path, ros_domain):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location('demo', os.path.join(TOP, 'scripts',
+                                                                       'demo.py'))
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    m = PostureMonitor(record_rows=64)
+    _feed([m], seconds=10.0)
+    assert len(m.funnel_records[0]) <= 64 and m.funnel_records[0].stride > 1
+    path = tmp_path / 'posture.png'
+    demo.write_posture_figure(m, 'test', str(path))
+    assert path.stat().st_size > 10_000
