@@ -18,6 +18,7 @@
     watchdog_timeout_s: 0.1                # [s] stale force / desired force -> zero command
                                            #     (hard maximum 0.5 s)
     stamp_tolerance_s: 0.05                # [s] largest stamp lead over the node clock
+    desired_stamp_max_age_s: 0.25          # [s] largest age of an F* stamp (hard max 0.5 s)
     max_velocity_m_per_s: 0.3              # [m/s] command clamp, at most the cylinders' top
                                            #     speed 0.3 m/s (kp*u_max/K = 0.278 m/s)
     force_desired_min_n: 100.0             # [N] accepted F* range: the planner's

@@ -11,6 +11,7 @@
     max_velocity_m_per_s: 0.28    # k_p * U_hat / K of the funnel set (at most 0.3 m/s)
     watchdog_timeout_s: 0.1       # [s] hard maximum 0.5 s
     stamp_tolerance_s: 0.05       # [s] largest stamp lead over the node clock
+    desired_stamp_max_age_s: 0.25 # [s] largest age of an F* stamp (hard max 0.5 s)
     force_desired_min_n: 100.0    # [N] accepted F* range: the planner's
     force_desired_max_n: 3000.0   #     force_min_n / force_max_n
     force_reference: planner      # planner (/legs/force_desired) | static (m*g/6)

@@ -136,6 +136,11 @@ class FunnelControllerNode(Node):
         p.declare_float('stamp_tolerance_s', 0.05, 'largest amount a force or desired-force '
                         'stamp may lie ahead of the node clock (safety limit: hard maximum '
                         f'{STAMP_TOLERANCE_RANGE_S[1]} s)', 's', *STAMP_TOLERANCE_RANGE_S)
+        p.declare_float('desired_stamp_max_age_s', 0.25, 'largest age of a desired-force stamp '
+                        '(the planner stamps F* with the force sample it answers, so this is '
+                        'the age of that sample plus the planner latency; safety limit: hard '
+                        f'maximum {WATCHDOG_TIMEOUT_RANGE_S[1]} s)', 's',
+                        *WATCHDOG_TIMEOUT_RANGE_S)
         p.declare_float('max_velocity_m_per_s', robot.CYLINDER_TOP_SPEED_M_PER_S,
                         'rod velocity command limit (safety limit: at most the cylinders '
                         'top speed)', 'm/s', 0.0, robot.CYLINDER_TOP_SPEED_M_PER_S,
@@ -220,6 +225,7 @@ class FunnelControllerNode(Node):
             self._controller.set_parameters(params)     # takes effect on the next sample
         self._timeout_s = float(values['watchdog_timeout_s'])
         self._stamp_tolerance_s = float(values['stamp_tolerance_s'])
+        self._desired_max_age_s = float(values['desired_stamp_max_age_s'])
         self._max_velocity = min(float(values['max_velocity_m_per_s']),
                                  robot.CYLINDER_TOP_SPEED_M_PER_S)
         self._desired_range_n = (float(values['force_desired_min_n']),
@@ -298,9 +304,9 @@ class FunnelControllerNode(Node):
             self._reject_desired('desired_stamp_future', f'stamp {ahead_s:.3f} s in the future '
                                  f'(> stamp_tolerance_s = {self._stamp_tolerance_s} s)')
             return
-        if -ahead_s > self._timeout_s:
+        if -ahead_s > self._desired_max_age_s:
             self._reject_desired('desired_stamp_old', f'stamp {-ahead_s:.3f} s old '
-                                 f'(> watchdog_timeout_s = {self._timeout_s} s)')
+                                 f'(> desired_stamp_max_age_s = {self._desired_max_age_s} s)')
             return
         self._desired_n = value
         self._desired_rx_s = now_s

@@ -89,6 +89,10 @@ class ImpedanceControllerNode(Node):
         p.declare_float('stamp_tolerance_s', 0.05, 'largest amount a force or desired-force '
                         'stamp may lie ahead of the node clock (safety limit: hard maximum '
                         f'{STAMP_TOLERANCE_RANGE_S[1]} s)', 's', *STAMP_TOLERANCE_RANGE_S)
+        p.declare_float('desired_stamp_max_age_s', 0.25, 'largest age of a desired-force stamp '
+                        '(the force sample it answers plus the planner latency; safety limit: '
+                        f'hard maximum {WATCHDOG_TIMEOUT_RANGE_S[1]} s)', 's',
+                        *WATCHDOG_TIMEOUT_RANGE_S)
         sensor_low, sensor_high = robot.FORCE_SENSOR_RANGE_N
         p.declare_float('force_desired_min_n', 100.0, 'lowest accepted desired force '
                         '(planner force_min_n)', 'N', sensor_low, sensor_high)
@@ -197,12 +201,13 @@ class ImpedanceControllerNode(Node):
         self.get_logger().warning(f'{self._name}: input rejected ({rule}): {text}',
                                   throttle_duration_sec=1.0)
 
-    def _stamp_rule(self, stamp, now: float) -> Optional[Tuple[str, str]]:
+    def _stamp_rule(self, stamp, now: float,
+                    max_age_key: str = 'watchdog_timeout_s') -> Optional[Tuple[str, str]]:
         if now == 0.0 and self.get_clock().ros_time_is_active:
             return 'waiting', 'use_sim_time: waiting for the first /clock'
         ahead = messages.seconds_from_time(stamp) - now
         tolerance = self.params.values['stamp_tolerance_s']
-        timeout = self.params.values['watchdog_timeout_s']
+        timeout = self.params.values[max_age_key]
         if ahead > tolerance:
             return 'stamp_future', f'stamp {ahead:.3f} s in the future (> {tolerance} s)'
         if -ahead > timeout:
@@ -229,7 +234,7 @@ class ImpedanceControllerNode(Node):
                          f'limits [{low:g}, {high:g}] N')
             return
         now = self._now_s()
-        rule = self._stamp_rule(msg.header.stamp, now)
+        rule = self._stamp_rule(msg.header.stamp, now, 'desired_stamp_max_age_s')
         if rule is not None and rule[0] == 'waiting':
             return          # no time to judge the stamp by yet; the planner sends again
         if rule is not None:

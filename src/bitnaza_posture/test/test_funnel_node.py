@@ -368,7 +368,11 @@ def test_desired_force_outside_the_planner_limits_is_rejected_and_counted(harnes
     assert wait_for(h.executor, lambda: h.node.rejected['desired_stamp_future'] == 1, 5.0)
     h.desired_pub.publish(build_leg_forces(_offset(h, -100.0), forces))
     assert wait_for(h.executor, lambda: h.node.rejected['desired_stamp_old'] == 1, 5.0)
+    h.desired_pub.publish(build_leg_forces(_offset(h, -0.3), forces))    # > 0.25 s
+    assert wait_for(h.executor, lambda: h.node.rejected['desired_stamp_old'] == 2, 5.0)
     assert h.node.desired_force_n == 900.0
+    h.desired_pub.publish(build_leg_forces(_offset(h, -0.15), forces))   # the sample it
+    assert wait_for(h.executor, lambda: h.node.desired_force_n == 950.0, 5.0)  # answers: ok
     h.send_desired(3000.0)                               # the limits themselves are valid
     assert _velocity(h.send_force(800.0)) > 0.0
 
@@ -397,7 +401,8 @@ def test_safety_limits_cannot_be_loosened_live(harness):
     h = harness
     for name, value in [('watchdog_timeout_s', 10.0), ('watchdog_timeout_s', 0.51),
                         ('max_velocity_m_per_s', 1.0), ('max_velocity_m_per_s', 0.31),
-                        ('stamp_tolerance_s', 5.0), ('plant.stiffness', 1e-308),
+                        ('stamp_tolerance_s', 5.0), ('desired_stamp_max_age_s', 1.0),
+                        ('plant.stiffness', 1e-308),
                         ('funnel.a', 1e-300), ('force_desired_max_n', 1e6)]:
         result = h.set(name, value)
         assert not result.successful and name in result.reason, (name, value)
