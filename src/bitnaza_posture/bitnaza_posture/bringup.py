@@ -689,7 +689,10 @@ def run(args=None, parameter_overrides=None, context=None,
     session = BringupSession(context, parameter_overrides)
     duration = session.duration_s
     how_long = 'until Ctrl-C' if math.isinf(duration) else \
-        f'{duration:.1f} s after the legs are enabled'
+        f'{duration:.1f} s' + (' after the legs are enabled' if session.bringup.auto_enables
+                               else '')
+    if not session.bringup.auto_enables:
+        how_long += '; legs stay disabled until /legs/enable'
     print(f'[bringup] {session.title}: {len(session.nodes)} nodes, running {how_long}',
           flush=True)
     interrupted = False
