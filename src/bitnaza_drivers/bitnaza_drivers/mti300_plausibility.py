@@ -85,6 +85,7 @@ class ImuValues:
     acceleration_m_per_s2: Optional[Vector]
     packet_counter: Optional[int] = None
     time_s: float = 0.0
+    rate_norm_rad_per_s: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -102,11 +103,12 @@ def _max_abs(values: Sequence[float]) -> float:
 
 
 def _vector_distance(a: Sequence[float], b: Sequence[float]) -> float:
-    return max(abs(x - y) for x, y in zip(a, b))
+    # Unrolled: this runs several times per sample, at up to 400 Hz.
+    return max(abs(a[0] - b[0]), abs(a[1] - b[1]), abs(a[2] - b[2]))
 
 
 def _angle(a: Sequence[float], b: Sequence[float]) -> float:
-    dot = abs(sum(x * y for x, y in zip(a, b)))
+    dot = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
     return 2.0 * math.acos(min(1.0, dot))
 
 
@@ -221,8 +223,10 @@ class ImuPlausibility:
             if counter == self._last_counter:
                 return 'duplicate', f'packet counter {counter} again', None
             self._last_counter = counter
-        values = ImuValues(orientation, p.rate_of_turn_rad_per_s, p.acceleration_m_per_s2,
-                           counter, float(time_s))
+        w = p.rate_of_turn_rad_per_s
+        values = ImuValues(orientation, w, p.acceleration_m_per_s2, counter, float(time_s),
+                           None if w is None else math.sqrt(w[0] * w[0] + w[1] * w[1]
+                                                            + w[2] * w[2]))
         return None, '', values
 
     # -- the jump test ---------------------------------------------------------------------
@@ -241,8 +245,8 @@ class ImuPlausibility:
                         lim.spike_rate_rad_per_s))
         if a.orientation is not None:
             age = min(lim.max_age_s, max(0.0, a.time_s - b.time_s))
-            rates = [math.sqrt(sum(v * v for v in w)) for w in
-                     (a.rate_of_turn_rad_per_s, b.rate_of_turn_rad_per_s) if w is not None]
+            rates = [r for r in (a.rate_norm_rad_per_s, b.rate_norm_rad_per_s)
+                     if r is not None]
             # A packet without rates is bounded by the history's rate, not the gyro range.
             rate = max(rates) if rates else lim.rate_range_rad_per_s
             limit = lim.spike_orientation_rad + ORIENTATION_RATE_MARGIN * rate * age
