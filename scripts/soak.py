@@ -400,6 +400,7 @@ def run_mode(mode: str, args, log_dir: str) -> dict:
     executor = make_executor('auto', context=context)
     executor.add_node(probe)
     children = start_children(mode, args, course_path, log_dir)
+    measured = False
     report = dict(mode=mode, duration_s=args.duration_s, warmup_s=args.warmup_s,
                   sim_time=args.sim_time, busy=args.busy, processes=[], stops={},
                   problems=[])
@@ -439,10 +440,11 @@ def run_mode(mode: str, args, log_dir: str) -> dict:
         spin(executor, probe, 1.5)       # the last diagnostics (1 Hz)
         for child in children:
             child.sample(time.monotonic() - t0)
+        measured = True
     finally:
         for child in children:
             child.stop(own_end_s=(max(60.0, 0.5 * args.duration_s) if child.name == 'bringup'
-                                  and child.alive() and probe.counting else 0.0))
+                                  and measured else 0.0))
         report['stops'] = dict(probe.stops)
         late = probe.late_cycles()
         latency = {leg: stats.figures() for leg, stats in probe.latency.items()}
