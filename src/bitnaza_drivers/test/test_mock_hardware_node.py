@@ -1,4 +1,10 @@
-"""MockHardwareNode in one process: topics and rates, enable, commands, stop rules, faults."""
+"""
+MockHardwareNode in one process: topics and rates, enable, commands, stop rules, faults.
+
+The harness runs the mock on its simulated clock (``sim_time``) unless a test asks for wall
+time: its ``spin(duration)`` lasts ``duration`` of the mock's clock, so the stop rules'
+windows are exact however loaded the machine is. The wall-time tests say so.
+"""
 import math
 import time
 import tracemalloc
@@ -30,8 +36,9 @@ pytestmark = pytest.mark.ros
 class Harness:
     """The node under test, a probe node and one executor."""
 
-    def __init__(self, context, overrides=(), simulator=None):
-        params = [Parameter(k, value=v) for k, v in overrides]
+    def __init__(self, context, overrides=(), simulator=None, sim_time=True):
+        overrides = dict([('sim_time', sim_time), *overrides])
+        params = [Parameter(k, value=v) for k, v in overrides.items()]
         self.node = MockHardwareNode(simulator=simulator, context=context,
                                      parameter_overrides=params)
         self.probe = rclpy.create_node('mock_probe', context=context)
@@ -66,16 +73,26 @@ class Harness:
         for client in (self.enable, self.stop, self.recover):
             assert client.wait_for_service(timeout_sec=10.0)
 
+    def now(self):
+        """Return the mock's stop-rule time [s] (simulated with sim_time, else monotonic)."""
+        return self.node.now_s()
+
     def spin(self, duration_s, velocity_m_per_s=None):
-        """Spin for ``duration_s``; publish commands at ~50 Hz when a velocity is given."""
-        deadline = time.monotonic() + duration_s
-        next_command = 0.0
-        while time.monotonic() < deadline:
-            if velocity_m_per_s is not None and time.monotonic() >= next_command:
+        """
+        Spin ``duration_s`` of the mock's clock; command at 50 Hz of it if a velocity is given.
+
+        On the simulated clock a starved machine makes this take longer in wall time (up to
+        20 times plus 5 s), never shorter in the mock's time.
+        """
+        deadline = self.now() + duration_s
+        wall_deadline = time.monotonic() + 20.0 * duration_s + 5.0
+        next_command = -1.0
+        while self.now() < deadline and time.monotonic() < wall_deadline:
+            if velocity_m_per_s is not None and self.now() >= next_command:
                 stamp = self.node.get_clock().now().to_msg()
                 for leg, pub in zip(contract.LEG_NUMBERS, self.command_pubs):
                     pub.publish(build_cylinder_command(stamp, leg, velocity_m_per_s))
-                next_command = time.monotonic() + 0.02
+                next_command = self.now() + 0.02
             self.executor.spin_once(timeout_sec=0.005)
 
     def call(self, client, request, velocity_m_per_s=None):
@@ -110,16 +127,17 @@ def test_publishes_the_driver_topics_with_names_units_and_rates(harness):
     h = harness
     for received in h.got.values():
         received.clear()
-    start = time.monotonic()
+    start = h.now()
     h.spin(1.5)
-    elapsed = time.monotonic() - start
+    elapsed = h.now() - start           # of the mock's simulated clock
     force_rate = len(h.got['force']) / elapsed
     imu_rate = len(h.got['imu']) / elapsed
-    # Two shared cores: generous bounds, the nominal rates are 250 and 20 Hz.
-    assert 120.0 < force_rate < 280.0, force_rate
-    assert 12.0 < imu_rate < 23.0, imu_rate
+    # The nominal rates are 250 and 20 Hz of the mock's clock; the margin is for samples a
+    # starved probe drops (best-effort sensor QoS).
+    assert 200.0 < force_rate < 255.0, force_rate
+    assert 16.0 < imu_rate < 21.5, imu_rate
     assert len(h.got['rpy']) >= 0.8 * len(h.got['imu'])
-    assert len(h.got['foot']) / elapsed > 25.0
+    assert 40.0 < len(h.got['foot']) / elapsed < 51.5
     assert h.got['diag'], 'no diagnostics'
     force = h.got['force'][-1]
     assert list(force.name) == list(contract.LEG_NAMES)
@@ -256,7 +274,7 @@ STEP_S = 0.004          # 1 / force_rate_hz at real_time_factor 1
 
 
 def _sim_harness(ros_context, overrides=()):
-    h = Harness(ros_context, overrides=[('sim_time', True), *overrides])
+    h = Harness(ros_context, overrides=overrides, sim_time=True)
     h.clock = []
     h.probe.create_subscription(ClockMsg, '/clock', h.clock.append, 10)
     assert wait_for(h.executor, lambda: len(h.clock) > 5, 5.0), 'no /clock'
@@ -333,8 +351,15 @@ def test_sim_time_a_starved_process_slows_simulated_time_instead_of_stopping(ros
         h.close()
 
 
-def test_wall_time_the_same_stall_trips_the_command_timeout(harness):
-    h = harness         # the contrast: without sim_time the world does not wait
+def test_wall_time_the_same_stall_trips_the_command_timeout(ros_context):
+    h = Harness(ros_context, sim_time=False)  # the contrast: on wall time the world goes on
+    try:
+        _wall_stall_trips(h)
+    finally:
+        h.close()
+
+
+def _wall_stall_trips(h):
     assert h.call(h.enable, SetBool.Request(data=True), velocity_m_per_s=0.01).success
     h.spin(0.3, velocity_m_per_s=0.01)
     assert h.node.last_decision.enabled

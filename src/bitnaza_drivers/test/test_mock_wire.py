@@ -189,7 +189,12 @@ def test_sim_time_wire_face_publishes_clock_and_the_drivers_stamp_on_it(ros_cont
         assert wait_for(h.executor, lambda: h.force and clock and np.isfinite(
             parse_leg_forces(h.force[-1])).all(), 15.0), 'drivers publish nothing'
         h.velocities = [0.02] * 6
-        assert h.call(h.enable, SetBool.Request(data=True)).success
+        # The drivers' force timeout is wall time: on a starved machine enabling may be
+        # refused (force stale) a few times first.
+        deadline = time.monotonic() + 15.0
+        while not h.call(h.enable, SetBool.Request(data=True)).success:
+            assert time.monotonic() < deadline, 'enable refused for 15 s'
+            h.spin(0.1)
         h.force.clear()
         ticks0, sim0 = mock.stats['ticks'], mock.simulator.time_s
         h.spin(1.5)
