@@ -74,6 +74,7 @@ class Mti300DriverNode(Node):
         self.last_device_error = ''
         self._ever_streamed = False          # an accepted sample since the process started
         self._device_fault = False           # the last handshake failed on a device fault
+        self._last_accepted_s = 0.0          # monotonic time of the last published sample
         self._streaming = False              # an accepted sample since this connection
         self._period_start = (0, {})         # MTData2 frames, rejections at the last status
 
@@ -346,7 +347,6 @@ class Mti300DriverNode(Node):
             self.counters['decode_errors'] += 1
             self.get_logger().warning(f'bad MTData2: {exc}', throttle_duration_sec=5.0)
             return
-        self._count_gap(packet.packet_counter)
         # The last byte we read arrived at receive_s; this frame ended earlier on the wire.
         trailing = self._parser.bytes_in - msg.end
         end_s = receive_s - xbus.wire_time_s(trailing, baudrate)
@@ -362,6 +362,9 @@ class Mti300DriverNode(Node):
             self._rejected(verdict.rule, verdict.detail)
             return
         values = verdict.values
+        # Gaps are counted on accepted packets: a rejected packet is lost to the user, and
+        # its counter may be the corrupted part.
+        self._count_gap(packet.packet_counter)
         stamp_s = self._estimator.stamp(end_s, msg.size, packet.sample_time_fine)
         try:
             stamp = time_from_seconds(stamp_s)
@@ -377,6 +380,7 @@ class Mti300DriverNode(Node):
         if not self._streaming:
             self.get_logger().info('first plausible IMU sample: streaming')
         self._streaming = self._ever_streamed = True
+        self._last_accepted_s = time.monotonic()
         # Filled-in templates built by build_imu: constructing an Imu (covariance arrays)
         # per sample is most of the per-frame cost at 400 Hz.
         imu = self._imu_template(valid, rates is not None, accel is not None)
@@ -478,6 +482,8 @@ class Mti300DriverNode(Node):
         accepted = checks['accepted'] - rejected0.get('accepted', 0)
         self._period_start = (frames, dict(checks))
         rules = ', '.join(f'{rule} ({n})' for rule, n in sorted(new.items()))
+        v = self.params.values
+        silent_s = max(v['read_timeout_s'], 3.0 / v['rate_hz'])
         if self._session == 'disconnected':
             # ERROR only for a stream that was flowing; before that we wait for the device.
             if self._ever_streamed:
@@ -490,6 +496,8 @@ class Mti300DriverNode(Node):
             level, message = 'WARN', 'configuring the device'
         elif new and not accepted and frames > frames0:
             level, message = 'ERROR', f'every sample implausible: {rules}'
+        elif self._streaming and time.monotonic() - self._last_accepted_s > silent_s:
+            level, message = 'ERROR', f'no plausible IMU sample for {silent_s:.2f} s'
         elif not self._streaming:
             level, message = 'WARN', 'waiting for the first sample'
         elif new:

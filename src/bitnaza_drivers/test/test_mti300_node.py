@@ -442,3 +442,19 @@ def test_device_fault_at_start_up_is_an_error_but_a_silent_port_is_not(rig_facto
     assert 'device fault' in rig.last_status().message
     assert '0x28' in rig.last_status().message
     assert rig.imu == []
+
+
+def test_a_flowing_stream_that_turns_empty_is_an_error(rig_factory):
+    rig = rig_factory(rate_hz=50, read_timeout_s=0.3)
+    assert rig.wait(lambda: len(rig.imu) >= 3)
+    assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.OK, 5.0)
+    with rig.emulator._lock:        # the device now sends packets without a valid field
+        rig.emulator.configuration = [(xbus.XDI_PACKET_COUNTER, 50),
+                                      (xbus.XDI_STATUS_WORD, 50)]
+    assert rig.wait(lambda: rig.last_status().level == DiagnosticStatus.ERROR
+                    and 'no plausible IMU sample' in rig.last_status().message, 5.0), \
+        rig.last_status()
+    assert rig.node.session == 'measuring'          # frames still flow: no reconnect
+    count = len(rig.imu)
+    rig.spin_for(0.3)
+    assert len(rig.imu) == count
