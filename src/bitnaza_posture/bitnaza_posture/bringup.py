@@ -20,6 +20,7 @@ import json
 import math
 import sys
 import time
+import traceback
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -590,6 +591,7 @@ class BringupSession:
         for node in [self.bringup, *self.nodes]:
             self.executor.add_node(node)
         self.duration_s = run_duration_s(self.bringup)
+        self.destroyed: List[str] = []
         # Real-time habit: the graph is built, move every object alive now out of the
         # collector's reach, so a full collection never walks them mid-run (a 100 ms pause
         # stalls the 250 Hz loop past its watchdogs).
@@ -670,8 +672,8 @@ class BringupSession:
             except Exception as exc:     # every node gets its turn
                 failed.append(f'{name} ({type(exc).__name__}: {exc})')
         self.destroyed = destroyed
-        print(f'[bringup] {len(destroyed)} nodes destroyed: {", ".join(destroyed)}'
-              + (f'; FAILED: {", ".join(failed)}' if failed else ''), flush=True)
+        _print_error(f'[bringup] {len(destroyed)} nodes destroyed: {", ".join(destroyed)}'
+                     + (f'; FAILED: {", ".join(failed)}' if failed else ''), sys.stdout)
 
 
 def run(args=None, parameter_overrides=None, context=None,
@@ -696,25 +698,42 @@ def run(args=None, parameter_overrides=None, context=None,
     print(f'[bringup] {session.title}: {len(session.nodes)} nodes, running {how_long}',
           flush=True)
     interrupted = False
+    error = None
     try:
-        session.run_to_end()
-        interrupted = not session.context_ok()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        interrupted = True
-    summary = session.summary()
-    summary['interrupted'] = interrupted
-    if print_report:
-        print(format_report(summary, session.title), flush=True)
-        print(f"[bringup] CPU {summary['cpu_fraction_of_one_core'] * 100:.0f} % of one core "
-              f"over {summary['wall_time_s']:.1f} s", flush=True)
+        try:
+            session.run_to_end()
+            interrupted = not session.context_ok()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            interrupted = True
+        except Exception:     # a callback's error: still destroy every node (drives stop)
+            error = traceback.format_exc()
+            _print_error(f'[bringup] stopping after an error:\n{error}')
+        summary = session.summary()
+        summary['interrupted'] = interrupted
+        summary['error'] = error
+        if print_report:
+            print(format_report(summary, session.title), flush=True)
+            print(f"[bringup] CPU {summary['cpu_fraction_of_one_core'] * 100:.0f} % of one "
+                  f"core over {summary['wall_time_s']:.1f} s", flush=True)
+    finally:
+        # Always reached: with hardware robot the CAN driver's destroy_node sends the stop.
+        session.close()
+        if own_context:
+            rclpy.try_shutdown()
+    summary['nodes_destroyed'] = list(session.destroyed)
     path = session.bringup.value['report_json']
     if path:
         with open(path, 'w', encoding='utf-8') as handle:
             json.dump(summary, handle, indent=2)
-    session.close()
-    if own_context:
-        rclpy.try_shutdown()
     return summary
+
+
+def _print_error(text: str, stream=None) -> None:
+    # After SIGHUP the terminal may be gone: a failed write must not skip the clean-up.
+    try:
+        print(text, file=stream or sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def main(args=None) -> int:
@@ -733,7 +752,7 @@ def main(args=None) -> int:
     # operator's, so a run without an enable is normal there.
     ok = summary.get('legs_enabled') or summary.get('interrupted') \
         or not summary.get('bringup_enables')
-    return 0 if ok else 1
+    return 0 if ok and not summary.get('error') else 1
 
 
 if __name__ == '__main__':

@@ -449,3 +449,27 @@ def test_demo_figure_from_the_bounded_records(tmp_path, ros_domain):
     path = tmp_path / 'posture.png'
     demo.write_posture_figure(m, 'test', str(path))
     assert path.stat().st_size > 10_000
+
+
+def test_callback_error_still_destroys_every_node(ros_context, monkeypatch, capfd):
+    # An exception escaping a callback (issue 7: a parameter callback's ZeroDivisionError)
+    # must not skip destroy_node: with hardware robot that is where the CAN driver stops.
+    from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+    original = MockHardwareNode._tick
+    calls = []
+
+    def failing_tick(self):
+        calls.append(1)
+        if len(calls) == 500:
+            raise ZeroDivisionError('injected in the mock tick')
+        original(self)
+
+    monkeypatch.setattr(MockHardwareNode, '_tick', failing_tick)
+    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)     # config/ of the source tree
+    summary = bringup.run(context=ros_context, print_report=False, parameter_overrides=[
+        Parameter('duration_s', value=60.0), Parameter('progress_period_s', value=0.0)])
+    assert len(calls) == 500                     # it stopped at the error, not at the end
+    assert 'ZeroDivisionError: injected in the mock tick' in summary['error']
+    assert len(summary['nodes_destroyed']) == 9
+    assert '/mock_hardware' in summary['nodes_destroyed']
+    assert 'stopping after an error' in capfd.readouterr().err
