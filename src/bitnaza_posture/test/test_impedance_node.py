@@ -179,19 +179,22 @@ def _offset(rig, seconds):
     return (rig.node.get_clock().now() + rclpy.duration.Duration(seconds=seconds)).to_msg()
 
 
-def _prime(rig, samples=5):
-    for _ in range(samples):
+def _prime(rig, timeout_s=10.0):
+    """Feed every input until the controller answers with a (negative) velocity."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
         rig.feed(None, SHARE + 200.0)
-        wait_for(rig.executor, lambda: False, 0.02)
-    assert wait_for(rig.executor, lambda: rig.velocities() and rig.velocities()[-1] < 0.0,
-                    5.0)
+        if wait_for(rig.executor, lambda: rig.velocities() and rig.velocities()[-1] < 0.0,
+                    0.02):
+            return
+    raise AssertionError('the controller never answered a fresh sample')
 
 
 @pytest.mark.parametrize('force_n, rule', [(20000.0, 'force_range'), (-1e6, 'force_range'),
                                            (math.nan, 'force_invalid')])
 def test_force_outside_the_sensor_range_stops_the_rod_and_says_why(ros_context, force_n,
                                                                    rule):
-    rig = _Rig(ros_context)
+    rig = _Rig(ros_context, [Parameter('watchdog_timeout_s', value=0.5)])
     try:
         _prime(rig)
         bad = rig.now()
@@ -209,7 +212,7 @@ def test_force_outside_the_sensor_range_stops_the_rod_and_says_why(ros_context, 
 
 
 def test_future_and_old_force_stamps_stop_the_rod_and_are_counted(ros_context):
-    rig = _Rig(ros_context)
+    rig = _Rig(ros_context, [Parameter('watchdog_timeout_s', value=0.5)])
     try:
         _prime(rig)
         for seconds, rule in [(1000.0, 'stamp_future'), (-1000.0, 'stamp_old')]:
@@ -228,7 +231,7 @@ def test_future_and_old_force_stamps_stop_the_rod_and_are_counted(ros_context):
 
 
 def test_desired_force_outside_the_planner_limits_is_rejected(ros_context):
-    rig = _Rig(ros_context)
+    rig = _Rig(ros_context, [Parameter('watchdog_timeout_s', value=0.5)])
     try:
         _prime(rig)
         for value in (-1e6, 5000.0, 50.0):
