@@ -40,16 +40,32 @@ from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,  # noqa: E40
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
 
 GRAVITY = 9.80665
+# request MID -> (reply MID, payload; None echoes the request's payload)
+_DEVICE_REPLIES = {
+    xbus.MID_GOTO_CONFIG: (xbus.MID_GOTO_CONFIG_ACK, b''),
+    xbus.MID_REQ_DID: (xbus.MID_DEVICE_ID, bytes.fromhex('03701234')),
+    xbus.MID_REQ_FW_REV: (xbus.MID_FIRMWARE_REV, bytes((1, 8, 2))),
+    xbus.MID_SET_OUTPUT_CONFIGURATION: (xbus.MID_OUTPUT_CONFIGURATION, None),
+    xbus.MID_GOTO_MEASUREMENT: (xbus.MID_GOTO_MEASUREMENT_ACK, b''),
+}
 SPECIALS = (math.nan, math.inf, -math.inf, 1e30, -1e30, 1e6, 3.4e38, 250.0, -8.0, 0.0)
 
 
 class FuzzPort:
-    """A pyserial-like port that hands the node whatever the fuzzer queued."""
+    """
+    A pyserial-like port that hands the node whatever the fuzzer queued.
 
-    def __init__(self):
+    :param device: answer the configuration requests the node writes like an MTi-300
+        (acks, device id, firmware, output-configuration echo), queued behind the fuzz bytes
+    """
+
+    def __init__(self, device: bool = False):
         self._data = bytearray()
         self.closed = False
         self.written = 0
+        self.device = device
+        self.measurement_acks = 0
+        self._parser = xbus.XbusParser()
 
     def queue(self, data: bytes) -> None:
         """Queue bytes for the node's next read."""
@@ -67,8 +83,15 @@ class FuzzPort:
         return out
 
     def write(self, data: bytes) -> int:
-        """Swallow what the node writes."""
+        """Take what the node writes; answer configuration requests like the device."""
         self.written += len(data)
+        if self.device:
+            for msg in self._parser.feed(data):
+                reply = _DEVICE_REPLIES.get(msg.mid)
+                self.measurement_acks += msg.mid == xbus.MID_GOTO_MEASUREMENT
+                if reply is not None:
+                    self._data += xbus.encode_frame(
+                        reply[0], msg.payload if reply[1] is None else reply[1])
         return len(data)
 
     def close(self) -> None:
@@ -262,12 +285,12 @@ class Checker:
         orientation = msg.orientation_covariance[0] >= 0.0
         if orientation and abs(math.sqrt(sum(v * v for v in q)) - 1.0) > self.tolerance:
             self._fail('range', f'quaternion {q}')
-        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-        if abs(stamp - time.time()) > 5.0:
-            self._fail('stamp', f'stamp {stamp:.3f}')
         truth = self.truth
         if not compare or truth is None:
-            return
+            return                     # the probe: received late on a busy machine
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        if abs(stamp - time.time()) > 5.0:
+            self._fail('stamp', f'stamp {stamp:.3f} at {time.time():.3f}')
         if msg.linear_acceleration_covariance[0] >= 0.0 and max(
                 abs(x - y) for x, y in zip(a, truth.accel)) > self.acc_limit:
             self._fail('spike', f'acceleration {a} vs {truth.accel}')
@@ -290,7 +313,8 @@ class Checker:
                                     f'(limit {limit:.4f} rad)')
 
 
-def run(cases: int, seed: int, context=None, probe: bool = True) -> dict:
+def run(cases: int, seed: int, context=None, probe: bool = True,
+        reconfigure_every: int = 1000) -> dict:
     """
     Feed ``cases`` fuzz cases through a driver node; return the counts.
 
@@ -298,6 +322,9 @@ def run(cases: int, seed: int, context=None, probe: bool = True) -> dict:
     :param seed: random seed (the run is deterministic for a seed)
     :param context: an initialised rclpy Context (None: a new one, shut down at the end)
     :param probe: also receive and check the messages over DDS with a probe subscription
+    :param reconfigure_every: change ``rate_hz`` live every this many cases, so the
+        configuration handshake runs while the fuzz bytes arrive (0: the node only reads,
+        ``configure_device`` false)
     :returns: dict with ``cases``, ``exceptions`` (count), ``out_of_range``, ``spikes``,
         ``bad_stamps``, ``published``, ``received``, ``rejected`` (per rule),
         ``examples`` and ``seconds``
@@ -316,17 +343,18 @@ def run(cases: int, seed: int, context=None, probe: bool = True) -> dict:
         context = Context()
         rclpy.init(context=context)
     rng = random.Random(seed)
-    port = FuzzPort()
+    port = FuzzPort(device=reconfigure_every > 0)
     exceptions: List[str] = []
     started = time.monotonic()
     node = Mti300DriverNode(
         port=port, port_factory=lambda path, baud: port, context=context,
         parameter_overrides=[Parameter('port', value='/fuzz/ttyMTi300'),
-                             Parameter('configure_device', value=False),
+                             Parameter('configure_device', value=reconfigure_every > 0),
                              Parameter('read_timeout_s', value=60.0),
                              Parameter('reconnect_backoff_min_s', value=0.0),
                              Parameter('reconnect_backoff_max_s', value=0.0)])
-    node.get_logger().set_level(40)      # ERROR: the fuzz makes the node warn a lot
+    # The fuzz makes the node warn a lot, and log ERROR for random device errors.
+    node.get_logger().set_level(50)
     checker = Checker(node)
     remote = Checker(node)
     publish = node._imu_pub.publish
@@ -361,6 +389,11 @@ def run(cases: int, seed: int, context=None, probe: bool = True) -> dict:
             frame = _frame(rng, i, truth)
             data = frame if rng.random() < 0.4 else _mutate(rng, frame, previous)
             previous = frame
+            if reconfigure_every and i % reconfigure_every == reconfigure_every - 1:
+                rate = 40 if node.params.values['rate_hz'] == 20 else 20
+                results = node.set_parameters([Parameter('rate_hz', value=rate)])
+                if not results[0].successful:
+                    exceptions.append(f'case {i}: rate_hz {rate} refused: {results[0].reason}')
             port.queue(data)
             try:
                 node.poll()
@@ -388,6 +421,8 @@ def run(cases: int, seed: int, context=None, probe: bool = True) -> dict:
             decode_errors=node.counters['decode_errors'],
             rejected={rule: n for rule, n in checks.items() if rule != 'accepted'},
             reconnects=node.counters['reconnects'],
+            configuration_failures=node.counters['configuration_failures'],
+            handshakes_completed=port.measurement_acks,
             examples=exceptions[:10] + checker.examples + remote.examples,
             seconds=round(time.monotonic() - started, 1))
     finally:

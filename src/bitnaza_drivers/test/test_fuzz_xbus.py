@@ -32,6 +32,7 @@ def test_seeded_slice_publishes_nothing_out_of_range(fuzz, ros_context):
     assert report['published'] > 2500
     assert report['received'] >= 0.9 * report['published']       # the DDS probe saw them
     assert report['checksum_failures'] > 500 and report['decode_errors'] > 50
+    assert report['handshakes_completed'] >= 5       # rate_hz changed live every 1000 cases
     rejected = report['rejected']
     for rule in ('non_finite', 'acceleration_range', 'rate_range', 'quaternion_norm',
                  'rotation_matrix', 'duplicate', 'spike'):
