@@ -40,6 +40,7 @@ class Harness:
         self.executor.add_node(self.node)
         self.executor.add_node(self.probe)
         self.commands, self.states, self.diagnostics = [], [], []
+        self.desired_n = None
         p = self.probe
         self.force_pub = p.create_publisher(JointState, contract.LEGS_FORCE.name,
                                             qos_for(contract.LEGS_FORCE))
@@ -62,13 +63,24 @@ class Harness:
         return self.node.get_clock().now()
 
     def send_desired(self, desired_n):
+        """Publish this leg's desired force; wait until the node has taken it (fresh)."""
         forces = [700.0] * 6
         forces[LEG - 1] = desired_n
+        before = self.node._desired_rx_s
         self.desired_pub.publish(build_leg_forces(self.now().to_msg(), forces))
-        assert wait_for(self.executor, lambda: self.node.desired_force_n == desired_n, 5.0)
+        assert wait_for(self.executor, lambda: self.node.desired_force_n == desired_n
+                        and self.node._desired_rx_s > before, 5.0)
+        self.desired_n = desired_n
 
-    def send_force(self, force_n, stamp=None, others=700.0):
-        """Publish one force sample; return the command answering it (or fail)."""
+    def send_force(self, force_n, stamp=None, others=700.0, refresh=True):
+        """
+        Publish one force sample; return the command answering it (or fail).
+
+        With ``refresh`` the last desired force is sent again first, so that a loaded machine
+        (the watchdog is at most 0.5 s) does not make it stale between the steps of a test.
+        """
+        if refresh and self.desired_n is not None:
+            self.send_desired(self.desired_n)
         forces = [others] * 6
         forces[LEG - 1] = force_n
         stamp = stamp if stamp is not None else self.now().to_msg()
@@ -210,7 +222,7 @@ def test_watchdog_stops_on_silence_old_samples_and_old_desired(ros_context):
         while time.monotonic() < deadline:
             h.spin_for(0.05)
         diag_count = len(h.diagnostics)
-        assert _velocity(h.send_force(800.0)) == 0.0
+        assert _velocity(h.send_force(800.0, refresh=False)) == 0.0
         assert 'desired force' in h.node.stop_reason
         assert wait_for(h.executor, lambda: any(
             s.level == DiagnosticStatus.ERROR and 'desired' in s.message
@@ -493,15 +505,15 @@ def test_use_sim_time_judges_stamps_and_ages_on_the_clock_topic(ros_context):
         assert h.node.stops == 0
         set_clock(100.0)
         h.send_desired(900.0)                                 # stamped 100 s (sim)
-        v = _velocity(h.send_force(800.0, stamp=sim(99.99)))  # 10 ms old on the sim clock
+        v = _velocity(h.send_force(800.0, stamp=sim(99.99), refresh=False))   # 10 ms old
         assert v > 0.0, h.node.stop_reason
-        h.spin_for(0.7)                                       # wall time passes, sim not
-        assert _velocity(h.send_force(800.0, stamp=sim(99.995))) > 0.0   # no desired_age
+        h.spin_for(0.7)                 # wall time passes, sim not: no desired_age stop
+        assert _velocity(h.send_force(800.0, stamp=sim(99.995), refresh=False)) > 0.0  # fresh
         wall = rclpy.time.Time(nanoseconds=time.time_ns()).to_msg()
         assert _velocity(h.send_rejected(800.0, wall, 'stamp_future')) == 0.0
         assert 'future' in h.node.stop_reason
         set_clock(101.0)                                      # 1 s of sim time later
-        assert _velocity(h.send_force(800.0, stamp=sim(100.999))) == 0.0
+        assert _velocity(h.send_force(800.0, stamp=sim(100.999), refresh=False)) == 0.0
         assert 'desired force is 1.000 s old' in h.node.stop_reason
     finally:
         h.close()

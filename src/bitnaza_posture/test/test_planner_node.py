@@ -276,7 +276,9 @@ def test_stop_legs_policy_withholds_force_desired_and_the_controller_holds_zero(
                              Parameter('rate_hz', value=50.0),
                              Parameter('diagnostics_period_s', value=0.2)])
     controller = FunnelControllerNode(context=ros_context, namespace='/leg_3',
-                                      parameter_overrides=[Parameter('leg', value=3)])
+                                      parameter_overrides=[Parameter('leg', value=3),
+                                                           Parameter('watchdog_timeout_s',
+                                                                     value=0.5)])
     rig.executor.add_node(controller)
     commands = []
     rig.probe.create_subscription(JointState, contract.cylinder_command_topic(3),
