@@ -90,7 +90,10 @@ def test_configures_and_publishes_orientation_at_20_hz(rig_factory):
     assert rig.node.session == 'measuring'
     # The emulator was streaming at 100 Hz; the driver reconfigured it to 20 Hz.
     assert rig.emulator.rate_hz == 20
-    assert rig.emulator.received[:5] == [0x30, 0x00, 0x12, 0xC0, 0x10]
+    # In this order; a loaded machine may make the driver resend a request (0.1 s).
+    received = rig.emulator.received
+    steps = [m for k, m in enumerate(received) if k == 0 or received[k - 1] != m]
+    assert steps[:5] == [0x30, 0x00, 0x12, 0xC0, 0x10], received
     start = len(rig.imu)
     t0 = time.monotonic()
     rig.spin_for(2.0)
