@@ -447,22 +447,22 @@ def test_nothing_grows_per_tick(ros_context):
         run(5)
         node._recover()
         assert node._enable(True)[0]
-        # A leak of one small object per tick would be >= 500 kB per window of 10 000
-        # ticks; caches and free lists settle in the first window and do not grow after.
+        # A leak of one float per tick would be ~190 kB over the 8 000 measured ticks;
+        # caches and free lists settle in the first 3 000 traced ticks and do not grow after.
         tracemalloc.start()
         try:
-            run(5000)
+            run(3000)
             first = tracemalloc.take_snapshot()
-            run(10000)              # 40 s of simulated time
+            run(8000)               # 32 s of simulated time
             second = tracemalloc.take_snapshot()
         finally:
             tracemalloc.stop()
         diff = second.compare_to(first, 'lineno')
         growth = sum(s.size_diff for s in diff)
         assert node.last_decision.enabled, node.last_decision.reasons
-        assert node.stats['imu_samples'] >= 17500 // 12.5 - 2
-        assert node.simulator.x_m > 4.0           # it really drove the rough course
-        assert growth < 128 * 1024, [str(s) for s in diff[:5]]
+        assert node.stats['imu_samples'] >= 13500 // 12.5 - 2
+        assert node.simulator.x_m > 3.0           # it really drove the rough course
+        assert growth < 96 * 1024, [str(s) for s in diff[:5]]
     finally:
         node.destroy_node()
 
