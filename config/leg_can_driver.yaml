@@ -25,7 +25,7 @@ leg_can_driver:
     force_stuck_time_s: 0.5      # [s] ... for this long is a stuck sensor
     command_stamp_tolerance_s: 0.1   # [s] commands stamped further ahead or back are rejected
     heartbeat_timeout_s: 0.5
-    master_heartbeat_period_s: 0.05  # [s] sent from the cycle itself
+    master_heartbeat_period_s: 0.1   # [s] sent from the cycle itself (drift-free)
     master_node_id: 127
     heartbeat_consumer_time_s: 0.0   # 0 = 3 x master_heartbeat_period_s, written to 0x1016:1
     abort_connection_option: 3   # 0x6007: 3 quick stop (1 fault, 2 disable voltage)

@@ -44,7 +44,7 @@ def test_kill_9_mid_motion_every_drive_stops_by_itself(rig):
     drives = rig.drives()
     assert sorted(stops) == list(bench.LEGS), drives
     consumer_s = max(d['consumer_time_s'] for d in drives.values())
-    assert consumer_s == pytest.approx(0.15)          # 3 x master_heartbeat_period_s 0.05
+    assert consumer_s == pytest.approx(0.3)           # 3 x master_heartbeat_period_s 0.1
     bound_s = consumer_s + rig.cycle_s + SCHEDULING_ALLOWANCE_S
     assert max(stops.values()) <= bound_s, stops
     for leg, d in drives.items():

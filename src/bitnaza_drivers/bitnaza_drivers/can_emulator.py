@@ -448,12 +448,11 @@ class LegCanEmulator:
             except (can.CanError, OSError, ValueError):
                 time.sleep(0.01)
                 continue
-            now = time.monotonic()
             # Everything already queued first (after a stall of this thread, the master's
             # last heartbeat may be waiting): only then judge the consumer.
             count = 0
             while msg is not None:
-                self.process(msg, now)
+                self.process(msg, time.monotonic())
                 count += 1
                 if count >= 256:
                     break
@@ -461,7 +460,7 @@ class LegCanEmulator:
                     msg = self.bus.recv(0.0)
                 except (can.CanError, OSError, ValueError):
                     break
-            self.tick(now)
+            self.tick(time.monotonic())
 
     def tick(self, now_s: float) -> None:
         """Produce heartbeats and watch the master's heartbeat (call often)."""

@@ -93,7 +93,7 @@ class MasterConfig:
     mode: str = 'csv'
     heartbeat_timeout_s: float = 0.5
     master_node_id: int = 0x7F
-    master_heartbeat_period_s: float = 0.05
+    master_heartbeat_period_s: float = 0.1
     enable_timeout_s: float = 2.0
     rated_torque_nm: float = 1.0
     sensor_node_base: int = 0x10

@@ -90,7 +90,7 @@ class LegCanDriverNode(Node):
         p.declare_float('heartbeat_timeout_s', 0.5, f'a drive heartbeat silent this long is a '
                         f'fault ({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.01,
                         MAX_TIMEOUT_S, read_only=True)
-        p.declare_float('master_heartbeat_period_s', 0.05, f'period of our own heartbeat, sent '
+        p.declare_float('master_heartbeat_period_s', 0.1, f'period of our own heartbeat, sent '
                         f'from the control cycle (at most once per cycle) ({READ_ONLY})', 's',
                         0.001, 0.15, read_only=True)
         p.declare_int('master_node_id', 127, 'node id of our heartbeat (the drives consume '

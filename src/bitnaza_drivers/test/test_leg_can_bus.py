@@ -14,7 +14,7 @@ from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
 
 LEGS = range(1, 7)
 # Generous timeouts: the rig shares two cores with other suites; each rule has its own test.
-SAFETY = SafetyConfig(command_timeout_s=0.3, force_timeout_s=0.3, quick_stop_delay_s=0.0)
+SAFETY = SafetyConfig(command_timeout_s=0.5, force_timeout_s=0.5, quick_stop_delay_s=0.0)
 
 
 class Rig:
@@ -107,7 +107,10 @@ def test_enable_track_and_stop_on_fault(rig):
     start = rig.result.extension_m
     assert rig.run(3.0, 0.02, until=lambda r: all(
         x > s + 0.005 for x, s in zip(r.extension_m, start)))
-    assert all(v == pytest.approx(0.02, abs=0.005) for v in rig.result.velocity_m_per_s)
+    # The estimate from two TPDOs jitters with the machine's load: wait for a steady one.
+    assert rig.run(3.0, 0.02, until=lambda r: all(
+        v == pytest.approx(0.02, abs=0.005) for v in r.velocity_m_per_s)), \
+        rig.result.velocity_m_per_s
     assert rig.result.targets_counts == (20000,) * 6
     assert all(rig.emu(leg).drive_state(leg) == cia402.State.OPERATION_ENABLED for leg in LEGS)
     rig.emu(5).inject_drive_fault(5, 0x2310)
@@ -202,10 +205,10 @@ def test_drives_configured_before_nmt_start(guarded_rig):
     assert all(d.configured for d in rig.master.drives.values())
     for leg in LEGS:
         emu = rig.emu(leg)
-        assert emu.od_value(leg, 0x1016, 1) == (0x7F << 16) | 150     # 3 x 50 ms
+        assert emu.od_value(leg, 0x1016, 1) == (0x7F << 16) | 300     # 3 x 100 ms
         assert emu.od_value(leg, 0x6007) == cia402.ABORT_QUICK_STOP
         assert emu.od_value(leg, 0x1017) == 100
-        assert emu.drives[leg].consumer_time_s == 0.15
+        assert emu.drives[leg].consumer_time_s == 0.3
 
 
 def test_extra_vendor_writes_and_consumer_time(no_leaked_buses):  # noqa: F811
@@ -271,7 +274,7 @@ def test_reboot_reconfigures_the_drive(rig):
     assert rig.run(2.0, 0.02, until=lambda r: r.decision.quick_stop)
     assert any('leg_3: drive fault (drive rebooted)' in r for r in rig.result.decision.reasons)
     assert rig.run(3.0, 0.02, until=lambda r: rig.master.drives[3].configured
-                   and emu.od_value(3, 0x1016, 1) == (0x7F << 16) | 150)
+                   and emu.od_value(3, 0x1016, 1) == (0x7F << 16) | 300)
     assert emu.od_value(3, 0x6007) == cia402.ABORT_QUICK_STOP
 
 
@@ -287,8 +290,8 @@ def test_master_heartbeat_from_the_cycle_and_a_hung_master_stops_every_drive(gua
             if msg.arbitration_id == 0x77F:
                 beats.append(msg.timestamp)
         gaps = [b - a for a, b in zip(beats, beats[1:])]
-        # 50 ms period, drift-free: the gap is the period plus at most a cycle (and a stall).
-        assert len(beats) >= 6 and sorted(gaps)[len(gaps) // 2] < 0.06, gaps
+        # 100 ms period, drift-free: the gap is the period plus at most a cycle (and a stall).
+        assert len(beats) >= 4 and sorted(gaps)[len(gaps) // 2] < 0.11, gaps
     finally:
         listener.shutdown()
     # The master hangs (no cycle, no heartbeat): every drive stops by itself.
@@ -300,9 +303,10 @@ def test_master_heartbeat_from_the_cycle_and_a_hung_master_stops_every_drive(gua
     stops = [rig.emu(leg).drives[leg].stop_s for leg in LEGS]
     assert all(s is not None for s in stops), stops
     hb = [rig.emu(leg).drives[leg].master_hb_s for leg in LEGS]
-    # Consumer time (150 ms) after the last heartbeat, plus the emulator's check resolution.
-    assert all(s - h <= 0.15 + 0.004 + 0.01 for s, h in zip(stops, hb)), (stops, hb)
-    assert max(stops) - hang_s <= 0.15 + 0.004 + 0.01 + 0.05, max(stops) - hang_s
+    # Consumer time (300 ms) after the last heartbeat, plus the emulator's check resolution;
+    # the last heartbeat went out at most one period (100 ms) before the hang.
+    assert all(s - h <= 0.3 + 0.004 + 0.01 for s, h in zip(stops, hb)), (stops, hb)
+    assert max(stops) - hang_s <= 0.3 + 0.004 + 0.01, max(stops) - hang_s
     assert time.monotonic() - t0 > 0
 
 

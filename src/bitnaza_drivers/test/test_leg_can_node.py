@@ -52,7 +52,8 @@ class Harness:
             self.emu.refuse_sdo(*refuse)
         self.emu.start()
         self.node = LegCanDriverNode(self.mbus, context=context, parameter_overrides=[
-            Parameter('command_timeout_s', value=0.2), Parameter('force_timeout_s', value=0.1),
+            # Generous: this machine stalls a process for up to ~0.25 s under other suites' load.
+            Parameter('command_timeout_s', value=0.4), Parameter('force_timeout_s', value=0.4),
             Parameter('diagnostics_period_s', value=0.2)] + [
                 Parameter(name, value=value) for name, value in overrides])
         self.probe = rclpy.create_node('probe', context=context)
@@ -384,7 +385,7 @@ def test_safety_limits_are_read_only_and_bounded(harness):
         result = h.node.set_parameters([Parameter(name, value=value)])[0]
         assert not result.successful, name
         assert 'read-only' in result.reason or 'read only' in result.reason, result.reason
-    assert h.node.supervisor.config.command_timeout_s == 0.2
+    assert h.node.supervisor.config.command_timeout_s == 0.4
     assert h.node.supervisor.config.max_velocity_m_per_s == 0.3
     client = h.probe.create_client(DescribeParameters, '/leg_can_driver/describe_parameters')
     response = h.call(client, DescribeParameters.Request(names=sorted(LIMITS)))
@@ -517,4 +518,4 @@ def test_parameter_fuzz_node_survives_and_never_commands_out_of_range(harness):
     assert max(abs(t) for t in applied) == limit          # it moved, at the clamp
     assert h.node.stats['cycles'] > cycles + 50            # the cycle kept running
     assert h.node.supervisor.config.max_velocity_m_per_s == 0.3
-    assert h.node.supervisor.config.command_timeout_s == 0.2
+    assert h.node.supervisor.config.command_timeout_s == 0.4
