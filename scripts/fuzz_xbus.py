@@ -353,7 +353,9 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
                              Parameter('read_timeout_s', value=60.0),
                              Parameter('reconnect_backoff_min_s', value=0.0),
                              Parameter('reconnect_backoff_max_s', value=0.0)])
-    # The fuzz makes the node warn a lot, and log ERROR for random device errors.
+    # The fuzz makes the node warn a lot, and log ERROR for random device errors. Logger
+    # levels are per process and name: put it back afterwards.
+    log_level = node.get_logger().get_effective_level()
     node.get_logger().set_level(50)
     checker = Checker(node)
     remote = Checker(node)
@@ -426,6 +428,7 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
             examples=exceptions[:10] + checker.examples + remote.examples,
             seconds=round(time.monotonic() - started, 1))
     finally:
+        node.get_logger().set_level(log_level)
         executor.shutdown()
         node.destroy_node()
         if probe_node is not None:
