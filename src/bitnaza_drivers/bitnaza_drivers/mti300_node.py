@@ -318,10 +318,11 @@ class Mti300DriverNode(Node):
         if msg.mid == xbus.MID_MTDATA2:
             self._last_frame_s = now
             self._publish(msg, receive_s, now)
-        elif msg.mid == xbus.MID_WAKEUP and self.params.values['configure_device']:
-            self.get_logger().warning('device restarted (WakeUp): reconfiguring')
-            self._plausibility.reset()
-            self._start_handshake(now)
+        elif msg.mid == xbus.MID_WAKEUP:
+            self._plausibility.reset()        # a restarted filter: confirm its first sample
+            if self.params.values['configure_device']:
+                self.get_logger().warning('device restarted (WakeUp): reconfiguring')
+                self._start_handshake(now)
 
     def _configured(self, now: float) -> None:
         hs = self._handshake
