@@ -19,6 +19,7 @@ CORE_MODULES = [
     'bitnaza_drivers/bitnaza_drivers/courses.py',
     'bitnaza_drivers/bitnaza_drivers/sensors.py',
     'bitnaza_drivers/bitnaza_drivers/force_sensor.py',
+    'bitnaza_drivers/bitnaza_drivers/mti300_plausibility.py',
 ]
 
 
