@@ -14,7 +14,7 @@ from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
 
 LEGS = range(1, 7)
 # Generous timeouts: the rig shares two cores with other suites; each rule has its own test.
-SAFETY = SafetyConfig(command_timeout_s=0.5, force_timeout_s=0.5, quick_stop_delay_s=0.0)
+SAFETY = SafetyConfig(command_timeout_s=1.0, force_timeout_s=1.0, quick_stop_delay_s=0.0)
 
 
 class Rig:
