@@ -12,6 +12,7 @@ CORE_MODULES = [
     'bitnaza_posture/bitnaza_posture/funnel.py',
     'bitnaza_posture/bitnaza_posture/planner.py',
     'bitnaza_posture/bitnaza_posture/impedance.py',
+    'bitnaza_posture/bitnaza_posture/imu_check.py',
     'bitnaza_drivers/bitnaza_drivers/xbus.py',
     'bitnaza_drivers/bitnaza_drivers/cia402.py',
     'bitnaza_drivers/bitnaza_drivers/leg_safety.py',
