@@ -37,7 +37,7 @@ KNOWN_DEPENDENCIES = {
     'diagnostic_msgs', 'builtin_interfaces', 'ament_index_python', 'bitnaza_msgs_py',
     'bitnaza_drivers', 'python3-numpy', 'python3-can', 'python3-serial', 'python3-yaml',
     'python3-cantools-pip', 'python3-matplotlib', 'python3-pytest', 'python3-hypothesis',
-    'ament_flake8',
+    'ament_flake8', 'rosgraph_msgs',
 }
 
 
