@@ -64,7 +64,7 @@ class HostDeathRig:
         """Start both processes; raise RuntimeError if either does not come up."""
         import rclpy
         from sensor_msgs.msg import JointState
-        from std_srvs.srv import SetBool
+        from std_srvs.srv import SetBool, Trigger
 
         from bitnaza_msgs_py import contract
         from bitnaza_msgs_py.node_tools import make_executor
@@ -99,6 +99,8 @@ class HostDeathRig:
                                                 qos_for(contract.CYLINDER_COMMAND))
                      for leg in LEGS]
         self.enable_client = self.node.create_client(SetBool, contract.LEGS_ENABLE.name)
+        self.recover_client = self.node.create_client(Trigger, contract.LEGS_RECOVER.name)
+        self.recovers = 0
         self.velocity = 0.0
         self._next_command_s = 0.0
 
@@ -164,8 +166,14 @@ class HostDeathRig:
         raise RuntimeError(what)
 
     def enable_and_move(self, velocity_m_per_s: float = 0.02, timeout_s: float = 60.0) -> None:
-        """Wait for valid forces, enable the legs, command motion until every drive follows."""
-        from std_srvs.srv import SetBool
+        """
+        Wait for valid forces, enable the legs, command motion until every drive follows.
+
+        A refusal is retried; one because of a latched fault (e.g. the drives' consumer
+        expired while this shared machine stalled the driver: the guard working) is answered
+        as an operator would, with /legs/recover first. :attr:`recovers` counts those.
+        """
+        from std_srvs.srv import SetBool, Trigger
 
         from bitnaza_msgs_py.messages import parse_leg_forces
         if not self.spin(timeout_s, lambda: self.forces is not None and all(
@@ -182,6 +190,11 @@ class HostDeathRig:
             if future.done() and future.result().success:
                 break
             message = future.result().message if future.done() else 'no answer'
+            if 'fault' in message:
+                self.recovers += 1
+                recovered = self.recover_client.call_async(Trigger.Request())
+                self.spin(10.0, recovered.done)
+                self.spin(1.0)           # the bit-7 edge and the fresh samples
             self.spin(0.5)
         else:
             raise RuntimeError(f'enable refused: {message}')
