@@ -473,3 +473,13 @@ def test_callback_error_still_destroys_every_node(ros_context, monkeypatch, capf
     assert len(summary['nodes_destroyed']) == 9
     assert '/mock_hardware' in summary['nodes_destroyed']
     assert 'stopping after an error' in capfd.readouterr().err
+
+
+def test_sim_time_is_refused_on_the_robot(ros_context):
+    with pytest.raises(ValueError, match='sim_time needs mock hardware'):
+        BringupNode(context=ros_context, parameter_overrides=[
+            Parameter('hardware', value='robot'), Parameter('sim_time', value=True)])
+    node = BringupNode(context=ros_context, parameter_overrides=[
+        Parameter('hardware', value='mock'), Parameter('sim_time', value=True)])
+    assert node.value['sim_time'] is True
+    node.destroy_node()
