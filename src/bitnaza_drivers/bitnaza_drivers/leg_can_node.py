@@ -350,10 +350,12 @@ class LegCanDriverNode(Node):
     def destroy_node(self) -> None:
         """Zero velocity + quick stop, then disable voltage; release the buses; destroy."""
         master = getattr(self, 'master', None)
-        if master is not None:
-            master.close()
-            self.master = None
-        super().destroy_node()
+        try:
+            if master is not None:
+                self.master = None
+                master.close()
+        finally:
+            super().destroy_node()
 
 
 def main(args=None) -> int:
