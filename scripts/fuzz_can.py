@@ -121,6 +121,9 @@ class _Fuzzer:
             return
         for leg in LEGS:
             self.emu.clear_drive_fault(leg)
+            # A sensor whose (injected) EMCY has cleared says so with the EMCY reset code.
+            cob, data = cia402.emcy(0x10 + leg, 0x0000, 0x00)
+            self._send(arbitration_id=cob, data=data)
         try:
             self.master.recover(time.monotonic())
             self.run_for(0.05)

@@ -18,4 +18,4 @@ def test_malformed_frames_never_raise_nor_publish_out_of_range(no_leaked_buses):
     # The drops were counted and the legs really moved between the cases.
     assert result['extended_frames'] > 50 and result['remote_frames'] > 50
     assert result['error_frames'] > 50
-    assert result['enables'] > 5 and result['cycles_enabled'] > 50, result
+    assert result['enables'] > 30 and result['cycles_enabled'] > 200, result
