@@ -13,6 +13,7 @@ node; both must be 0. ``run(cases, seed)`` is what ``scripts/fuzz.py`` and the t
 import argparse
 import math
 import os
+import re
 import sys
 import time
 from typing import Dict, List
@@ -87,7 +88,7 @@ def run(cases: int = 100, seed: int = 1, graphs=GRAPHS, verbose: bool = False) -
             session.spin_for(20.0, until=lambda: session.bringup.enabled)
             for k, node in enumerate(session.nodes):
                 name = node.get_fully_qualified_name()
-                if name.startswith('/leg_') and not name.startswith('/leg_1/'):
+                if re.match(r'/leg_[2-9]/', name):
                     continue        # leg_1's controller stands for the six (same code)
                 before = watch.commands
                 t0 = time.monotonic()
