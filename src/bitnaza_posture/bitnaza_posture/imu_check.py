@@ -26,7 +26,8 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Sequence, Tuple
 
-from bitnaza_msgs_py import robot
+from bitnaza_msgs_py.robot import (GRAVITY_M_PER_S2, IMU_ACCELERATION_RANGE_M_PER_S2,
+                                   IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
 
 RULES = ('acceleration_range', 'rate_range', 'spike', 'gravity_mismatch')
 
@@ -48,8 +49,8 @@ class ImuCheckConfig:
     :param gravity_m_per_s2: g
     """
 
-    acceleration_range_m_per_s2: float = robot.IMU_ACCELERATION_RANGE_M_PER_S2
-    angular_rate_range_rad_per_s: float = robot.IMU_ANGULAR_RATE_RANGE_RAD_PER_S
+    acceleration_range_m_per_s2: float = IMU_ACCELERATION_RANGE_M_PER_S2
+    angular_rate_range_rad_per_s: float = IMU_ANGULAR_RATE_RANGE_RAD_PER_S
     spike_acceleration_m_per_s2: float = 30.0
     spike_rate_rad_per_s: float = 3.0
     spike_angle_rad: float = 0.15
@@ -57,7 +58,7 @@ class ImuCheckConfig:
     quasi_static_rate_rad_per_s: float = 0.1
     gravity_angle_max_rad: float = math.radians(5.0)
     gravity_samples: int = 10
-    gravity_m_per_s2: float = robot.GRAVITY_M_PER_S2
+    gravity_m_per_s2: float = GRAVITY_M_PER_S2
 
     def validate(self) -> None:
         """Raise ValueError with a reason when a limit is not finite and positive."""
