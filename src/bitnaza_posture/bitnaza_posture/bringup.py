@@ -37,7 +37,8 @@ from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_state,
                                       parse_imu)
-from bitnaza_msgs_py.node_tools import make_executor, ParameterSet
+from bitnaza_msgs_py.node_tools import (init_process, make_executor, ParameterSet,
+                                        StopSignals)
 from bitnaza_msgs_py.qos import qos_for
 
 HARDWARE = ('mock', 'mock_wire', 'robot')
@@ -584,6 +585,7 @@ class BringupSession:
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None) -> None:
         self.context = context
+        self.stop: Optional[StopSignals] = None      # run() sets the process's signals
         self.bringup = BringupNode(context=context, cli_args=cli_args,
                                    parameter_overrides=parameter_overrides or [])
         self.nodes = build_graph(self.bringup, context)
@@ -642,8 +644,9 @@ class BringupSession:
         return time.monotonic() - self.started_wall_s
 
     def context_ok(self) -> bool:
-        """Return whether the rclpy context is still up."""
-        return rclpy.ok(context=self.context)
+        """Return whether the rclpy context is still up and no stop signal came."""
+        return rclpy.ok(context=self.context) and not (self.stop is not None
+                                                       and self.stop.requested)
 
     def summary(self) -> Dict[str, object]:
         """Return the posture report so far."""
@@ -686,9 +689,18 @@ def run(args=None, parameter_overrides=None, context=None,
     :param context: an initialised rclpy Context (None: init the default one here)
     """
     own_context = context is None
+    stop = None
     if own_context:
-        rclpy.init(args=args)
-    session = BringupSession(context, parameter_overrides)
+        # SIGINT, SIGTERM, SIGHUP and SIGQUIT only end the spin; the finally below destroys
+        # every node (node_tools.StopSignals).
+        stop = init_process(args=args)
+    try:
+        session = BringupSession(context, parameter_overrides)
+    except BaseException:
+        if stop is not None:
+            stop.restore()
+        raise
+    session.stop = stop
     duration = session.duration_s
     how_long = 'until Ctrl-C' if math.isinf(duration) else \
         f'{duration:.1f} s' + (' after the legs are enabled' if session.bringup.auto_enables
@@ -720,6 +732,8 @@ def run(args=None, parameter_overrides=None, context=None,
         session.close()
         if own_context:
             rclpy.try_shutdown()
+        if stop is not None:
+            stop.restore()
     summary['nodes_destroyed'] = list(session.destroyed)
     path = session.bringup.value['report_json']
     if path:
