@@ -6,7 +6,6 @@ a fake force stream (no hardware needed); memory with tracemalloc on a PostureMo
 million samples; the summary against the unbounded monitor it replaced; ``--help`` and the
 signals on bringup started as a process of its own, as on the robot.
 """
-import inspect
 import math
 import os
 import random
@@ -388,21 +387,8 @@ SIGNALS = ['SIGINT', 'SIGTERM', 'SIGHUP', 'SIGQUIT']
 NODE_COUNT = 9      # mock, planner, six controllers, bringup
 
 
-# The lead wires bringup's run() to node_tools.init_process (StopSignals); until then the
-# test is expected to fail: always for SIGHUP and SIGQUIT (their default action kills the
-# process: strict), sometimes for SIGINT and SIGTERM (a traceback or FATAL line when the
-# signal lands inside a timer callback). Once wired, all four are plain tests.
-WIRED = 'init_process' in inspect.getsource(bringup.run) \
-    or 'StopSignals' in inspect.getsource(bringup.run)
-
-
-def _unwired(name):
-    return pytest.param(name, marks=pytest.mark.xfail(
-        not WIRED, strict=name in ('SIGHUP', 'SIGQUIT'),
-        reason='bringup not yet on node_tools.StopSignals'))
-
-
-@pytest.mark.parametrize('name', [_unwired(name) for name in SIGNALS])
+# bringup's run() is on node_tools.init_process (StopSignals): every stop signal ends the spin.
+@pytest.mark.parametrize('name', SIGNALS)
 def test_bringup_ends_cleanly_on_signal(name, ros_domain, tmp_path):
     report = tmp_path / 'report.json'
     args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
