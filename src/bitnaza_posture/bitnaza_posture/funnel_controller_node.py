@@ -108,6 +108,7 @@ class FunnelControllerNode(Node):
         self._desired_n: Optional[float] = None
         self._desired_rx_s = -math.inf
         self._last_force_rx_s: Optional[float] = None
+        self._had_valid_force = False     # a NaN before any valid sample is still start-up
         self._stop_reason: Optional[str] = 'waiting for the first force sample'
         self._stop_kind: Optional[str] = 'waiting_force'
         self.rejected: Dict[str, int] = {rule: 0 for rule in INPUT_RULES}
@@ -324,6 +325,11 @@ class FunnelControllerNode(Node):
         self._last_force_rx_s = now_s
         if not math.isfinite(force_n):
             self.bad_messages += 1
+            if not self._had_valid_force:
+                # The driver marks a sensor it has not heard yet invalid: start-up, not a fault.
+                self._stop('waiting_force', f'waiting for a valid force sample of '
+                           f'{self._leg_name} (the driver reports it invalid so far)', stamp)
+                return
             self._stop('force_invalid', f'force sensor of {self._leg_name} invalid '
                        f'({force_n!r})', stamp)
             return
@@ -332,6 +338,7 @@ class FunnelControllerNode(Node):
             self._stop('force_range', f'force {force_n:.6g} N of {self._leg_name} is outside '
                        f'the sensor rated range [{sensor_low:g}, {sensor_high:g}] N', stamp)
             return
+        self._had_valid_force = True
         if self._waiting_for_clock(now_s):
             self._stop('waiting_clock', 'use_sim_time: waiting for the first /clock', stamp)
             return

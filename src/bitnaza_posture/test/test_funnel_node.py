@@ -409,6 +409,28 @@ def test_startup_waiting_is_warn_not_error(ros_context):
         h.close()
 
 
+def test_invalid_force_before_any_valid_sample_is_waiting_after_one_a_fault(ros_context):
+    # A CAN driver marks a sensor it has not heard yet NaN: at start-up that is waiting
+    # (WARN, no stop counted); once a valid sample came, NaN is a fault (ERROR, a stop).
+    h = Harness(ros_context, overrides=[('watchdog_timeout_s', 0.5)])
+    try:
+        h.send_desired(800.0)
+        for _ in range(20):                              # the stream flows, all NaN
+            assert _velocity(h.send_force(math.nan)) == 0.0
+            h.spin_for(0.02)
+        assert h.node.stops == 0 and h.node.rejected['force_invalid'] == 0
+        assert 'waiting for a valid force sample' in h.node._stop_reason
+        assert all(s.level == DiagnosticStatus.WARN for s in h.statuses()), \
+            [(s.level, s.message) for s in h.statuses()]
+        h.send_force(800.0)                              # a valid sample: control starts
+        assert _velocity(h.send_force(math.nan)) == 0.0
+        assert h.node.stops == 1 and h.node.rejected['force_invalid'] == 1
+        assert wait_for(h.executor, lambda: h.statuses()[-1].level == DiagnosticStatus.ERROR
+                        and 'invalid' in h.statuses()[-1].message, 5.0)
+    finally:
+        h.close()
+
+
 def test_safety_limits_cannot_be_loosened_live(harness):
     h = harness
     for name, value in [('watchdog_timeout_s', 10.0), ('watchdog_timeout_s', 0.51),
