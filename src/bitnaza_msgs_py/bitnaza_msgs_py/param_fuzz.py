@@ -7,7 +7,9 @@ values through ``<node>/set_parameters`` and ``set_parameters_atomically``, exac
 caller's ``check()`` holds (for example: every command published so far is finite and
 bounded). Exceptions that escape the executor (a parameter callback that raises) are
 caught and reported, not raised, so one run reports every case that breaks the node.
-Deterministic for a given seed.
+Deterministic for a given seed. :func:`parameter_sets` gives the same values as a
+hypothesis strategy, and :class:`ParameterClient` sets one drawn set, for property tests
+(hypothesis is a test dependency; it is imported only there).
 """
 import math
 import random
@@ -204,6 +206,101 @@ def fuzz_parameters(executor, target_node: Node, cases: int = 200, seed: int = 1
         executor.remove_node(client_node)
         client_node.destroy_node()
     return report
+
+
+class ParameterClient:
+    """
+    Sets parameters of one node through its services and spins until the answer.
+
+    Exceptions that escape the executor while waiting are collected in ``exceptions``.
+    """
+
+    def __init__(self, executor, target_node: Node, answer_timeout_s: float = 5.0) -> None:
+        global _fuzzer_count
+        _fuzzer_count += 1
+        self._executor = executor
+        self._timeout_s = answer_timeout_s
+        self._report = ParameterFuzzReport()
+        fqn = target_node.get_fully_qualified_name()
+        self.node = Node(f'param_client_{_fuzzer_count}', context=target_node.context)
+        executor.add_node(self.node)
+        self._set = self.node.create_client(SetParameters, f'{fqn}/set_parameters')
+        self._get = self.node.create_client(GetParameters, f'{fqn}/get_parameters')
+        if not _spin(executor, self._report, 10.0, until=lambda: self._set.service_is_ready()
+                     and self._get.service_is_ready()):
+            self.close()
+            raise TimeoutError(f'{fqn}: parameter services never appeared')
+
+    @property
+    def exceptions(self) -> List[str]:
+        """Return the exceptions that escaped the executor so far."""
+        return self._report.exceptions
+
+    def set(self, pairs, settle_s: float = 0.02) -> Optional[List[bool]]:
+        """Set ``[(name, value), ...]``; return each one's success (None: no answer)."""
+        params = [Parameter(name, value=value).to_parameter_msg() for name, value in pairs]
+        future = self._set.call_async(SetParameters.Request(parameters=params))
+        if not _spin(self._executor, self._report, self._timeout_s, until=future.done) \
+                or future.result() is None:
+            return None
+        _spin(self._executor, self._report, settle_s)
+        return [r.successful for r in future.result().results]
+
+    def alive(self, name: str) -> bool:
+        """Return whether the node answers a get_parameters call for ``name``."""
+        future = self._get.call_async(GetParameters.Request(names=[name]))
+        return _spin(self._executor, self._report, self._timeout_s, until=future.done) \
+            and future.result() is not None
+
+    def close(self) -> None:
+        """Remove and destroy the client node."""
+        self._executor.remove_node(self.node)
+        self.node.destroy_node()
+
+
+def value_strategy(descriptor: ParameterDescriptor, current):
+    """Return a hypothesis strategy of values to try for a parameter of this descriptor."""
+    from hypothesis import strategies as st
+    extremes = st.sampled_from(TINY_AND_HUGE + NON_FINITE)
+    wrong_type = st.sampled_from(('nonsense', True, 7, 1.5, [1.0, 2.0]))
+    kind = descriptor.type
+    if kind == ParameterType.PARAMETER_DOUBLE:
+        options = [extremes, st.floats(allow_nan=True, allow_infinity=True)]
+        if descriptor.floating_point_range:
+            r = descriptor.floating_point_range[0]
+            options += [st.floats(r.from_value, r.to_value), st.floats(r.from_value, r.to_value),
+                        st.sampled_from((r.from_value, r.to_value))]
+        return st.one_of(*options, wrong_type)
+    if kind == ParameterType.PARAMETER_INTEGER:
+        options = [st.integers(-(2 ** 63), 2 ** 63 - 1)]
+        if descriptor.integer_range:
+            r = descriptor.integer_range[0]
+            options += [st.integers(r.from_value - 2, r.to_value + 2)] * 2
+        return st.one_of(*options, wrong_type)
+    if kind == ParameterType.PARAMETER_BOOL:
+        return st.one_of(st.booleans(), wrong_type)
+    if kind == ParameterType.PARAMETER_STRING:
+        match = _CHOICES.search(descriptor.description or '')
+        choices = [c.strip().strip('\'"') for c in match.group(1).split(',')] if match else []
+        return st.one_of(st.sampled_from(choices + [current, '', 'nonsense']), st.text(max_size=8))
+    if kind == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        n = len(current)
+        return st.lists(st.one_of(st.floats(-1e4, 1e4), extremes), min_size=max(0, n - 1),
+                        max_size=n + 1)
+    return st.just(current)
+
+
+def parameter_sets(target_node: Node, names: Optional[Sequence[str]] = None,
+                   skip: Sequence[str] = ('use_sim_time', 'start_type_description_service'),
+                   max_size: int = 3):
+    """Return a hypothesis strategy of ``[(name, value), ...]`` for ``target_node``."""
+    from hypothesis import strategies as st
+    all_names = list(names) if names is not None else sorted(
+        n for n in target_node._parameters.keys() if n not in skip)
+    descriptors = dict(zip(all_names, target_node.describe_parameters(all_names)))
+    pair = st.sampled_from(all_names).flatmap(lambda n: value_strategy(
+        descriptors[n], target_node.get_parameter(n).value).map(lambda v, n=n: (n, v)))
+    return st.lists(pair, min_size=1, max_size=max_size, unique_by=lambda p: p[0])
 
 
 def _describe(params) -> str:
