@@ -11,6 +11,7 @@ import time
 from typing import Callable, Dict, Optional
 
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 import serial
 from sensor_msgs.msg import Imu
@@ -151,7 +152,10 @@ class Mti300DriverNode(Node):
         self._rpy_pub = self.create_publisher(Vector3Stamped, _RPY_TOPIC,
                                               qos_for(contract.IMU_RPY))
         self._diagnostics = DiagnosticsPublisher(self)
-        self._poll_timer = self.create_timer(p.values['poll_period_s'], self._poll)
+        # The port is drained on the steady clock: with use_sim_time a slow simulated clock
+        # must not slow the reads (the stamps still follow the node clock).
+        self._poll_timer = self.create_timer(p.values['poll_period_s'], self._poll,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
         # imu/rpy is for people and plots: skip the second publish while nobody listens
