@@ -17,7 +17,7 @@ test: setup
 	@$(ENV) && python -m pytest $(PYTEST_ARGS)
 
 experiments: setup
-	@$(ENV) && export ROS_DOMAIN_ID=62 && python -m bitnaza_posture.experiments --out results
+	@$(ENV) && export ROS_DOMAIN_ID=62 && python -m bitnaza_posture.system.experiments --out results
 
 bench: setup
 	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done

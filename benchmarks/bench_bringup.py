@@ -2,8 +2,8 @@
 """
 Benchmark: the simulation's real-time factor and the bringup's CPU use (figures, no asserts).
 
-1. Fast path: the nine experiments (``bitnaza_posture.experiments.run_fast``) stepped without
-   DDS; prints simulated seconds per wall second (target: >= 20x, all nine under a minute).
+1. Fast path: the nine experiments (``bitnaza_posture.system.experiments.run_fast``) stepped
+   without DDS; prints simulated seconds per wall second (target: >= 20x, all nine under a minute).
 2. Real-time path: ``bringup`` on the mock robot (mock physics, planner, six funnel
    controllers in one process) for a fixed time; prints the process CPU as a share of one
    core and the force-loop rate reached.
@@ -19,7 +19,7 @@ os.environ['ROS_DOMAIN_ID'] = '66'
 
 def bench_fast_path() -> None:
     """Print the fast path's real-time factor over the nine experiments."""
-    from bitnaza_posture.experiments import run_fast
+    from bitnaza_posture.system.experiments import run_fast
     wall0 = time.perf_counter()
     runs = run_fast()
     wall = time.perf_counter() - wall0
@@ -36,7 +36,7 @@ def bench_bringup(duration_s: float, executor: str) -> None:
     import rclpy
     from rclpy.parameter import Parameter
 
-    from bitnaza_posture.bringup import BringupSession
+    from bitnaza_posture.system.bringup import BringupSession
     rclpy.init()
     session = BringupSession(parameter_overrides=[
         Parameter('course', value='parallel'), Parameter('duration_s', value=duration_s),

@@ -76,12 +76,12 @@ class HostDeathRig:
         env = _env(domain)
         self._files = []
         self.emulator = self._spawn('emulator', [
-            sys.executable, '-m', 'bitnaza_drivers.can_emulator', '--link', self.link,
+            sys.executable, '-m', 'bitnaza_drivers.mock.can_emulator', '--link', self.link,
             '--status-file', self.status_path], env)
         self._wait(lambda: os.path.islink(self.link) and os.path.exists(self.status_path),
                    30.0, 'the emulator did not create its pty link and status file')
         self.driver = self._spawn('driver', [
-            sys.executable, '-m', 'bitnaza_drivers.leg_can_node', '--ros-args',
+            sys.executable, '-m', 'bitnaza_drivers.legs.leg_can_node', '--ros-args',
             '-p', 'interface:=slcan', '-p', f'channel:={self.link}',
             '-p', f'cycle_rate_hz:={cycle_rate_hz}',
             # Generous host-side timeouts: the machine is shared; the drive side is measured.

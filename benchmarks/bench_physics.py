@@ -2,7 +2,7 @@
 """
 Real-time factor of the mock robot's physics at the force-loop rate.
 
-Steps :class:`bitnaza_drivers.physics.RobotSimulator` across each course at 250 Hz with a
+Steps :class:`bitnaza_drivers.mock.physics.RobotSimulator` across each course at 250 Hz with a
 trivial controller (a proportional force loop per leg on the noisy force samples, with a
 20 Hz IMU sample), and prints simulated seconds per wall second. Target: >= 20x.
 
@@ -22,9 +22,9 @@ for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
 
 import numpy as np  # noqa: E402
 
-from bitnaza_drivers.courses import COURSE_NAMES, load_course  # noqa: E402
-from bitnaza_drivers.physics import RobotSimulator, SimulationParameters  # noqa: E402
-from bitnaza_drivers.sensors import RateGate  # noqa: E402
+from bitnaza_drivers.mock.courses import COURSE_NAMES, load_course  # noqa: E402
+from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters  # noqa: E402
+from bitnaza_drivers.mock.sensor_models import RateGate  # noqa: E402
 
 STATIC_N = 712.86
 GAIN_M_PER_S_PER_N = 5000.0 / 36000.0 / 400.0      # u = e / 400 N, v = k_p u / K

@@ -22,7 +22,7 @@ TOP = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SRC_PATHS = [os.path.join(TOP, 'src', p) for p in ('bitnaza_msgs_py', 'bitnaza_drivers')]
 sys.path[:0] = SRC_PATHS
 
-from bitnaza_drivers import xbus  # noqa: E402
+from bitnaza_drivers.imu import xbus  # noqa: E402
 from bitnaza_msgs_py.geometry import rpy_to_quaternion  # noqa: E402
 
 
@@ -71,11 +71,11 @@ def bench_node(rate_hz: int = 400, window_s: float = 10.0, warmup_s: float = 4.0
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(SRC_PATHS + [os.environ.get(
         'PYTHONPATH', '')]))
     link = os.path.join(tempfile.mkdtemp(prefix='bench_mti_'), 'tty')
-    emulator = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_emulator',
+    emulator = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mock.mti300_emulator',
                                  '--link', link, '--roll-deg', '3', '--sway-deg', '2'],
                                 env=env, stdout=subprocess.PIPE, text=True)
     emulator.stdout.readline()
-    driver = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_node',
+    driver = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.imu.mti300_node',
                                '--ros-args', '-p', f'port:={link}', '-p', f'rate_hz:={rate_hz}',
                                '-p', 'baudrate:=921600',    # 400 Hz overflows 115200 baud
                                '--log-level', 'warn'], env=env)

@@ -18,7 +18,7 @@ os.environ.setdefault('MPLBACKEND', 'Agg')
 
 import rclpy  # noqa: E402  (after the DDS environment)
 
-from bitnaza_posture.bringup import BringupSession, config_file, format_report  # noqa: E402
+from bitnaza_posture.system.bringup import BringupSession, config_file, format_report  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'demo_output')
 
@@ -81,7 +81,7 @@ def main() -> int:
     print(f"[demo] whole graph: {summary['cpu_fraction_of_one_core'] * 100:.0f} % of one core")
     posture_png = os.path.normpath(os.path.join(OUT, 'posture.png'))
     write_posture_figure(monitor, session.title, posture_png)
-    from bitnaza_posture.leg_demo import write_leg_demo_figure
+    from bitnaza_posture.system.leg_demo import write_leg_demo_figure
     leg_png = os.path.normpath(os.path.join(OUT, 'leg_demo.png'))
     write_leg_demo_figure(leg_png)
     print(f'[demo] figures: {posture_png}, {leg_png}')

@@ -2,7 +2,7 @@
 """
 Fuzz the legs' CAN master with malformed frames while live emulated drives answer.
 
-:class:`~bitnaza_drivers.leg_can_bus.LegCanMaster` runs its cycle against the CAN emulator
+:class:`~bitnaza_drivers.legs.leg_can_bus.LegCanMaster` runs its cycle against the CAN emulator
 (six CiA 402 drives with their heartbeat consumer, six force sensors) on a python-can
 ``virtual`` bus, with the legs enabled and commanded (random velocities, some beyond the
 top speed). A third bus on the same channel injects, one case per cycle: frames with a
@@ -37,11 +37,11 @@ for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
 
 import can  # noqa: E402
 
-from bitnaza_drivers import cia402  # noqa: E402
-from bitnaza_drivers.can_emulator import default_dbc_path, LegCanEmulator  # noqa: E402
-from bitnaza_drivers.force_sensor import ForceSensorBank  # noqa: E402
-from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig  # noqa: E402
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig  # noqa: E402
+from bitnaza_drivers.legs import cia402  # noqa: E402
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank  # noqa: E402
+from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig  # noqa: E402
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig  # noqa: E402
 from bitnaza_msgs_py.robot import CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N  # noqa: E402
 
 LEGS = tuple(range(1, 7))

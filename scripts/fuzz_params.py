@@ -73,7 +73,7 @@ class CommandWatch:
 
 def run(cases: int = 100, seed: int = 1, graphs=GRAPHS, verbose: bool = False) -> Dict:
     """Fuzz every node of each graph with ``cases`` sets; return the totals and per node."""
-    from bitnaza_posture.bringup import BringupSession
+    from bitnaza_posture.system.bringup import BringupSession
     totals = dict(cases=0, exceptions=0, out_of_range=0, unanswered=0, accepted=0,
                   commands=0, nodes={})
     for g, (hardware, controller) in enumerate(graphs):

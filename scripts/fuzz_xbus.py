@@ -34,7 +34,7 @@ for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
     if _path not in sys.path:
         sys.path.insert(0, _path)
 
-from bitnaza_drivers import xbus  # noqa: E402
+from bitnaza_drivers.imu import xbus  # noqa: E402
 from bitnaza_msgs_py.geometry import rpy_to_quaternion  # noqa: E402
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,  # noqa: E402
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
@@ -335,7 +335,7 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    from bitnaza_drivers.mti300_node import Mti300DriverNode
+    from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
     from bitnaza_msgs_py.node_tools import make_executor
 
     own_context = context is None

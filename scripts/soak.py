@@ -54,7 +54,7 @@ LATENCY_BINS_S = [k * 1e-4 for k in range(1, 2001)]     # 0.1 ms bins up to 200 
 
 # (name, package, executable, module, parameter file, extra --ros-args)
 SPLIT_NODES = [('mock_hardware', 'bitnaza_drivers', 'mock_hardware',
-                'bitnaza_drivers.mock_hardware_node', 'mock_hardware.yaml', [])]
+                'bitnaza_drivers.mock.mock_hardware_node', 'mock_hardware.yaml', [])]
 SPLIT_NODES.append(('posture_planner', 'bitnaza_posture', 'posture_planner',
                     'bitnaza_posture.posture_planner_node', 'posture_planner.yaml', []))
 SPLIT_NODES += [(f'leg_{i}/funnel_controller', 'bitnaza_posture', 'funnel_controller',
@@ -342,7 +342,7 @@ def start_children(mode: str, args, course_path: str, log_dir: str) -> List[Chil
         # Bringup ends by itself just after the measurement (its duration counts from the
         # enable), so the soak's result does not depend on the signal path (tested apart).
         run_s = min(3600.0, args.warmup_s + args.duration_s + OWN_END_MARGIN_S)
-        argv = executable('bitnaza_posture', 'bringup', 'bitnaza_posture.bringup',
+        argv = executable('bitnaza_posture', 'bringup', 'bitnaza_posture.system.bringup',
                           args.from_source)
         argv += ['--ros-args', '--params-file', config('bringup.yaml'),
                  '-p', f'course:={course_path}', '-p', f'duration_s:={run_s}',

@@ -25,12 +25,12 @@ NODES = {
                                   'ImpedanceControllerNode', '/leg_5', {'leg': 5}),
     'posture_planner.yaml': ('bitnaza_posture.posture_planner_node', 'PosturePlannerNode',
                              '/', {}),
-    'mock_hardware.yaml': ('bitnaza_drivers.mock_hardware_node', 'MockHardwareNode', '/', {}),
-    'mti300_driver.yaml': ('bitnaza_drivers.mti300_node', 'Mti300DriverNode', '/',
+    'mock_hardware.yaml': ('bitnaza_drivers.mock.mock_hardware_node', 'MockHardwareNode', '/', {}),
+    'mti300_driver.yaml': ('bitnaza_drivers.imu.mti300_node', 'Mti300DriverNode', '/',
                            {'port': '/nonexistent/config_test_tty'}),
-    'leg_can_driver.yaml': ('bitnaza_drivers.leg_can_node', 'LegCanDriverNode', '/',
+    'leg_can_driver.yaml': ('bitnaza_drivers.legs.leg_can_node', 'LegCanDriverNode', '/',
                             {'interface': 'virtual', 'channel': 'config_test'}),
-    'bringup.yaml': ('bitnaza_posture.bringup', 'BringupNode', '/', {}),
+    'bringup.yaml': ('bitnaza_posture.system.bringup', 'BringupNode', '/', {}),
 }
 
 

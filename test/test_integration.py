@@ -28,7 +28,7 @@ from std_msgs.msg import Float64MultiArray
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import joint_values, parse_funnel_state
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_posture.bringup import BringupSession
+from bitnaza_posture.system.bringup import BringupSession
 
 pytestmark = pytest.mark.ros
 
@@ -72,7 +72,7 @@ def _bringup_process(domain_id, report_path, **params):
                ('bitnaza_msgs_py', 'bitnaza_posture', 'bitnaza_drivers')]
     env['PYTHONPATH'] = os.pathsep.join(sources + [env.get('PYTHONPATH', '')])
     env['AMENT_PREFIX_PATH'] = _source_tree_prefix_path(env)
-    args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
+    args = [sys.executable, '-m', 'bitnaza_posture.system.bringup', '--ros-args', '--params-file',
             os.path.join(TOP, 'config', 'bringup.yaml'), '-p', f'report_json:={report_path}']
     for key, value in params.items():
         args += ['-p', f'{key}:={value}']

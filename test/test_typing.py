@@ -13,14 +13,14 @@ CORE_MODULES = [
     'bitnaza_posture/bitnaza_posture/planner.py',
     'bitnaza_posture/bitnaza_posture/impedance.py',
     'bitnaza_posture/bitnaza_posture/imu_check.py',
-    'bitnaza_drivers/bitnaza_drivers/xbus.py',
-    'bitnaza_drivers/bitnaza_drivers/cia402.py',
-    'bitnaza_drivers/bitnaza_drivers/leg_safety.py',
-    'bitnaza_drivers/bitnaza_drivers/physics.py',
-    'bitnaza_drivers/bitnaza_drivers/courses.py',
-    'bitnaza_drivers/bitnaza_drivers/sensors.py',
-    'bitnaza_drivers/bitnaza_drivers/force_sensor.py',
-    'bitnaza_drivers/bitnaza_drivers/mti300_plausibility.py',
+    'bitnaza_drivers/bitnaza_drivers/imu/xbus.py',
+    'bitnaza_drivers/bitnaza_drivers/legs/cia402.py',
+    'bitnaza_drivers/bitnaza_drivers/legs/leg_safety.py',
+    'bitnaza_drivers/bitnaza_drivers/mock/physics.py',
+    'bitnaza_drivers/bitnaza_drivers/mock/courses.py',
+    'bitnaza_drivers/bitnaza_drivers/mock/sensor_models.py',
+    'bitnaza_drivers/bitnaza_drivers/legs/force_sensor.py',
+    'bitnaza_drivers/bitnaza_drivers/imu/mti300_plausibility.py',
 ]
 
 

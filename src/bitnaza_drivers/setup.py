@@ -51,12 +51,12 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'mti300_driver = bitnaza_drivers.mti300_node:main',
-            'leg_can_driver = bitnaza_drivers.leg_can_node:main',
-            'mock_hardware = bitnaza_drivers.mock_hardware_node:main',
-            'mock_wire = bitnaza_drivers.mock_wire:main',
-            'mti300_emulator = bitnaza_drivers.mti300_emulator:main',
-            'leg_can_emulator = bitnaza_drivers.can_emulator:main'
+            'mti300_driver = bitnaza_drivers.imu.mti300_node:main',
+            'leg_can_driver = bitnaza_drivers.legs.leg_can_node:main',
+            'mock_hardware = bitnaza_drivers.mock.mock_hardware_node:main',
+            'mock_wire = bitnaza_drivers.mock.mock_wire:main',
+            'mti300_emulator = bitnaza_drivers.mock.mti300_emulator:main',
+            'leg_can_emulator = bitnaza_drivers.mock.can_emulator:main'
         ],
     },
 )

@@ -53,8 +53,8 @@ setup(
             'funnel_controller = bitnaza_posture.funnel_controller_node:main',
             'impedance_controller = bitnaza_posture.impedance_controller_node:main',
             'posture_planner = bitnaza_posture.posture_planner_node:main',
-            'bringup = bitnaza_posture.bringup:main',
-            'experiments = bitnaza_posture.experiments:main'
+            'bringup = bitnaza_posture.system.bringup:main',
+            'experiments = bitnaza_posture.system.experiments:main'
         ],
     },
 )

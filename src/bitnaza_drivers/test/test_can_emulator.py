@@ -6,9 +6,9 @@ import can
 import pytest
 from can_fixtures import no_leaked_buses  # noqa: F401 - fixture
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.can_emulator import EmulatedDrive, LegCanEmulator, SlcanPtyBus
-from bitnaza_drivers.cia402 import State
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.mock.can_emulator import EmulatedDrive, LegCanEmulator, SlcanPtyBus
+from bitnaza_drivers.legs.cia402 import State
 
 
 def _apply(drive, cw, target=0):
@@ -231,7 +231,7 @@ def test_cli_status_file_and_clean_sigterm(tmp_path):
     import sys
     link, status = tmp_path / 'can', tmp_path / 'status.json'
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.can_emulator', '--link',
+    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mock.can_emulator', '--link',
                              str(link), '--status-file', str(status),
                              '--heartbeat-consumer', 'on'],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)

@@ -2,8 +2,8 @@
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.cia402 import DriveStateMachine, Goal, State
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.cia402 import DriveStateMachine, Goal, State
 
 
 def test_golden_frames():

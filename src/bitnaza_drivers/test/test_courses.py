@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import yaml
 
-from bitnaza_drivers.courses import (Course, course_from_dict, COURSE_NAMES, CourseError,
-                                     courses_dir, load_course, RoughGround, Slope)
-from bitnaza_drivers.physics import RobotSimulator
+from bitnaza_drivers.mock.courses import (Course, course_from_dict, COURSE_NAMES, CourseError,
+                                          courses_dir, load_course, RoughGround, Slope)
+from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import robot
 
 LEFT_Y, RIGHT_Y = 0.4, -0.4

@@ -5,9 +5,8 @@ import os
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.can_emulator import default_dbc_path
-from bitnaza_drivers.force_sensor import ForceSensorBank, ForceSensorError
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank, ForceSensorError
 
 
 @pytest.fixture

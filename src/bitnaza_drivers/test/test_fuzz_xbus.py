@@ -4,8 +4,8 @@ import os
 
 import pytest
 
-from bitnaza_drivers import mti300_plausibility
-from bitnaza_drivers import xbus
+from bitnaza_drivers.imu import mti300_plausibility
+from bitnaza_drivers.imu import xbus
 
 pytestmark = pytest.mark.ros
 

@@ -6,11 +6,11 @@ import can
 import pytest
 from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.can_emulator import default_dbc_path, LegCanEmulator, SlcanPtyBus
-from bitnaza_drivers.force_sensor import ForceSensorBank
-from bitnaza_drivers.leg_can_bus import BusLink, frame_bits, LegCanError, LegCanMaster
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator, SlcanPtyBus
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
+from bitnaza_drivers.legs.leg_can_bus import BusLink, frame_bits, LegCanError, LegCanMaster
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 
 LEGS = range(1, 7)
 # Generous timeouts: the rig shares two cores with other suites; each rule has its own test.
@@ -168,7 +168,7 @@ def test_bad_bus_layout(no_leaked_buses):  # noqa: F811
 
 
 def test_a_bus_that_cannot_open_starts_down_and_reopens_with_backoff(no_leaked_buses):  # noqa
-    from bitnaza_drivers.leg_can_bus import MasterConfig
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
     channel = unique_channel()
     attempts = []
 
@@ -212,7 +212,7 @@ def test_drives_configured_before_nmt_start(guarded_rig):
 
 
 def test_extra_vendor_writes_and_consumer_time(no_leaked_buses):  # noqa: F811
-    from bitnaza_drivers.leg_can_bus import MasterConfig
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
     config = MasterConfig(heartbeat_consumer_time_s=0.2, master_node_id=0x70,
                           extra_sdo_writes=(cia402.parse_sdo_write('0x2010,0,2,20'),
                                             cia402.parse_sdo_write('0x2011,3,4,-1')))
@@ -229,7 +229,7 @@ def test_extra_vendor_writes_and_consumer_time(no_leaked_buses):  # noqa: F811
 
 @pytest.mark.parametrize('fault', ['refused', 'silent', 'mismatch'])
 def test_unconfigurable_drive_cannot_be_enabled(fault, no_leaked_buses):  # noqa: F811
-    from bitnaza_drivers.leg_can_bus import MasterConfig
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
     rig = Rig([LEGS], config=MasterConfig(sdo_timeout_s=0.02, sdo_retries=1))
     drive = rig.emu(4).drives[4]
     if fault == 'refused':

@@ -16,9 +16,9 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.can_emulator import LegCanEmulator, SlcanPtyBus
-from bitnaza_drivers.leg_can_node import LegCanDriverNode
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator, SlcanPtyBus
+from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
 from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
@@ -270,7 +270,7 @@ def test_commands_with_implausible_stamps_are_rejected_and_counted(harness, offs
 
 
 def test_rejected_commands_are_logged_per_leg():
-    from bitnaza_drivers.leg_services import CommandIntake
+    from bitnaza_drivers.legs.operator_interface import CommandIntake
 
     class Logger:
         def __init__(self):
@@ -421,7 +421,7 @@ def test_start_up_values_beyond_hard_limits_refused(ros_context, name, value,
 def test_config_file_values_are_valid(ros_context, config_dir, config,
                                       no_leaked_buses):  # noqa: F811
     """Every shipped value of the stop rules is within the new bounds (node starts)."""
-    from bitnaza_drivers.leg_services import SAFETY_KEYS
+    from bitnaza_drivers.legs.operator_interface import SAFETY_KEYS
     section = yaml.safe_load(open(os.path.join(config_dir, config)))
     params = next(iter(section.values()))['ros__parameters']
     keys = [k for k in params if k in SAFETY_KEYS or k in (

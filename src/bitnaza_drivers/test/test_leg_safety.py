@@ -3,8 +3,8 @@ import math
 
 import pytest
 
-from bitnaza_drivers.leg_safety import (LEGS, LegSafetySupervisor, SafetyConfig,
-                                        SafetyInputError)
+from bitnaza_drivers.legs.leg_safety import (LEGS, LegSafetySupervisor, SafetyConfig,
+                                             SafetyInputError)
 
 CFG = SafetyConfig(command_timeout_s=0.1, force_timeout_s=0.05, stroke_min_m=0.01,
                    stroke_max_m=0.15, max_velocity_m_per_s=0.05, quick_stop_delay_s=0.0)

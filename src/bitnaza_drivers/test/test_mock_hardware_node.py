@@ -19,9 +19,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool, Trigger
 
-from bitnaza_drivers.courses import load_course
-from bitnaza_drivers.mock_hardware_node import clock_message, MockHardwareNode, SimClock
-from bitnaza_drivers.physics import RobotSimulator
+from bitnaza_drivers.mock.courses import load_course
+from bitnaza_drivers.mock.mock_hardware_node import clock_message, MockHardwareNode, SimClock
+from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_command, parse_imu, parse_leg_forces,
                                       seconds_from_time)

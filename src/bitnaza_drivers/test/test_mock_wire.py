@@ -13,7 +13,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool
 
-from bitnaza_drivers.mock_wire import build_mock_wire_graph, EMULATOR_LOG_LENGTH, MockWireNode
+from bitnaza_drivers.mock.mock_wire import build_mock_wire_graph, EMULATOR_LOG_LENGTH, MockWireNode
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_imu, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor

@@ -8,8 +8,8 @@ import time
 import pytest
 import serial
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 
 
@@ -137,7 +137,7 @@ def test_source_callable_and_tuple_form():
 
 def test_standalone_process_prints_the_path(tmp_path):
     link = str(tmp_path / 'mti')
-    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_emulator',
+    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mock.mti300_emulator',
                              '--link', link, '--roll-deg', '10', '--precision', 'fp1632'],
                             stdout=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -157,7 +157,7 @@ def test_standalone_process_prints_the_path(tmp_path):
                                     signal.SIGQUIT], ids=lambda s: signal.Signals(s).name)
 def test_standalone_process_ends_cleanly_on_signals(tmp_path, signum):
     link = str(tmp_path / 'mti')
-    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mti300_emulator',
+    proc = subprocess.Popen([sys.executable, '-m', 'bitnaza_drivers.mock.mti300_emulator',
                              '--link', link], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
     try:

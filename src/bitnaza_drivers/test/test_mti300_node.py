@@ -14,9 +14,9 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 import yaml
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
-from bitnaza_drivers.mti300_node import Mti300DriverNode
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
+from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.param_fuzz import fuzz_parameters
@@ -368,7 +368,7 @@ def test_driver_process_ends_cleanly_on_each_signal(ros_domain, signum):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), ROS_DOMAIN_ID=str(ros_domain),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'bitnaza_drivers.mti300_node', '--ros-args',
+        [sys.executable, '-m', 'bitnaza_drivers.imu.mti300_node', '--ros-args',
          '-p', f'port:={emulator.link_path}', '-p', 'rate_hz:=50'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:

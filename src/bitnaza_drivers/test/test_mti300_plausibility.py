@@ -4,9 +4,8 @@ import random
 
 import pytest
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.mti300_plausibility import (ImuPlausibility, PlausibilityLimits,
-                                                 RULES)
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
 from bitnaza_msgs_py.geometry import rpy_to_quaternion
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)

@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from bitnaza_drivers.courses import Course, load_course, Slope
-from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
-from bitnaza_drivers.sensors import ImuNoiseParameters
+from bitnaza_drivers.mock.courses import Course, load_course, Slope
+from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
+from bitnaza_drivers.mock.sensor_models import ImuNoiseParameters
 from bitnaza_msgs_py import robot
 
 DT_S = 0.004      # the 250 Hz force loop

@@ -5,9 +5,9 @@ import struct
 from hypothesis import given, HealthCheck, settings, strategies as st
 import pytest
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.xbus import (decode_frame, decode_mtdata2, decode_reals, encode_frame,
-                                  encode_mtdata2, encode_reals, XbusParser)
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu.xbus import (decode_frame, decode_mtdata2, decode_reals, encode_frame,
+                                      encode_mtdata2, encode_reals, XbusParser)
 from bitnaza_msgs_py.geometry import quaternion_to_rpy, rpy_to_quaternion
 
 GOTO_CONFIG = bytes.fromhex('FA FF 30 00 D1')

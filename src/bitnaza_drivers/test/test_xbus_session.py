@@ -3,8 +3,8 @@ import random
 
 import pytest
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.xbus import decode_frame, encode_frame, Handshake, Message, StampEstimator
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu.xbus import decode_frame, encode_frame, Handshake, Message, StampEstimator
 
 
 def _msg(mid, payload=b''):

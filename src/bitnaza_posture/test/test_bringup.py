@@ -26,10 +26,10 @@ from bitnaza_msgs_py.messages import build_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for
-from bitnaza_posture import bringup
-from bitnaza_posture.bringup import (auto_enable_allowed, BringupNode, DecimatedRecord,
-                                     PARAMETERS, PostureMonitor, progress_line, RunningStats,
-                                     usage, wants_help)
+from bitnaza_posture.system import bringup
+from bitnaza_posture.system.bringup import (auto_enable_allowed, BringupNode, DecimatedRecord,
+                                            PARAMETERS, PostureMonitor, progress_line,
+                                            RunningStats, usage, wants_help)
 
 TOP = os.path.abspath(os.path.join(os.path.dirname(__file__), '..', '..', '..'))
 
@@ -370,7 +370,7 @@ def _env(domain):
 @pytest.mark.parametrize('flag', ['--help', '-h'])
 def test_help_prints_usage_and_starts_nothing(flag, ros_domain):
     start = time.monotonic()
-    done = subprocess.run([sys.executable, '-m', 'bitnaza_posture.bringup', flag],
+    done = subprocess.run([sys.executable, '-m', 'bitnaza_posture.system.bringup', flag],
                           env=_env(ros_domain), capture_output=True, text=True, timeout=60)
     elapsed = time.monotonic() - start
     assert done.returncode == 0, done.stderr
@@ -391,7 +391,7 @@ NODE_COUNT = 9      # mock, planner, six controllers, bringup
 @pytest.mark.parametrize('name', SIGNALS)
 def test_bringup_ends_cleanly_on_signal(name, ros_domain, tmp_path):
     report = tmp_path / 'report.json'
-    args = [sys.executable, '-m', 'bitnaza_posture.bringup', '--ros-args', '--params-file',
+    args = [sys.executable, '-m', 'bitnaza_posture.system.bringup', '--ros-args', '--params-file',
             os.path.join(TOP, 'config', 'bringup.yaml'), '-p', 'duration_s:=600.0',
             '-p', f'report_json:={report}', '-p', 'progress_period_s:=0.5']
     proc = subprocess.Popen(args, env=_env(ros_domain), stdout=subprocess.PIPE,
@@ -440,7 +440,7 @@ def test_demo_figure_from_the_bounded_records(tmp_path, ros_domain):
 def test_callback_error_still_destroys_every_node(ros_context, monkeypatch, capfd):
     # An exception escaping a callback (issue 7: a parameter callback's ZeroDivisionError)
     # must not skip destroy_node: with hardware robot that is where the CAN driver stops.
-    from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+    from bitnaza_drivers.mock.mock_hardware_node import MockHardwareNode
     original = MockHardwareNode._tick
     calls = []
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from bitnaza_msgs_py import contract
-from bitnaza_posture import experiments
-from bitnaza_posture.closed_loop import run_posture
+from bitnaza_posture.system import experiments
+from bitnaza_posture.system.closed_loop import run_posture
 
 
 @pytest.fixture(scope='module')

@@ -8,9 +8,9 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 
 from bitnaza_posture.funnel import (feasibility, funnel_boundary, make_parameters,
                                     PAPER_FUNNEL_SETS)
-from bitnaza_posture.leg_demo import write_leg_demo_figure
-from bitnaza_posture.simulated_leg import (pulse_disturbance, run_closed_loop,
-                                           SimulatedLeg, step_profile)
+from bitnaza_posture.system.leg_demo import write_leg_demo_figure
+from bitnaza_posture.system.simulated_leg import (pulse_disturbance, run_closed_loop, SimulatedLeg,
+                                                  step_profile)
 
 STEP_N = 1200.0          # larger than psi(0) = 1000 N of every paper set
 STEP_TIMES_S = (1.0, 2.0)

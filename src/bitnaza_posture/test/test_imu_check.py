@@ -123,7 +123,7 @@ def test_every_accepted_sample_is_in_range_and_the_check_never_raises(samples):
 @pytest.mark.parametrize('course', ['parallel', 'rough'])
 def test_no_false_rejection_over_the_mock_courses(course, monkeypatch):
     """The simulated MTi-300 over the courses (fast path) never trips a rule."""
-    from bitnaza_posture import closed_loop
+    from bitnaza_posture.system import closed_loop
     check = ImuPlausibility()
     verdicts = []
     original = closed_loop.RobotSimulator.imu_sample

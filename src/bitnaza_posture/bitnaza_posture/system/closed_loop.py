@@ -13,8 +13,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from bitnaza_drivers.courses import load_course
-from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
+from bitnaza_drivers.mock.courses import load_course
+from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_msgs_py import contract, robot
 from bitnaza_posture.funnel import FunnelController, FunnelParameters, make_parameters
 from bitnaza_posture.impedance import ImpedanceConfig, ImpedanceLegController

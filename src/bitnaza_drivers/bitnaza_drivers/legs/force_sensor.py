@@ -20,7 +20,7 @@ from typing import Dict, Iterable, Optional, Tuple
 
 import cantools
 
-from bitnaza_drivers import cia402
+from bitnaza_drivers.legs import cia402
 from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
 
 
@@ -193,3 +193,21 @@ class ForceSensorBank:
     def frame_id(self, leg: int) -> int:
         """Return the arbitration id of leg ``leg``'s force frame."""
         return self._by_leg[leg].message.frame_id
+
+
+def default_dbc_path() -> str:
+    """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        path = os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
+                            'legs.dbc')
+        if os.path.isfile(path):
+            return path
+    except (ImportError, LookupError, ValueError):
+        pass
+    here = os.path.dirname(os.path.abspath(__file__))
+    for candidate in (os.path.join(here, '..', '..', '..', '..', 'config', 'legs.dbc'),
+                      os.path.join(here, '..', '..', 'config', 'legs.dbc')):
+        if os.path.isfile(candidate):
+            return os.path.abspath(candidate)
+    raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')

@@ -29,9 +29,9 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from bitnaza_msgs_py import robot
-from bitnaza_drivers.courses import Course, flat_course
-from bitnaza_drivers.sensors import (ForceSensorModel, ImuModel, ImuNoiseParameters,
-                                     ImuReading)
+from bitnaza_drivers.mock.courses import Course, flat_course
+from bitnaza_drivers.mock.sensor_models import (ForceSensorModel, ImuModel, ImuNoiseParameters,
+                                                ImuReading)
 
 LEG_COUNT = 6
 

@@ -342,7 +342,7 @@ class Course:
 def courses_dir() -> str:
     """Return the folder of the course files (installed share/ or the workspace's)."""
     here = os.path.dirname(os.path.abspath(__file__))
-    workspace = os.path.normpath(os.path.join(here, '..', '..', '..', 'config', 'courses'))
+    workspace = os.path.normpath(os.path.join(here, '..', '..', '..', '..', 'config', 'courses'))
     if os.path.isdir(workspace):
         return workspace
     try:

@@ -526,17 +526,17 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
     if v['sim_time']:
         mock_overrides.append(Parameter('sim_time', value=True))
     if v['hardware'] == 'mock':
-        from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+        from bitnaza_drivers.mock.mock_hardware_node import MockHardwareNode
         nodes.append(MockHardwareNode(context=context,
                                       cli_args=params_file('bitnaza_drivers',
                                                            'mock_hardware.yaml'),
                                       parameter_overrides=mock_overrides))
     elif v['hardware'] == 'mock_wire':
-        from bitnaza_drivers.mock_wire import build_mock_wire_graph
+        from bitnaza_drivers.mock.mock_wire import build_mock_wire_graph
         nodes += build_mock_wire_graph(context=context, mock_overrides=mock_overrides)
     else:
-        from bitnaza_drivers.leg_can_node import LegCanDriverNode
-        from bitnaza_drivers.mti300_node import Mti300DriverNode
+        from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+        from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
         nodes.append(Mti300DriverNode(context=context, cli_args=params_file(
             'bitnaza_drivers', 'mti300_driver.yaml')))
         nodes.append(LegCanDriverNode(context=context, cli_args=params_file(
@@ -568,7 +568,7 @@ def run_duration_s(bringup: BringupNode) -> float:
         return v['duration_s']
     if v['hardware'] == 'robot':
         return math.inf
-    from bitnaza_drivers.courses import load_course
+    from bitnaza_drivers.mock.courses import load_course
     course = load_course(v['course'], seed=v['seed'])
     # From the legs' enable (the mock waits for it): the stand-still delay, the crossing and
     # a second to come to rest.

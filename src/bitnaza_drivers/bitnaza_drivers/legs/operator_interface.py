@@ -13,7 +13,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-from bitnaza_drivers.leg_safety import SafetyConfig, SafetyInputError
+from bitnaza_drivers.legs.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
 from bitnaza_msgs_py.node_tools import ParameterSet

@@ -8,9 +8,9 @@ the legs wired to it). Each call of :meth:`LegCanMaster.cycle` (one control peri
    previous SYNC; drained by count, never stopping at the first ``None``); extended-id, RTR
    and error frames are counted per kind and never reach the decoders;
 2. updates drives (TPDO1, EMCY, heartbeat, SDO), force sensors (DBC) and the safety supervisor;
-3. evaluates :class:`~bitnaza_drivers.leg_safety.LegSafetySupervisor` and steps every drive's
-   non-blocking :class:`~bitnaza_drivers.cia402.DriveStateMachine` and its
-   :class:`~bitnaza_drivers.cia402.SdoConfigurator`;
+3. evaluates :class:`~bitnaza_drivers.legs.leg_safety.LegSafetySupervisor` and steps every drive's
+   non-blocking :class:`~bitnaza_drivers.legs.cia402.DriveStateMachine` and its
+   :class:`~bitnaza_drivers.legs.cia402.SdoConfigurator`;
 4. writes the SDO requests and RPDOs, then SYNC, then (when due) the master heartbeat, on
    every bus.
 
@@ -35,9 +35,9 @@ from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import can
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.force_sensor import ForceSensorBank
-from bitnaza_drivers.leg_safety import LEGS, LegSafetySupervisor, SafetyDecision
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.force_sensor import ForceSensorBank
+from bitnaza_drivers.legs.leg_safety import LEGS, LegSafetySupervisor, SafetyDecision
 
 CAN_ERR_BUSOFF = 0x40       # SocketCAN error class bit in an error frame's id
 

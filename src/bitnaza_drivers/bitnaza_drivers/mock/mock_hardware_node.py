@@ -1,8 +1,8 @@
 """
 The ``mock_hardware`` node: the simulated BITNAZA behind the drivers' topic face.
 
-Thin: the physics is :class:`bitnaza_drivers.physics.RobotSimulator`, the stop rules are the
-CAN driver's :class:`bitnaza_drivers.leg_safety.LegSafetySupervisor`. A timer at
+Thin: the physics is :class:`bitnaza_drivers.mock.physics.RobotSimulator`, the stop rules are the
+CAN driver's :class:`bitnaza_drivers.legs.leg_safety.LegSafetySupervisor`. A timer at
 ``force_rate_hz`` feeds the supervisor, steps the physics by the wall time since the last tick
 times ``real_time_factor`` (``tick_step_s``: the world does not wait for a late computer)
 with the velocities it allows, and publishes
@@ -38,12 +38,13 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
-from bitnaza_drivers.courses import CourseError, load_course
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
-from bitnaza_drivers.leg_services import (create_command_subscriptions, create_leg_services,
-                                          declare_safety_parameters, safety_config)
-from bitnaza_drivers.physics import RobotSimulator, SimulationParameters
-from bitnaza_drivers.sensors import ImuNoiseParameters, RateGate
+from bitnaza_drivers.mock.courses import CourseError, load_course
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.legs.operator_interface import (create_command_subscriptions,
+                                                     create_leg_services,
+                                                     declare_safety_parameters, safety_config)
+from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
+from bitnaza_drivers.mock.sensor_models import ImuNoiseParameters, RateGate
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_foot_trajectory, build_imu_from_rpy,

@@ -2,13 +2,13 @@
 The ``leg_can_driver`` node: the legs' CAN bus(es) in ROS 2.
 
 Thin: the cycle (drives, sensors, safety, bus health) is :class:`LegCanMaster` in
-:mod:`bitnaza_drivers.leg_can_bus`; this node declares the parameters, opens the buses (or
+:mod:`bitnaza_drivers.legs.leg_can_bus`; this node declares the parameters, opens the buses (or
 takes open ones from the constructor), runs the cycle from a timer (never blocking: frames
 arrive through reader threads), subscribes to ``/leg_<i>/cylinder_command``, serves
 ``/legs/enable``, ``/legs/stop``, ``/legs/recover`` and publishes ``/legs/force``,
 ``/legs/cylinder_state`` and ``/diagnostics``.
 
-The drives guard themselves (see :mod:`bitnaza_drivers.leg_can_bus`): the heartbeat consumer
+The drives guard themselves (see :mod:`bitnaza_drivers.legs.leg_can_bus`): the heartbeat consumer
 time, the abort-connection option, the drives' producer heartbeat and extra vendor SDO
 writes are parameters, all read-only. ``cycle_thread_priority`` > 0 puts the thread that runs
 the cycle at SCHED_FIFO with that priority where the OS permits (CAP_SYS_NICE or an rtprio
@@ -25,14 +25,15 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.can_emulator import default_dbc_path
-from bitnaza_drivers.force_sensor import ForceSensorBank
-from bitnaza_drivers.leg_can_bus import BusLink, LegCanMaster, MasterConfig
-from bitnaza_drivers.leg_safety import LegSafetySupervisor, SafetyConfig
-from bitnaza_drivers.leg_services import (create_command_subscriptions, create_leg_services,
-                                          declare_safety_parameters, MAX_TIMEOUT_S, READ_ONLY,
-                                          safety_config)
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.force_sensor import default_dbc_path
+from bitnaza_drivers.legs.force_sensor import ForceSensorBank
+from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.legs.operator_interface import (create_command_subscriptions,
+                                                     create_leg_services,
+                                                     declare_safety_parameters, MAX_TIMEOUT_S,
+                                                     READ_ONLY, safety_config)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces)

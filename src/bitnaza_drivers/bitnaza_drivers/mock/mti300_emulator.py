@@ -27,7 +27,7 @@ import tty
 from dataclasses import dataclass, replace
 from typing import Callable, List, Optional, Sequence, Tuple, Union
 
-from bitnaza_drivers import xbus
+from bitnaza_drivers.imu import xbus
 from bitnaza_msgs_py.geometry import rpy_to_quaternion
 
 GRAVITY_M_PER_S2 = 9.80665

@@ -19,7 +19,7 @@ quick stop (ramp to zero, then fault), 2 disable voltage, 1 fault, 0 nothing. A 
 reset) forgets the configuration. Sensors (node 0x10 + leg): the DBC frame on every SYNC with
 a rolling counter and a little noise (``force_noise_n``, as a live load cell has).
 
-Standalone (``python -m bitnaza_drivers.can_emulator``) it serves an slcan pty, can write its
+Standalone (``python -m bitnaza_drivers.mock.can_emulator``) it serves an slcan pty, can write its
 drives' state to a JSON status file for tests in other processes (``--status-file``) and ends
 cleanly on SIGTERM, SIGINT and SIGHUP, removing its pty link.
 
@@ -43,9 +43,9 @@ from typing import Callable, Dict, Iterable, List, Optional, Tuple
 
 import can
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.cia402 import State
-from bitnaza_drivers.force_sensor import ForceSensorBank
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.cia402 import State
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
 
 STROKE_M = (0.0, 0.160)
 CONSUMER_MODES = ('on', 'configured', 'off')
@@ -715,24 +715,6 @@ class SlcanPtyBus(can.BusABC):
                 os.close(fd)
             except OSError:
                 pass
-
-
-def default_dbc_path() -> str:
-    """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
-                            'legs.dbc')
-        if os.path.isfile(path):
-            return path
-    except (ImportError, LookupError, ValueError):
-        pass
-    here = os.path.dirname(os.path.abspath(__file__))
-    for candidate in (os.path.join(here, '..', '..', '..', 'config', 'legs.dbc'),
-                      os.path.join(here, '..', 'config', 'legs.dbc')):
-        if os.path.isfile(candidate):
-            return os.path.abspath(candidate)
-    raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
 
 
 def main(args=None) -> int:

@@ -2,10 +2,10 @@
 The mock robot's wire face: the simulator behind the device emulators, real drivers in the loop.
 
 :class:`MockWireNode` (node ``mock_hardware``, parameters shared with the topic face through
-``config/mock_hardware.yaml``) owns the :class:`~bitnaza_drivers.physics.RobotSimulator`, an
-:class:`~bitnaza_drivers.mti300_emulator.Mti300Emulator` (a pty speaking Xbus, fed from the
+``config/mock_hardware.yaml``) owns the :class:`~bitnaza_drivers.mock.physics.RobotSimulator`, an
+:class:`~bitnaza_drivers.mock.mti300_emulator.Mti300Emulator` (a pty speaking Xbus, fed from the
 simulator's IMU model at the rate the driver configures) and a
-:class:`~bitnaza_drivers.can_emulator.LegCanEmulator` (six CiA 402 drives and six force
+:class:`~bitnaza_drivers.mock.can_emulator.LegCanEmulator` (six CiA 402 drives and six force
 sensors on a python-can ``virtual`` bus, fed with the simulator's measured forces). A timer at
 ``force_rate_hz`` steps the physics with the drives' target velocities (what the real
 ``leg_can_driver`` commanded over CAN) and tells the drives the rod state back. The node
@@ -40,16 +40,16 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.can_emulator import LegCanEmulator
-from bitnaza_drivers.cia402 import State
-from bitnaza_drivers.mock_hardware_node import (CLOCK_QOS, CLOCK_TOPIC, clock_message,
-                                                declare_mock_parameters, follow_own_clock,
-                                                MockHardwareNode, SimClock,
-                                                start_when_enabled, steady_clock,
-                                                tick_step_s, warn_if_clockless)
-from bitnaza_drivers.mti300_emulator import ImuState, Mti300Emulator
-from bitnaza_drivers.physics import RobotSimulator
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
+from bitnaza_drivers.legs.cia402 import State
+from bitnaza_drivers.mock.mock_hardware_node import (CLOCK_QOS, CLOCK_TOPIC, clock_message,
+                                                     declare_mock_parameters, follow_own_clock,
+                                                     MockHardwareNode, SimClock,
+                                                     start_when_enabled, steady_clock, tick_step_s,
+                                                     warn_if_clockless)
+from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
+from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.messages import build_diagnostic_status, build_foot_trajectory
@@ -356,8 +356,8 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
                         parameter_overrides=list(mock_overrides))
     nodes: List[Node] = [mock]
     try:
-        from bitnaza_drivers.leg_can_node import LegCanDriverNode
-        from bitnaza_drivers.mti300_node import Mti300DriverNode
+        from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+        from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
         imu_rate = int(round(mock.params.values['imu_rate_hz']))
         # The drivers stamp on the mock's simulated clock when it publishes one.
         clock = [Parameter('use_sim_time', value=True)] if mock.sim_clock is not None else []
@@ -383,7 +383,7 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
 
 
 def main(args=None) -> int:
-    """Run the wire face alone (``python -m bitnaza_drivers.mock_wire``) until Ctrl-C."""
+    """Run the wire face alone (``python -m bitnaza_drivers.mock.mock_wire``) until Ctrl-C."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
 

@@ -25,7 +25,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from bitnaza_msgs_py import contract
-from bitnaza_posture.closed_loop import PostureRun, run_posture
+from bitnaza_posture.system.closed_loop import PostureRun, run_posture
 
 FUNNEL_SETS = {1: (750.0, 7.20, 250.0), 2: (750.0, 1.25, 250.0), 3: (600.0, 7.20, 400.0)}
 PAPER_FORCE = {1: (-281.2, 446.3, 727.5), 2: (-853.7, 882.6, 1736.3),
@@ -82,7 +82,7 @@ def run_realtime(seed: int = 1, domain_id: int = 62) -> Dict[int, Dict[str, obje
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
-    from bitnaza_posture.bringup import run
+    from bitnaza_posture.system.bringup import run
     out: Dict[int, Dict[str, object]] = {}
     for test, (controller, course, funnel) in POSTURE_TESTS.items():
         funnel = funnel or FUNNEL_SETS[1]
@@ -111,10 +111,10 @@ def tables_markdown(runs: Dict[int, PostureRun],
                     realtime: Dict[int, Dict[str, object]]) -> str:
     """Return the result tables in the paper's format, the paper's numbers beside ours."""
     lines = ["# The paper's Tests 1-9 in simulation", '',
-             'Simulation: `bitnaza_posture.closed_loop` (fast path; planner and controllers '
-             'stepped against the mock physics at 250 Hz, IMU at 20 Hz) and, for Tests 4-9, '
-             '`bringup` on the mock robot over ROS topics (real-time path). Paper: hardware '
-             '(BITNAZA prototype).', '',
+             'Simulation: `bitnaza_posture.system.closed_loop` (fast path; planner and '
+             'controllers stepped against the mock physics at 250 Hz, IMU at 20 Hz) and, for '
+             'Tests 4-9, `bringup` on the mock robot over ROS topics (real-time path). Paper: '
+             'hardware (BITNAZA prototype).', '',
              '## Tests 1-3: force tracking of one wheel-leg',
              '', f'Leg {FORCE_TEST_LEG}, robot crossing seeded rough ground '
              f'(`config/courses/{FORCE_TEST_COURSE}.yaml`) at 0.3 m/s; E-force = F* - y '

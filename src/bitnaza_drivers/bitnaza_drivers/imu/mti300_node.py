@@ -1,7 +1,7 @@
 """
 ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), node ``mti300_driver``.
 
-Thin over :mod:`bitnaza_drivers.xbus`: one timer drains the non-blocking serial port,
+Thin over :mod:`bitnaza_drivers.imu.xbus`: one timer drains the non-blocking serial port,
 steps the configuration handshake, publishes ``imu/data`` (REP-145) and ``imu/rpy``, and
 reconnects with back-off when the cable goes; a second timer publishes ``/diagnostics``.
 Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
@@ -15,8 +15,8 @@ from rclpy.node import Node
 import serial
 from sensor_msgs.msg import Imu
 
-from bitnaza_drivers import xbus
-from bitnaza_drivers.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
+from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,

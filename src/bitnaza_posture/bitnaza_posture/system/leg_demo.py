@@ -4,7 +4,7 @@ Single-leg funnel demo: the closed loop for the paper's three funnel sets, as a 
 Each subplot shows the force error e = F* - y seen by the controller inside +-psi(t - t_k),
 with the events marked and funnel violations shaded. The desired force is the static load
 plus a 1 Hz sine, with a 1200 N step (larger than psi(0) = 1000 N) between 1 s and 2 s and a
-500 N/s slope disturbance from 2.5 s to 2.9 s. ``python -m bitnaza_posture.leg_demo --out
+500 N/s slope disturbance from 2.5 s to 2.9 s. ``python -m bitnaza_posture.system.leg_demo --out
 demo_output/leg_demo.png``.
 """
 import argparse
@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from bitnaza_posture.funnel import (  # noqa: E402
     feasibility, make_parameters, PAPER_FUNNEL_SETS)
-from bitnaza_posture.simulated_leg import (  # noqa: E402
+from bitnaza_posture.system.simulated_leg import (  # noqa: E402
     pulse_disturbance, run_closed_loop, step_profile)
 
 DEMO_RATE_HZ = 250.0

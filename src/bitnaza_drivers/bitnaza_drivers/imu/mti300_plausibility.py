@@ -45,7 +45,7 @@ from typing import Deque, Dict, List, Optional, Sequence, Tuple
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
 
-from bitnaza_drivers import xbus
+from bitnaza_drivers.imu import xbus
 
 STANDARD_GRAVITY_M_PER_S2 = 9.80665
 FREE_ACCELERATION_RANGE_M_PER_S2 = IMU_ACCELERATION_RANGE_M_PER_S2 + STANDARD_GRAVITY_M_PER_S2

@@ -1,0 +1,1 @@
+"""The mock robot (simulation and tests only): physics, courses, sensor models, emulators."""
