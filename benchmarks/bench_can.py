@@ -22,11 +22,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'
 
 import can  # noqa: E402
 
-from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank  # noqa: E402
 from bitnaza_drivers.legs.leg_can_bus import (BusLink, frame_bits, LegCanMaster,  # noqa: E402
                                               MasterConfig)
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor  # noqa: E402
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
 
 
 def run(rate_hz: float, groups, duration_s: float) -> dict:

@@ -38,10 +38,10 @@ for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
 import can  # noqa: E402
 
 from bitnaza_drivers.legs import cia402  # noqa: E402
-from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank  # noqa: E402
 from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig  # noqa: E402
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig  # noqa: E402
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
 from bitnaza_msgs_py.robot import CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N  # noqa: E402
 
 LEGS = tuple(range(1, 7))

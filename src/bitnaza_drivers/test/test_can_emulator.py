@@ -7,8 +7,9 @@ import pytest
 from can_fixtures import no_leaked_buses  # noqa: F401 - fixture
 
 from bitnaza_drivers.legs import cia402
-from bitnaza_drivers.mock.can_emulator import EmulatedDrive, LegCanEmulator, SlcanPtyBus
 from bitnaza_drivers.legs.cia402 import State
+from bitnaza_drivers.mock.can_emulator import EmulatedDrive, LegCanEmulator
+from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 
 
 def _apply(drive, cw, target=0):

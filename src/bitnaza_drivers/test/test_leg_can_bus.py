@@ -7,10 +7,11 @@ import pytest
 from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
 
 from bitnaza_drivers.legs import cia402
-from bitnaza_drivers.mock.can_emulator import LegCanEmulator, SlcanPtyBus
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
 from bitnaza_drivers.legs.leg_can_bus import BusLink, frame_bits, LegCanError, LegCanMaster
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
+from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 
 LEGS = range(1, 7)
 # Generous timeouts: the rig shares two cores with other suites; each rule has its own test.

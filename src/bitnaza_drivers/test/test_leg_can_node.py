@@ -17,8 +17,9 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from bitnaza_drivers.legs import cia402
-from bitnaza_drivers.mock.can_emulator import LegCanEmulator, SlcanPtyBus
 from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
+from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor

@@ -15,8 +15,8 @@ from sensor_msgs.msg import Imu
 import yaml
 
 from bitnaza_drivers.imu import xbus
-from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
+from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.param_fuzz import fuzz_parameters

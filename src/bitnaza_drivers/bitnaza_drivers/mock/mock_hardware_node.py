@@ -38,11 +38,11 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
-from bitnaza_drivers.mock.courses import CourseError, load_course
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.legs.operator_interface import (create_command_subscriptions,
                                                      create_leg_services,
                                                      declare_safety_parameters, safety_config)
+from bitnaza_drivers.mock.courses import CourseError, load_course
 from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_drivers.mock.sensor_models import ImuNoiseParameters, RateGate
 from bitnaza_msgs_py import contract

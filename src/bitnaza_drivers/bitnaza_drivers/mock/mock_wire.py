@@ -41,8 +41,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
 from bitnaza_drivers.imu import xbus
-from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.legs.cia402 import State
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.mock_hardware_node import (CLOCK_QOS, CLOCK_TOPIC, clock_message,
                                                      declare_mock_parameters, follow_own_clock,
                                                      MockHardwareNode, SimClock,

@@ -28,10 +28,10 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
-from bitnaza_msgs_py import robot
 from bitnaza_drivers.mock.courses import Course, flat_course
 from bitnaza_drivers.mock.sensor_models import (ForceSensorModel, ImuModel, ImuNoiseParameters,
                                                 ImuReading)
+from bitnaza_msgs_py import robot
 
 LEG_COUNT = 6
 
