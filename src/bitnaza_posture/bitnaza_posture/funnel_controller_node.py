@@ -455,12 +455,7 @@ class FunnelControllerNode(Node):
 
 
 def main(args=None) -> int:
-    """
-    Run the node (``ros2 run bitnaza_posture funnel_controller``).
-
-    ``run_node`` spins the EventsExecutor with ``spin_once`` in a loop: its ``spin()`` in the
-    PyPI rclpy 7.1.6 never answers parameter services and ignores SIGINT (ros2/rclpy#1613).
-    """
+    """Run the node (``ros2 run bitnaza_posture funnel_controller``)."""
     return run_node(lambda: FunnelControllerNode(), args=args)
 
 

@@ -335,8 +335,6 @@ class ImpedanceControllerNode(Node):
 
 def main(args=None) -> int:
     """Run the impedance controller of one leg."""
-    # run_node spins the EventsExecutor with spin_once: its spin() in the PyPI rclpy 7.1.6
-    # never answers the parameter services (ros2 param set) and ignores Ctrl-C.
     return run_node(ImpedanceControllerNode, args=args, executor_kind='auto')
 
 

@@ -352,8 +352,6 @@ class PosturePlannerNode(Node):
 
 def main(args=None) -> int:
     """Run the posture planner."""
-    # run_node spins the EventsExecutor with spin_once: its spin() in the PyPI rclpy 7.1.6
-    # never answers the parameter services (ros2 param set) and ignores Ctrl-C.
     return run_node(PosturePlannerNode, args=args, executor_kind='auto')
 
 

@@ -360,7 +360,7 @@ class LegCanDriverNode(Node):
 
 
 def main(args=None) -> int:
-    """Run the leg CAN driver (node_tools spins its EventsExecutor with spin_once)."""
+    """Run the leg CAN driver."""
     return run_node(LegCanDriverNode, args=args, executor_kind='auto')
 
 
