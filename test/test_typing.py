@@ -9,6 +9,7 @@ CORE_MODULES = [
     'bitnaza_msgs_py/bitnaza_msgs_py/contract.py',
     'bitnaza_msgs_py/bitnaza_msgs_py/robot.py',
     'bitnaza_msgs_py/bitnaza_msgs_py/geometry.py',
+    'bitnaza_msgs_py/bitnaza_msgs_py/config.py',
     'bitnaza_posture/bitnaza_posture/funnel.py',
     'bitnaza_posture/bitnaza_posture/planner.py',
     'bitnaza_posture/bitnaza_posture/impedance.py',
@@ -19,6 +20,7 @@ CORE_MODULES = [
     'bitnaza_drivers/bitnaza_drivers/mock/physics.py',
     'bitnaza_drivers/bitnaza_drivers/mock/courses.py',
     'bitnaza_drivers/bitnaza_drivers/mock/sensor_models.py',
+    'bitnaza_drivers/bitnaza_drivers/mock/slcan_pty.py',
     'bitnaza_drivers/bitnaza_drivers/legs/force_sensor.py',
     'bitnaza_drivers/bitnaza_drivers/imu/mti300_plausibility.py',
 ]
