@@ -35,7 +35,8 @@ for _path in SOURCES:
     if _path not in sys.path:
         sys.path.insert(0, _path)
 
-LEGS = tuple(range(1, 7))
+from bitnaza_msgs_py.contract import LEG_NUMBERS as LEGS  # noqa: E402
+
 STOPPED = ('quick stop active', 'fault', 'fault reaction active', 'switch on disabled')
 
 

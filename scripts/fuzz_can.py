@@ -42,9 +42,9 @@ from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank 
 from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig  # noqa: E402
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig  # noqa: E402
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator  # noqa: E402
+from bitnaza_msgs_py.contract import LEG_NUMBERS as LEGS  # noqa: E402
 from bitnaza_msgs_py.robot import CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N  # noqa: E402
 
-LEGS = tuple(range(1, 7))
 COUNTS_PER_METRE = 1e6
 KINDS = ('wrong_dlc', 'unknown_id', 'extended', 'rtr', 'error_frame', 'emcy_burst', 'bootup',
          'drive_fault', 'force_range', 'force_random', 'sdo_reply')

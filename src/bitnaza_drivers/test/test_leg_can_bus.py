@@ -12,8 +12,8 @@ from bitnaza_drivers.legs.leg_can_bus import BusLink, frame_bits, LegCanError, L
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
+from bitnaza_msgs_py.contract import LEG_NUMBERS as LEGS
 
-LEGS = range(1, 7)
 # Generous timeouts: the rig shares two cores with other suites; each rule has its own test.
 SAFETY = SafetyConfig(command_timeout_s=1.0, force_timeout_s=1.0, quick_stop_delay_s=0.0)
 

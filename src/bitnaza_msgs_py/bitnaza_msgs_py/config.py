@@ -1,4 +1,8 @@
-"""Where the suite's parameter files are: the installed share/ copy, else the workspace's."""
+"""
+Where the suite's config files are: the installed share/ copy, else the workspace's.
+
+The one lookup of config files (parameter YAMLs, the force-sensor DBC, the course folder).
+"""
 import os
 
 
@@ -14,7 +18,7 @@ def config_file(package: str, name: str) -> str:
         path = os.path.join(get_package_share_directory(package), 'config', name)
         if os.path.exists(path):
             return path
-    except (ImportError, LookupError, ValueError):
+    except (ImportError, LookupError, ValueError, OSError):  # OSError: no AMENT_PREFIX_PATH
         pass
     here = os.path.dirname(os.path.abspath(__file__))
     return os.path.normpath(os.path.join(here, '..', '..', '..', 'config', name))

@@ -31,17 +31,15 @@ from typing import Dict, List, Optional, Tuple
 
 from bitnaza_msgs_py import contract, robot
 
+# The three funnel sets [a, b, xi] of the paper's Tests 1-3; the first is the paper's best.
+PAPER_FUNNEL_SETS = ((750.0, 7.20, 250.0), (750.0, 1.25, 250.0), (600.0, 7.20, 400.0))
+
 # The paper's best funnel (Test 1) and the errata's consistent set.
-DEFAULT_A_N = 750.0
-DEFAULT_B_PER_S = 7.20
-DEFAULT_XI_N = 250.0
+DEFAULT_A_N, DEFAULT_B_PER_S, DEFAULT_XI_N = PAPER_FUNNEL_SETS[0]
 DEFAULT_RHO5 = 0.2
 DEFAULT_VARRHO = 0.4
 DEFAULT_U_MAX = 2.0
 DEFAULT_FORCE_RATE_BOUND_N_PER_S = 2000.0
-
-# The three funnel sets [a, b, xi] of the paper's Tests 1-3.
-PAPER_FUNNEL_SETS = ((750.0, 7.20, 250.0), (750.0, 1.25, 250.0), (600.0, 7.20, 400.0))
 
 # Hard ranges of every parameter: (low, high, low_open, high_open). Values outside are
 # physically meaningless for a 436 kg robot with 1 t load cells (a funnel narrower than 1 N

@@ -21,6 +21,8 @@ from typing import Dict, Iterable, Optional, Tuple
 import cantools
 
 from bitnaza_drivers.legs import cia402
+from bitnaza_msgs_py.config import config_file
+from bitnaza_msgs_py.contract import LEG_NUMBERS
 from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
 
 
@@ -63,7 +65,7 @@ class _Channel:
 class ForceSensorBank:
     """Decodes the force frames of the six legs and tracks each sensor's validity."""
 
-    def __init__(self, dbc_path: str, legs: Iterable[int] = range(1, 7),
+    def __init__(self, dbc_path: str, legs: Iterable[int] = LEG_NUMBERS,
                  timeout_s: float = 0.05, sensor_node_base: int = 0x10,
                  range_n: Tuple[float, float] = FORCE_SENSOR_RANGE_N) -> None:
         """
@@ -197,17 +199,7 @@ class ForceSensorBank:
 
 def default_dbc_path() -> str:
     """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
-                            'legs.dbc')
-        if os.path.isfile(path):
-            return path
-    except (ImportError, LookupError, ValueError):
-        pass
-    here = os.path.dirname(os.path.abspath(__file__))
-    for candidate in (os.path.join(here, '..', '..', '..', '..', 'config', 'legs.dbc'),
-                      os.path.join(here, '..', '..', 'config', 'legs.dbc')):
-        if os.path.isfile(candidate):
-            return os.path.abspath(candidate)
-    raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
+    path = config_file('bitnaza_drivers', 'legs.dbc')
+    if not os.path.isfile(path):
+        raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
+    return path

@@ -37,7 +37,8 @@ import can
 
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import ForceSensorBank
-from bitnaza_drivers.legs.leg_safety import LEGS, LegSafetySupervisor, SafetyDecision
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyDecision
+from bitnaza_msgs_py.contract import LEG_NUMBERS as LEGS
 
 CAN_ERR_BUSOFF = 0x40       # SocketCAN error class bit in an error frame's id
 

@@ -34,10 +34,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
+from bitnaza_msgs_py.contract import LEG_COUNT, LEG_NUMBERS as LEGS
 from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
-
-LEG_COUNT = 6
-LEGS: Tuple[int, ...] = tuple(range(1, LEG_COUNT + 1))
 
 
 class SafetyInputError(ValueError):

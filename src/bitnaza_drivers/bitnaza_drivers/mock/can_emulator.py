@@ -45,8 +45,8 @@ from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.cia402 import State
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
+from bitnaza_msgs_py import contract, robot
 
-STROKE_M = (0.0, 0.160)
 CONSUMER_MODES = ('on', 'configured', 'off')
 EMCY_HEARTBEAT = 0x8130
 # Object dictionary defaults after power-on or reset: (index, sub) -> (value, size).
@@ -63,7 +63,7 @@ class EmulatedDrive:
     """One CiA 402 electric cylinder."""
 
     def __init__(self, node: int, counts_per_metre: float = 1e6,
-                 max_velocity_m_per_s: float = 0.2, stroke_m: Tuple[float, float] = STROKE_M,
+                 max_velocity_m_per_s: float = 0.2, stroke_m: Tuple[float, float] = robot.STROKE_M,
                  extension_m: float = 0.08, acceleration_m_per_s2: float = 2.0) -> None:
         """Create a drive in NMT pre-operational, switch on disabled."""
         self.node = node
@@ -254,7 +254,7 @@ class LegCanEmulator:
     """Six drives and six force sensors on one python-can bus."""
 
     def __init__(self, bus: can.BusABC, dbc_path: Optional[str] = None,
-                 legs: Iterable[int] = range(1, 7), counts_per_metre: float = 1e6,
+                 legs: Iterable[int] = contract.LEG_NUMBERS, counts_per_metre: float = 1e6,
                  heartbeat_period_s: float = 0.1, master_node_id: int = 0x7F,
                  master_heartbeat_timeout_s: float = 0.0,
                  force_source: Optional[Callable[[int, float], float]] = None,
@@ -632,7 +632,8 @@ def main(args=None) -> int:
     parser.add_argument('--channel', default='emu', help='python-can channel')
     parser.add_argument('--link', default='', help='symlink to create to the pty slave')
     parser.add_argument('--legs', default='1,2,3,4,5,6', help='legs on this bus')
-    parser.add_argument('--force-n', type=float, default=712.86, help='force of every sensor')
+    parser.add_argument('--force-n', type=float, default=robot.STATIC_LEG_FORCE_N,
+                        help='force of every sensor')
     parser.add_argument('--dbc', default=None, help='DBC file (default legs.dbc)')
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until signalled')
     parser.add_argument('--heartbeat-consumer', choices=CONSUMER_MODES, default='configured',

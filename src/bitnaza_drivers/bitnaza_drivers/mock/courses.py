@@ -24,6 +24,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from bitnaza_msgs_py import robot
+from bitnaza_msgs_py.config import config_file
 
 
 class CourseError(ValueError):
@@ -341,16 +342,7 @@ class Course:
 # ---------------------------------------------------------------------------------------
 def courses_dir() -> str:
     """Return the folder of the course files (installed share/ or the workspace's)."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    workspace = os.path.normpath(os.path.join(here, '..', '..', '..', '..', 'config', 'courses'))
-    if os.path.isdir(workspace):
-        return workspace
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        return os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
-                            'courses')
-    except (ImportError, LookupError):
-        return workspace
+    return config_file('bitnaza_drivers', 'courses')
 
 
 def course_path(name_or_path: str) -> str:

@@ -32,8 +32,7 @@ from bitnaza_drivers.mock.courses import Course, flat_course
 from bitnaza_drivers.mock.sensor_models import (ForceSensorModel, ImuModel, ImuNoiseParameters,
                                                 ImuReading)
 from bitnaza_msgs_py import robot
-
-LEG_COUNT = 6
+from bitnaza_msgs_py.contract import LEG_COUNT
 
 
 @dataclass(frozen=True)

@@ -30,8 +30,10 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from bitnaza_msgs_py.contract import LEG_COUNT
+from bitnaza_msgs_py.robot import GRAVITY_M_PER_S2
+
 DEG = math.pi / 180.0
-LEG_COUNT = 6
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,7 @@ class ImuNoiseParameters:
     yaw_markov_time_constant_s: float = 60.0
     gyro_noise_density_rad_per_s_sqrt_hz: float = 0.01 * DEG
     gyro_bias_stddev_rad_per_s: float = 0.02 * DEG
-    accel_noise_density_m_per_s2_sqrt_hz: float = 60e-6 * 9.81
+    accel_noise_density_m_per_s2_sqrt_hz: float = 60e-6 * GRAVITY_M_PER_S2
     accel_bias_stddev_m_per_s2: float = 0.005
 
     def __post_init__(self) -> None:

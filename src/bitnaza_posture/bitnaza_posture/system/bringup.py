@@ -40,6 +40,7 @@ from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_
 from bitnaza_msgs_py.node_tools import (init_process, make_executor, ParameterSet,
                                         StopSignals)
 from bitnaza_msgs_py.qos import qos_for
+from bitnaza_posture.funnel import DEFAULT_A_N, DEFAULT_B_PER_S, DEFAULT_XI_N
 
 HARDWARE = ('mock', 'mock_wire', 'robot')
 ENABLE_TIMEOUT_S = 30.0
@@ -54,11 +55,11 @@ PARAMETERS = [
      dict(choices=list(CONTROLLERS), **RO)),
     ('course', 'string', 'parallel', 'mock robot course (flat, parallel, separated, rough '
      'or a YAML path)', RO),
-    ('funnel.a', 'float', 750.0, 'funnel a of all six legs',
+    ('funnel.a', 'float', DEFAULT_A_N, 'funnel a of all six legs',
      dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
-    ('funnel.b', 'float', 7.20, 'funnel b of all six legs',
+    ('funnel.b', 'float', DEFAULT_B_PER_S, 'funnel b of all six legs',
      dict(unit='1/s', low=0.0, high=1e3, open_low=True, **RO)),
-    ('funnel.xi', 'float', 250.0, 'funnel xi of all six legs',
+    ('funnel.xi', 'float', DEFAULT_XI_N, 'funnel xi of all six legs',
      dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
     ('duration_s', 'float', 0.0, 'run time; 0: the mock course duration plus settle time, '
      'or until Ctrl-C on the robot', dict(unit='s', low=0.0, high=3600.0, **RO)),

@@ -16,12 +16,13 @@ import numpy as np
 from bitnaza_drivers.mock.courses import load_course
 from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_msgs_py import contract, robot
-from bitnaza_posture.funnel import FunnelController, FunnelParameters, make_parameters
+from bitnaza_msgs_py.contract import LEG_COUNT
+from bitnaza_posture.funnel import (FunnelController, FunnelParameters, make_parameters,
+                                    PAPER_FUNNEL_SETS)
 from bitnaza_posture.impedance import ImpedanceConfig, ImpedanceLegController
 from bitnaza_posture.planner import PlannerConfig, PosturePlanner
 
-LEG_COUNT = 6
-PAPER_BEST_FUNNEL: Tuple[float, float, float] = (750.0, 7.20, 250.0)
+PAPER_BEST_FUNNEL: Tuple[float, float, float] = PAPER_FUNNEL_SETS[0]
 
 
 @dataclass

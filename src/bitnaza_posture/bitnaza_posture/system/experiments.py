@@ -25,9 +25,10 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 from bitnaza_msgs_py import contract
+from bitnaza_posture.funnel import PAPER_FUNNEL_SETS
 from bitnaza_posture.system.closed_loop import PostureRun, run_posture
 
-FUNNEL_SETS = {1: (750.0, 7.20, 250.0), 2: (750.0, 1.25, 250.0), 3: (600.0, 7.20, 400.0)}
+FUNNEL_SETS = dict(enumerate(PAPER_FUNNEL_SETS, start=1))
 PAPER_FORCE = {1: (-281.2, 446.3, 727.5), 2: (-853.7, 882.6, 1736.3),
                3: (-543.3, 462.5, 1005.8)}
 POSTURE_TESTS = {
