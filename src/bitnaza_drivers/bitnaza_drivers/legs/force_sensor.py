@@ -20,7 +20,9 @@ from typing import Dict, Iterable, Optional, Tuple
 
 import cantools
 
-from bitnaza_drivers import cia402
+from bitnaza_drivers.legs import cia402
+from bitnaza_msgs_py.config import config_file
+from bitnaza_msgs_py.contract import LEG_NUMBERS
 from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
 
 
@@ -63,7 +65,7 @@ class _Channel:
 class ForceSensorBank:
     """Decodes the force frames of the six legs and tracks each sensor's validity."""
 
-    def __init__(self, dbc_path: str, legs: Iterable[int] = range(1, 7),
+    def __init__(self, dbc_path: str, legs: Iterable[int] = LEG_NUMBERS,
                  timeout_s: float = 0.05, sensor_node_base: int = 0x10,
                  range_n: Tuple[float, float] = FORCE_SENSOR_RANGE_N) -> None:
         """
@@ -193,3 +195,11 @@ class ForceSensorBank:
     def frame_id(self, leg: int) -> int:
         """Return the arbitration id of leg ``leg``'s force frame."""
         return self._by_leg[leg].message.frame_id
+
+
+def default_dbc_path() -> str:
+    """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
+    path = config_file('bitnaza_drivers', 'legs.dbc')
+    if not os.path.isfile(path):
+        raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
+    return path

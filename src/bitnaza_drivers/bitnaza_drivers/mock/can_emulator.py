@@ -19,7 +19,7 @@ quick stop (ramp to zero, then fault), 2 disable voltage, 1 fault, 0 nothing. A 
 reset) forgets the configuration. Sensors (node 0x10 + leg): the DBC frame on every SYNC with
 a rolling counter and a little noise (``force_noise_n``, as a live load cell has).
 
-Standalone (``python -m bitnaza_drivers.can_emulator``) it serves an slcan pty, can write its
+Standalone (``python -m bitnaza_drivers.mock.can_emulator``) it serves an slcan pty, can write its
 drives' state to a JSON status file for tests in other processes (``--status-file``) and ends
 cleanly on SIGTERM, SIGINT and SIGHUP, removing its pty link.
 
@@ -34,20 +34,19 @@ import json
 import math
 import os
 import random
-import select
 import signal
 import threading
 import time
-import tty
 from typing import Callable, Dict, Iterable, List, Optional, Tuple
 
 import can
 
-from bitnaza_drivers import cia402
-from bitnaza_drivers.cia402 import State
-from bitnaza_drivers.force_sensor import ForceSensorBank
+from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.cia402 import State
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
+from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
+from bitnaza_msgs_py import contract, robot
 
-STROKE_M = (0.0, 0.160)
 CONSUMER_MODES = ('on', 'configured', 'off')
 EMCY_HEARTBEAT = 0x8130
 # Object dictionary defaults after power-on or reset: (index, sub) -> (value, size).
@@ -64,7 +63,7 @@ class EmulatedDrive:
     """One CiA 402 electric cylinder."""
 
     def __init__(self, node: int, counts_per_metre: float = 1e6,
-                 max_velocity_m_per_s: float = 0.2, stroke_m: Tuple[float, float] = STROKE_M,
+                 max_velocity_m_per_s: float = 0.2, stroke_m: Tuple[float, float] = robot.STROKE_M,
                  extension_m: float = 0.08, acceleration_m_per_s2: float = 2.0) -> None:
         """Create a drive in NMT pre-operational, switch on disabled."""
         self.node = node
@@ -255,7 +254,7 @@ class LegCanEmulator:
     """Six drives and six force sensors on one python-can bus."""
 
     def __init__(self, bus: can.BusABC, dbc_path: Optional[str] = None,
-                 legs: Iterable[int] = range(1, 7), counts_per_metre: float = 1e6,
+                 legs: Iterable[int] = contract.LEG_NUMBERS, counts_per_metre: float = 1e6,
                  heartbeat_period_s: float = 0.1, master_node_id: int = 0x7F,
                  master_heartbeat_timeout_s: float = 0.0,
                  force_source: Optional[Callable[[int, float], float]] = None,
@@ -624,117 +623,6 @@ class LegCanEmulator:
             pass
 
 
-# -- slcan over a pseudo-terminal --------------------------------------------------------
-class SlcanPtyBus(can.BusABC):
-    r"""
-    The adapter end of an slcan link over a pty: the other end uses ``interface='slcan'``.
-
-    Answers ``t...`` frames with ``z\r`` and commands (``O``, ``C``, ``S8``, ...) with
-    ``\r``, as a CANable/Lawicel adapter does.
-    """
-
-    def __init__(self, channel: Optional[str] = None, **kwargs) -> None:
-        """Open a new pty; :attr:`slave_name` is the path to give python-can's slcan."""
-        self._master_fd, self._slave_fd = os.openpty()
-        tty.setraw(self._slave_fd)
-        # Never block on a full pty (a dead or stalled reader on the other end): the frame
-        # is dropped, as on a bus nobody acknowledges, and the emulator keeps running.
-        os.set_blocking(self._master_fd, False)
-        self.slave_name = os.ttyname(self._slave_fd)
-        self._buffer = bytearray()
-        self._pending: List[can.Message] = []
-        self.channel_info = f'slcan pty {self.slave_name}'
-        self._lock = threading.Lock()
-        self._closed = False
-        super().__init__(channel=self.slave_name, **kwargs)
-
-    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
-        """Write one frame as an slcan line."""
-        line = f't{msg.arbitration_id:03X}{len(msg.data)}{bytes(msg.data).hex().upper()}\r'
-        self._write(line.encode())
-
-    def _write(self, data: bytes) -> None:
-        with self._lock:
-            try:
-                os.write(self._master_fd, data)
-            except BlockingIOError as exc:
-                raise can.CanOperationError('pty full: frame dropped') from exc
-            except OSError as exc:
-                raise can.CanOperationError(f'pty write failed: {exc}') from exc
-
-    def _recv_internal(self, timeout: Optional[float]) -> Tuple[Optional[can.Message], bool]:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            if self._pending:
-                return self._pending.pop(0), False
-            msg = self._parse()
-            if msg is not None:
-                return msg, False
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                ready, _, _ = select.select([self._master_fd], [], [], remaining)
-            except (OSError, ValueError) as exc:
-                raise can.CanOperationError(f'pty closed: {exc}') from exc
-            if not ready:
-                return None, False
-            try:
-                self._buffer += os.read(self._master_fd, 4096)
-            except BlockingIOError:
-                continue
-            except OSError as exc:
-                raise can.CanOperationError(f'pty read failed: {exc}') from exc
-
-    def _parse(self) -> Optional[can.Message]:
-        while True:
-            end = self._buffer.find(b'\r')
-            if end < 0:
-                return None
-            line = bytes(self._buffer[:end]).decode('ascii', 'replace')
-            del self._buffer[:end + 1]
-            if line.startswith('t') and len(line) >= 5:
-                try:
-                    dlc = int(line[4])
-                    msg = can.Message(arbitration_id=int(line[1:4], 16),
-                                      data=bytes.fromhex(line[5:5 + 2 * dlc]),
-                                      is_extended_id=False, timestamp=time.time())
-                except ValueError:
-                    self._write(b'\x07')
-                    continue
-                self._write(b'z\r')
-                return msg
-            self._write(b'\r')
-
-    def shutdown(self) -> None:
-        """Close both ends of the pty."""
-        if self._closed:
-            return
-        self._closed = True
-        super().shutdown()
-        for fd in (self._master_fd, self._slave_fd):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-
-def default_dbc_path() -> str:
-    """Return the installed share/bitnaza_drivers/config/legs.dbc, else the source copy."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        path = os.path.join(get_package_share_directory('bitnaza_drivers'), 'config',
-                            'legs.dbc')
-        if os.path.isfile(path):
-            return path
-    except (ImportError, LookupError, ValueError):
-        pass
-    here = os.path.dirname(os.path.abspath(__file__))
-    for candidate in (os.path.join(here, '..', '..', '..', 'config', 'legs.dbc'),
-                      os.path.join(here, '..', 'config', 'legs.dbc')):
-        if os.path.isfile(candidate):
-            return os.path.abspath(candidate)
-    raise FileNotFoundError('legs.dbc not found (install bitnaza_drivers or pass a path)')
-
-
 def main(args=None) -> int:
     """Run the emulator standalone: on an slcan pty (prints its path) or a python-can bus."""
     parser = argparse.ArgumentParser(description='Emulate six CiA 402 drives and six force '
@@ -744,7 +632,8 @@ def main(args=None) -> int:
     parser.add_argument('--channel', default='emu', help='python-can channel')
     parser.add_argument('--link', default='', help='symlink to create to the pty slave')
     parser.add_argument('--legs', default='1,2,3,4,5,6', help='legs on this bus')
-    parser.add_argument('--force-n', type=float, default=712.86, help='force of every sensor')
+    parser.add_argument('--force-n', type=float, default=robot.STATIC_LEG_FORCE_N,
+                        help='force of every sensor')
     parser.add_argument('--dbc', default=None, help='DBC file (default legs.dbc)')
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until signalled')
     parser.add_argument('--heartbeat-consumer', choices=CONSUMER_MODES, default='configured',

@@ -40,6 +40,7 @@ from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_
 from bitnaza_msgs_py.node_tools import (init_process, make_executor, ParameterSet,
                                         StopSignals)
 from bitnaza_msgs_py.qos import qos_for
+from bitnaza_posture.funnel import DEFAULT_A_N, DEFAULT_B_PER_S, DEFAULT_XI_N
 
 HARDWARE = ('mock', 'mock_wire', 'robot')
 ENABLE_TIMEOUT_S = 30.0
@@ -54,11 +55,11 @@ PARAMETERS = [
      dict(choices=list(CONTROLLERS), **RO)),
     ('course', 'string', 'parallel', 'mock robot course (flat, parallel, separated, rough '
      'or a YAML path)', RO),
-    ('funnel.a', 'float', 750.0, 'funnel a of all six legs',
+    ('funnel.a', 'float', DEFAULT_A_N, 'funnel a of all six legs',
      dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
-    ('funnel.b', 'float', 7.20, 'funnel b of all six legs',
+    ('funnel.b', 'float', DEFAULT_B_PER_S, 'funnel b of all six legs',
      dict(unit='1/s', low=0.0, high=1e3, open_low=True, **RO)),
-    ('funnel.xi', 'float', 250.0, 'funnel xi of all six legs',
+    ('funnel.xi', 'float', DEFAULT_XI_N, 'funnel xi of all six legs',
      dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
     ('duration_s', 'float', 0.0, 'run time; 0: the mock course duration plus settle time, '
      'or until Ctrl-C on the robot', dict(unit='s', low=0.0, high=3600.0, **RO)),
@@ -526,17 +527,17 @@ def build_graph(bringup: BringupNode, context=None) -> List[Node]:
     if v['sim_time']:
         mock_overrides.append(Parameter('sim_time', value=True))
     if v['hardware'] == 'mock':
-        from bitnaza_drivers.mock_hardware_node import MockHardwareNode
+        from bitnaza_drivers.mock.mock_hardware_node import MockHardwareNode
         nodes.append(MockHardwareNode(context=context,
                                       cli_args=params_file('bitnaza_drivers',
                                                            'mock_hardware.yaml'),
                                       parameter_overrides=mock_overrides))
     elif v['hardware'] == 'mock_wire':
-        from bitnaza_drivers.mock_wire import build_mock_wire_graph
+        from bitnaza_drivers.mock.mock_wire import build_mock_wire_graph
         nodes += build_mock_wire_graph(context=context, mock_overrides=mock_overrides)
     else:
-        from bitnaza_drivers.leg_can_node import LegCanDriverNode
-        from bitnaza_drivers.mti300_node import Mti300DriverNode
+        from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+        from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
         nodes.append(Mti300DriverNode(context=context, cli_args=params_file(
             'bitnaza_drivers', 'mti300_driver.yaml')))
         nodes.append(LegCanDriverNode(context=context, cli_args=params_file(
@@ -568,7 +569,7 @@ def run_duration_s(bringup: BringupNode) -> float:
         return v['duration_s']
     if v['hardware'] == 'robot':
         return math.inf
-    from bitnaza_drivers.courses import load_course
+    from bitnaza_drivers.mock.courses import load_course
     course = load_course(v['course'], seed=v['seed'])
     # From the legs' enable (the mock waits for it): the stand-still delay, the crossing and
     # a second to come to rest.
