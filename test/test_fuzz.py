@@ -49,7 +49,7 @@ def test_hypothesis_parameter_sets_through_the_services_keep_every_command_bound
     from rclpy.parameter import Parameter
 
     from bitnaza_msgs_py.param_fuzz import parameter_sets, ParameterClient
-    from bitnaza_posture.bringup import BringupSession
+    from bitnaza_posture.system.bringup import BringupSession
 
     context = Context()
     rclpy.init(context=context, domain_id=ros_domain)
