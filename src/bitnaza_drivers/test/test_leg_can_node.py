@@ -102,8 +102,11 @@ class Harness:
         return all(d.configured for d in self.node.master.drives.values())
 
     def enable(self):
+        # Generous: over slcan on a pty every drive's guards are written and read back by
+        # SDO (one byte per read call in python-can's slcan) before NMT start and forces.
         assert wait_for(self.executor, lambda: self.forces is not None and all(
-            math.isfinite(f) for f in parse_leg_forces(self.forces)) and self.configured(), 10.0)
+            math.isfinite(f) for f in parse_leg_forces(self.forces))
+            and self.configured(), 30.0), 'forces or drive configuration incomplete after 30 s'
         response = self.call(self.enable_client, SetBool.Request(data=True))
         assert response.success, response.message
         assert wait_for(self.executor, lambda: all(
