@@ -228,6 +228,26 @@ def test_extra_vendor_writes_and_consumer_time(no_leaked_buses):  # noqa: F811
         rig.close()
 
 
+def test_a_drive_that_was_only_silent_is_configured_again_by_itself_and_stays_disabled(
+        no_leaked_buses):  # noqa: F811
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
+    rig = Rig([LEGS], config=MasterConfig(sdo_timeout_s=0.02, sdo_retries=1,
+                                          sdo_silence_retry_s=0.5))
+    drive = rig.emu(4).drives[4]
+    drive.sdo_silent = True
+    try:
+        assert rig.run(5.0, until=lambda r: rig.master.drives[4].config.error is not None)
+        assert 'no SDO answer' in rig.master.drives[4].config.error
+        drive.sdo_silent = False                      # the stall is over; no recover called
+        assert rig.run(5.0, until=lambda r: rig.master.drives[4].configured)
+        assert rig.emu(4).od_value(4, 0x6007) == 3
+        assert not rig.master.supervisor.enabled      # configured, still not enabled
+        rig.run(0.2, 0.02)
+        assert rig.emu(4).drive_state(4) != cia402.State.OPERATION_ENABLED
+    finally:
+        rig.close()
+
+
 @pytest.mark.parametrize('fault', ['refused', 'silent', 'mismatch'])
 def test_unconfigurable_drive_cannot_be_enabled(fault, no_leaked_buses):  # noqa: F811
     from bitnaza_drivers.legs.leg_can_bus import MasterConfig

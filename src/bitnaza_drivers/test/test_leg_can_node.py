@@ -214,7 +214,9 @@ def test_slcan_pty(ros_context, no_leaked_buses):  # noqa: F811
         assert parse_leg_forces(h.forces) == pytest.approx(FORCES, abs=0.5)
         h.velocity = 0.02
         assert wait_for(h.executor, lambda: all(
-            h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+            h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0), \
+            [(s.name, s.message) for s in h.node.diagnostics()] + \
+            [h.emu.last_rpdo(leg) for leg in LEGS]
         h.emu.freeze_counter(2)
         assert wait_for(h.executor, h.targets_zero, 3.0)
     finally:

@@ -430,6 +430,7 @@ class SdoConfigurator:
         self.active = False
         self.attempts = 0          # transfers sent in all
         self.timeouts = 0
+        self.silent_since_s: Optional[float] = None   # set when it failed by silence
         self._index = 0
         self._phase = 'write'      # 'write' or 'read'
         self._sent_s: Optional[float] = None
@@ -440,6 +441,7 @@ class SdoConfigurator:
         """Start (again) from the first object, e.g. at start-up or after a reboot."""
         self.done = not self.writes
         self.error = None
+        self.silent_since_s = None
         self.active = bool(self.writes)
         self._index = 0
         self._phase = 'write'
@@ -476,6 +478,7 @@ class SdoConfigurator:
                 w = self.writes[self._index]
                 self.error = (f'{w.label}: no SDO answer ({self._phase}) after '
                               f'{self._tries} tries of {self.timeout_s} s')
+                self.silent_since_s = now_s
                 self.active = False
                 return None
         self._waiting = True

@@ -87,6 +87,8 @@ class MasterConfig:
     :param configure_drives: False: no SDO configuration, drives count as configured
     :param sdo_timeout_s: time to wait for one SDO answer before retrying
     :param sdo_retries: retries of one SDO transfer before the drive counts as unconfigurable
+    :param sdo_silence_retry_s: a configuration that failed because the drive stayed silent
+        starts again after this long (an abort or a wrong read-back waits for recover)
     :param close_stop_time_s: time between the quick stop and the disable voltage on close
     """
 
@@ -110,6 +112,7 @@ class MasterConfig:
     configure_drives: bool = True
     sdo_timeout_s: float = 0.1
     sdo_retries: int = 3
+    sdo_silence_retry_s: float = 2.0
     close_stop_time_s: float = 0.1
 
     @property
@@ -488,6 +491,11 @@ class LegCanMaster:
             if sdo is not None:
                 link.send(*sdo, cfg.send_timeout_s)
             if drive.config is not None:
+                silent = drive.config.silent_since_s
+                if silent is not None and now_s - silent >= cfg.sdo_silence_retry_s:
+                    # A drive that only stayed silent (a stalled host, a late boot) is
+                    # configured again by itself; it stays disabled until /legs/enable.
+                    drive.config.restart()
                 request = drive.config.step(now_s)
                 if request is not None:
                     link.send(*request, cfg.send_timeout_s)
