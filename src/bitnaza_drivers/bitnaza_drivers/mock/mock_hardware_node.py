@@ -243,6 +243,22 @@ def tick_step_s(now_s: float, last_tick_s: Optional[float], period_s: float,
             elapsed > 1.5 * period_s)
 
 
+def begin_tick(face, wall_s: float) -> float:
+    """
+    Start one tick of either mock face; return the physics step to take [s].
+
+    Counts a late tick in ``face.stats['overruns']``; with sim time the step is the fixed
+    one, whatever the wall time did, and the advanced clock is published on /clock.
+    """
+    dt, late = tick_step_s(wall_s, face._last_tick_s, face._period_s, face._sim_dt_s)
+    face.stats['overruns'] += int(late)
+    face._last_tick_s = wall_s
+    if face.sim_clock is not None:
+        dt = face.sim_clock.step_s
+        face._clock_pub.publish(clock_message(face.sim_clock.advance()))
+    return dt
+
+
 class MockHardwareNode(Node):
     """The mock robot: publishes what the drivers publish, obeys what they obey."""
 
@@ -392,13 +408,7 @@ class MockHardwareNode(Node):
 
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
-        wall = time.monotonic()
-        dt, late = tick_step_s(wall, self._last_tick_s, self._period_s, self._sim_dt_s)
-        self.stats['overruns'] += int(late)
-        self._last_tick_s = wall
-        if self.sim_clock is not None:      # a fixed step, whatever the wall time did
-            dt = self.sim_clock.step_s
-            self._clock_pub.publish(clock_message(self.sim_clock.advance()))
+        dt = begin_tick(self, time.monotonic())
         now = self.now_s()
         sim = self.simulator
         v = self.params.values

@@ -43,11 +43,11 @@ from std_srvs.srv import SetBool
 from bitnaza_drivers.imu import xbus
 from bitnaza_drivers.legs.cia402 import State
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
-from bitnaza_drivers.mock.mock_hardware_node import (CLOCK_QOS, CLOCK_TOPIC, clock_message,
-                                                     declare_mock_parameters, follow_own_clock,
-                                                     MockHardwareNode, SimClock,
-                                                     start_when_enabled, steady_clock, tick_step_s,
-                                                     warn_if_clockless)
+from bitnaza_drivers.mock.mock_hardware_node import (begin_tick, CLOCK_QOS, CLOCK_TOPIC,
+                                                     clock_message, declare_mock_parameters,
+                                                     follow_own_clock, MockHardwareNode,
+                                                     SimClock, start_when_enabled,
+                                                     steady_clock, warn_if_clockless)
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import contract
@@ -233,14 +233,8 @@ class MockWireNode(Node):
 
     # -- the cycle ------------------------------------------------------------------------
     def _tick(self) -> None:
-        now = time.monotonic()
         # As in the topic face (the drivers' timeouts and the emulators run on wall time).
-        dt, late = tick_step_s(now, self._last_tick_s, self._period_s, self._sim_dt_s)
-        self.stats['overruns'] += int(late)
-        self._last_tick_s = now
-        if self.sim_clock is not None:      # a fixed step, whatever the wall time did
-            dt = self.sim_clock.step_s
-            self._clock_pub.publish(clock_message(self.sim_clock.advance()))
+        dt = begin_tick(self, time.monotonic())
         emu = self.can_emulator
         cmd = self._cmd
         for i, leg in enumerate(contract.LEG_NUMBERS):
