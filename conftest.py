@@ -22,7 +22,7 @@ os.environ.setdefault('MPLBACKEND', 'Agg')
 
 # Domain ids 70..101 for tests, a different one per test; on Linux ROS recommends 0..101
 # (higher ids reach the ephemeral port range). The demo uses 61, experiments 62,
-# benchmarks 63-67, the integration crossings 20-23, scripts/env.sh 42.
+# benchmarks 63-67, the integration crossings 20-24, scripts/env.sh 42.
 # BITNAZA_TEST_DOMAINS=lo-hi narrows the range, so that two suites run side by side on one
 # machine (developers working in parallel) never share a domain.
 _low, _high = (int(v) for v in os.environ.get('BITNAZA_TEST_DOMAINS', '70-101').split('-'))
