@@ -7,15 +7,16 @@ publisher and the Jazzy ``main()``.
 Usage in a node::
 
     self.params = ParameterSet(self, on_change=self._apply)
-    self.params.declare_float('funnel.a', 750.0, 'funnel amplitude a', 'N', 1e-3, 1e5)
+    self.params.declare_table(TABLE)           # bitnaza_msgs_py.parameter_table
     self.params.add_check(self._cross_check)   # returns a reason string or None
     self.params.finish()                       # registers the callback, applies once
 
 Validation (range, type, cross-parameter checks) runs in the
 ``add_on_set_parameters_callback``; a rejected set returns
 ``SetParametersResult(successful=False, reason=...)``, exactly what ``ros2 param set``
-prints. Accepted changes are applied by ``on_change(values)`` after they are stored,
-i.e. on the next tick of the node.
+prints. The node's ``_apply(values)`` maps the values onto the core with
+``TABLE.build(values)``. Accepted changes are applied by ``on_change(values)`` after they
+are stored, i.e. on the next tick of the node.
 
 Every process ends the same way (:class:`StopSignals`, :func:`run_node`): SIGINT, SIGTERM,
 SIGHUP and SIGQUIT only ask the spin loop to end; the loop returns, every node's
@@ -40,6 +41,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.parameter_table import ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 
 
@@ -120,6 +122,36 @@ class ParameterSet:
                                                   descriptor).value)
         self.values[name] = value
         return value
+
+    def declare_table(self, table: ParameterTable) -> Dict[str, object]:
+        """
+        Declare every row of ``table`` (see :mod:`bitnaza_msgs_py.parameter_table`).
+
+        Return the declared values (defaults overridden by ``--params-file`` or overrides);
+        ``table.build(values)`` maps them onto the core's dataclasses.
+        """
+        declared = {}
+        for row in table:
+            p = row.param
+            if row.kind == 'float':
+                value = self.declare_float(p.name, row.default, p.description, p.unit, p.low,
+                                           p.high, read_only=p.read_only,
+                                           open_low=p.open_low, open_high=p.open_high)
+            elif row.kind == 'int':
+                value = self.declare_int(p.name, row.default, p.description, p.low, p.high,
+                                         read_only=p.read_only)
+            elif row.kind == 'bool':
+                value = self.declare_bool(p.name, row.default, p.description,
+                                          read_only=p.read_only)
+            elif row.kind == 'str':
+                value = self.declare_string(p.name, row.default, p.description,
+                                            choices=list(p.choices) if p.choices else None,
+                                            read_only=p.read_only)
+            else:
+                value = self.declare_float_list(p.name, row.default, p.description, p.unit,
+                                                length=p.length, read_only=p.read_only)
+            declared[p.name] = value
+        return declared
 
     def add_check(self, check: Callable[[Dict[str, object]], Optional[str]]) -> None:
         """Add a cross-parameter check: given the would-be values, return a reason or None."""

@@ -143,3 +143,54 @@ def test_fuzz_parameters_reports_a_callback_that_raises(ros_context):
     finally:
         executor.shutdown()
         node.destroy_node()
+
+
+class _TableNode(Node):
+    def __init__(self, **kwargs):
+        from dataclasses import dataclass
+
+        from bitnaza_msgs_py.parameter_table import Param, ParameterTable
+
+        @dataclass(frozen=True)
+        class Core:
+            gain: float = 2.0
+            mode: str = 'a'
+
+        super().__init__('table_node', **kwargs)
+        self.table = ParameterTable({'core': Core()}, [
+            Param('core.gain', 'a gain', '1', 0.0, 10.0, field='core.gain'),
+            Param('core.mode', 'a mode', field='core.mode', choices=('a', 'b')),
+            Param('rate_hz', 'a rate', 'Hz', 1.0, 100.0, default=10.0, read_only=True),
+        ])
+        self.cores = []
+        self.params = ParameterSet(self, on_change=lambda v: self.cores.append(
+            self.table.build(v)['core']))
+        self.params.declare_table(self.table)
+        self.params.finish()
+
+
+def test_declare_table_declares_every_row_and_maps_values_back(ros_context):
+    node = _TableNode(context=ros_context, parameter_overrides=[
+        Parameter('core.gain', value=3.0)])
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    try:
+        assert node.cores[-1].gain == 3.0 and node.cores[-1].mode == 'a'
+        descriptor = node.describe_parameter('core.gain')
+        assert descriptor.floating_point_range[0].to_value == 10.0
+        assert '[1]' in descriptor.description
+        assert node.describe_parameter('rate_hz').read_only
+        client = probe.create_client(SetParameters, '/table_node/set_parameters')
+        assert client.wait_for_service(timeout_sec=10.0)
+        result = _set(executor, client, node, 'core.gain', 11.0)
+        assert not result.successful and 'range' in result.reason
+        result = _set(executor, client, node, 'core.mode', 'b')
+        assert result.successful, result.reason
+        assert wait_for(executor, lambda: node.cores[-1].mode == 'b', 10.0)
+        assert node.cores[-1].gain == 3.0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
