@@ -23,6 +23,7 @@ and rod or preset positions outside the stroke (with a margin), are rejected and
 last valid value is kept (and goes stale).
 """
 import math
+import sys
 from typing import Dict, Optional, Tuple
 
 from rclpy.node import Node
@@ -339,4 +340,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -16,6 +16,7 @@ while the IMU is lost (stale), implausible or (with ``stop_legs``) not there yet
 desired-force watchdog holds zero velocity within its ``watchdog_timeout_s``.
 """
 import math
+import sys
 from typing import Dict, Optional
 
 from geometry_msgs.msg import Vector3Stamped
@@ -356,4 +357,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -7,6 +7,7 @@ reconnects with back-off when the cable goes; a second timer publishes ``/diagno
 Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
 machine stepped by the poll timer.
 """
+import sys
 import time
 from typing import Callable, Dict, Optional
 
@@ -539,4 +540,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

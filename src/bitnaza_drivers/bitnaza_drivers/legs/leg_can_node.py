@@ -16,6 +16,7 @@ limit), with a warning otherwise. ``destroy_node`` (every way the process ends t
 Python) sends zero velocity with quick stop, then disable voltage, and releases the buses.
 """
 import os
+import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
@@ -365,4 +366,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

@@ -35,6 +35,7 @@ import math
 import os
 import random
 import signal
+import sys
 import threading
 import time
 from typing import Callable, Dict, Iterable, List, Optional, Tuple
@@ -683,4 +684,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

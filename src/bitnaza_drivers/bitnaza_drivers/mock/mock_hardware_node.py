@@ -23,6 +23,7 @@ process then slows simulated time instead of starving the controllers (which fol
 ``/clock`` with ``use_sim_time``). The node's own timers always run on the steady clock.
 """
 import math
+import sys
 import time
 from dataclasses import fields
 from typing import Dict, Optional, Tuple
@@ -532,4 +533,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())

@@ -24,6 +24,7 @@ own parameter file and the overrides the wire needs.
 """
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -404,4 +405,4 @@ def main(args=None) -> int:
 
 
 if __name__ == '__main__':
-    raise SystemExit(main())
+    sys.exit(main())
