@@ -5,6 +5,7 @@ Parsers raise :class:`ContractError` with a reason a node can log; they never re
 partial data silently. Builders refuse non-finite command values, so a NaN can never reach a
 command topic through them.
 """
+import enum
 import math
 from dataclasses import dataclass
 from typing import Dict, Iterable, Mapping, Optional, Sequence, Tuple
@@ -270,8 +271,31 @@ def build_rpy(stamp, roll_rad: float, pitch_rad: float, yaw_rad: float,
 # ---------------------------------------------------------------------------------------
 # Diagnostics
 # ---------------------------------------------------------------------------------------
-LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
-          'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
+class Level(str, enum.Enum):
+    """A diagnostics level; a ``str`` so that ``'ERROR'`` and ``Level.ERROR`` compare equal."""
+
+    OK = 'OK'
+    WARN = 'WARN'
+    ERROR = 'ERROR'
+    STALE = 'STALE'
+
+
+LEVELS = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
+          Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
+
+
+def diagnostic_level(fault: bool, degraded: bool = False) -> Level:
+    """
+    Return the suite's one diagnostics-level rule.
+
+    ERROR when a fault stops or withholds this node's output (a stopped leg, a lost or
+    implausible IMU, a device fault, a bus down, guards not configured); WARN when the node
+    runs degraded or waits (no data yet, a zero command until fresh data, infeasible
+    parameters, a wrench out of reach); OK otherwise.
+    """
+    if fault:
+        return Level.ERROR
+    return Level.WARN if degraded else Level.OK
 
 
 def build_diagnostic_status(name: str, level: str, message: str,

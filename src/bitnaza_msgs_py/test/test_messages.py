@@ -72,3 +72,16 @@ def test_time_conversion():
         pytest.approx(5.999999999)
     with pytest.raises(ContractError):
         messages.time_from_seconds(float('nan'))
+
+
+def test_the_one_diagnostics_level_rule():
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from bitnaza_msgs_py.messages import build_diagnostic_status, diagnostic_level, Level
+    assert diagnostic_level(fault=True, degraded=False) is Level.ERROR
+    assert diagnostic_level(fault=True, degraded=True) is Level.ERROR
+    assert diagnostic_level(fault=False, degraded=True) is Level.WARN
+    assert diagnostic_level(fault=False) is Level.OK
+    assert Level.ERROR == 'ERROR'
+    assert build_diagnostic_status('x', Level.WARN, 'm').level == DiagnosticStatus.WARN
+    assert build_diagnostic_status('x', 'ERROR', 'm').level == DiagnosticStatus.ERROR
