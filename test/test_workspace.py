@@ -37,8 +37,11 @@ KNOWN_DEPENDENCIES = {
     'diagnostic_msgs', 'builtin_interfaces', 'ament_index_python', 'bitnaza_msgs_py',
     'bitnaza_drivers', 'python3-numpy', 'python3-can', 'python3-serial', 'python3-yaml',
     'python3-cantools-pip', 'python3-matplotlib', 'python3-pytest', 'python3-hypothesis',
-    'ament_flake8', 'rosgraph_msgs',
+    'rosgraph_msgs', 'python3-scipy',
 }
+# Lint runs once for the whole workspace (test/test_lint.py: flake8 and pep257 with the
+# workspace settings), so no package declares ament_flake8 / ament_pep257.
+UNUSED_LINT_DEPENDENCIES = {'ament_flake8', 'ament_pep257', 'ament_copyright'}
 
 
 def test_colcon_identifies_three_ament_python_packages():
@@ -87,6 +90,8 @@ def test_package_xml_declares_known_rosdep_keys(package):
     assert not unknown, f'{package}: dependencies without a known rosdep key: {unknown}'
     assert 'rclpy' in {d.name for d in pkg.exec_depends}
     assert 'python3-pytest' in {d.name for d in pkg.test_depends}
+    unused = names & UNUSED_LINT_DEPENDENCIES
+    assert not unused, f'{package}: lint is workspace-wide (test/test_lint.py): {unused}'
 
 
 def test_imports_match_declared_dependencies():
