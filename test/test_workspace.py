@@ -98,11 +98,14 @@ def test_imports_match_declared_dependencies():
     """Every third-party module a package imports is covered by one of its rosdep keys."""
     module_keys = {'numpy': 'python3-numpy', 'can': 'python3-can', 'serial': 'python3-serial',
                    'yaml': 'python3-yaml', 'cantools': 'python3-cantools-pip',
-                   'matplotlib': 'python3-matplotlib'}
+                   'matplotlib': 'python3-matplotlib', 'scipy': 'python3-scipy'}
     for package in PACKAGES:
         deps = {d.name for d in parse_package(
             os.path.join(TOP, 'src', package, 'package.xml')).exec_depends}
-        for source in glob.glob(os.path.join(TOP, 'src', package, package, '*.py')):
+        sources = glob.glob(os.path.join(TOP, 'src', package, package, '**', '*.py'),
+                            recursive=True)
+        assert len(sources) > 3, f'{package}: no modules found'
+        for source in sources:
             text = open(source, encoding='utf-8').read()
             for module, key in module_keys.items():
                 if re.search(rf'^\s*(import|from) {module}(\.| |$)', text, re.M):
