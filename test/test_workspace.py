@@ -37,7 +37,7 @@ KNOWN_DEPENDENCIES = {
     'diagnostic_msgs', 'builtin_interfaces', 'ament_index_python', 'bitnaza_msgs_py',
     'bitnaza_drivers', 'python3-numpy', 'python3-can', 'python3-serial', 'python3-yaml',
     'python3-cantools-pip', 'python3-matplotlib', 'python3-pytest', 'python3-hypothesis',
-    'rosgraph_msgs', 'python3-scipy',
+    'rosgraph_msgs', 'python3-scipy', 'lifecycle_msgs',
 }
 # Lint runs once for the whole workspace (test/test_lint.py: flake8 and pep257 with the
 # workspace settings), so no package declares ament_flake8 / ament_pep257.

@@ -1,0 +1,72 @@
+"""
+Managed (lifecycle) drivers that still start by themselves under ``ros2 run``.
+
+A driver is an ``rclpy.lifecycle.LifecycleNode``: ``configure`` opens and checks its
+devices, ``activate`` starts publishing and accepting commands, ``deactivate`` brings its
+outputs to a safe stop, ``cleanup`` releases the devices. An orchestrator drives these
+transitions through the standard services (``ros2 lifecycle set /leg_can_driver
+configure`` calls ``/leg_can_driver/change_state``). Without one, :class:`AutoStart` walks
+the node to *active* by itself: it tries ``configure`` every ``retry_period_s`` until it
+succeeds (a device that is not there yet is waited for, as the drivers did before they were
+managed), then ``activate``, and then stops for good, so that a later ``deactivate`` by an
+operator is never undone.
+"""
+import enum
+from typing import Callable, Optional
+
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+
+
+class ManagedState(str, enum.Enum):
+    """The primary lifecycle states a driver reports (on /diagnostics and in logs)."""
+
+    UNCONFIGURED = 'unconfigured'
+    INACTIVE = 'inactive'
+    ACTIVE = 'active'
+    FINALIZED = 'finalized'
+
+
+def transition_result(ok: bool) -> TransitionCallbackReturn:
+    """Return SUCCESS or FAILURE for a transition callback."""
+    return TransitionCallbackReturn.SUCCESS if ok else TransitionCallbackReturn.FAILURE
+
+
+class AutoStart:
+    """
+    Configure and activate a lifecycle node by itself, once, retrying ``configure``.
+
+    ``state`` returns the node's current :class:`ManagedState` (the node tracks it in its
+    transition callbacks). ``on_give_up`` is not needed: a node that never configures keeps
+    trying, reports why on /diagnostics and publishes nothing.
+    """
+
+    def __init__(self, node: LifecycleNode, state: Callable[[], ManagedState],
+                 retry_period_s: float = 1.0):
+        self._node = node
+        self._state = state
+        self.attempts = 0
+        self.done = False
+        self.last_result: Optional[TransitionCallbackReturn] = None
+        self._timer = node.create_timer(retry_period_s, self.step)
+
+    def step(self) -> None:
+        """Take the next transition towards *active*; stop the timer once it is reached."""
+        if self.done:
+            return
+        state = self._state()
+        if state is ManagedState.UNCONFIGURED:
+            self.attempts += 1
+            self.last_result = self._node.trigger_configure()
+            state = self._state()
+        if state is ManagedState.INACTIVE:
+            self.last_result = self._node.trigger_activate()
+            state = self._state()
+        if state in (ManagedState.ACTIVE, ManagedState.FINALIZED):
+            self.stop()
+
+    def stop(self) -> None:
+        """Stop walking the node (an orchestrator or an operator took over)."""
+        self.done = True
+        if self._timer is not None:
+            self._node.destroy_timer(self._timer)
+            self._timer = None
