@@ -123,6 +123,18 @@ class ParameterSet:
         self.values[name] = value
         return value
 
+    def declare_string_list(self, name: str, default: List[str], description: str,
+                            read_only: bool = False) -> List[str]:
+        """Declare a string-array parameter (a non-empty default: rclpy needs the type)."""
+        descriptor = ParameterDescriptor(
+            name=name, type=ParameterType.PARAMETER_STRING_ARRAY, read_only=read_only,
+            description=description)
+        self._specs[name] = dict(kind='str_list')
+        value = list(self._node.declare_parameter(name, [str(v) for v in default],
+                                                  descriptor).value)
+        self.values[name] = value
+        return value
+
     def declare_table(self, table: ParameterTable) -> Dict[str, object]:
         """
         Declare every row of ``table`` (see :mod:`bitnaza_msgs_py.parameter_table`).
@@ -147,6 +159,9 @@ class ParameterSet:
                 value = self.declare_string(p.name, row.default, p.description,
                                             choices=list(p.choices) if p.choices else None,
                                             read_only=p.read_only)
+            elif row.kind == 'str_list':
+                value = self.declare_string_list(p.name, row.default, p.description,
+                                                 read_only=p.read_only)
             else:
                 value = self.declare_float_list(p.name, row.default, p.description, p.unit,
                                                 length=p.length, read_only=p.read_only)
@@ -202,6 +217,9 @@ class ParameterSet:
                 return f'{name} must hold finite numbers, got {values!r}'
             if spec['length'] and len(values) != spec['length']:
                 return f'{name} needs {spec["length"]} values, got {len(values)}'
+        elif kind == 'str_list':
+            if not all(isinstance(v, str) for v in value):
+                return f'{name} must hold strings, got {list(value)!r}'
         return None
 
     def _check_all(self, values: Dict[str, object], cross: bool = True) -> Optional[str]:

@@ -22,7 +22,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Dict, Iterable, Mapping, Optional, Sequence, Tuple
 
-KINDS = ('float', 'int', 'bool', 'str', 'float_list')
+KINDS = ('float', 'int', 'bool', 'str', 'float_list', 'str_list')
 _UNSET = object()
 
 
@@ -31,10 +31,11 @@ class Param:
     """
     One row of a parameter table.
 
-    ``kind`` is inferred from the default (bool, int, float, str, or a sequence of numbers
-    for ``float_list``) unless given; give ``kind='float'`` when a float parameter's default
-    happens to be an int. ``low``/``high`` bound numbers (``open_low``/``open_high``: the
-    end itself is excluded); ``choices`` restricts a string; ``length`` fixes a list's size.
+    ``kind`` is inferred from the default (bool, int, float, str, a sequence of numbers for
+    ``float_list``, of strings for ``str_list``) unless given; give ``kind='float'`` when a
+    float parameter's default happens to be an int. ``low``/``high`` bound numbers
+    (``open_low``/``open_high``: the end itself is excluded); ``choices`` restricts a
+    string; ``length`` fixes a list's size.
     """
 
     name: str
@@ -70,7 +71,7 @@ def _infer_kind(value: object) -> str:
     if isinstance(value, str):
         return 'str'
     if isinstance(value, (list, tuple)):
-        return 'float_list'
+        return 'str_list' if value and all(isinstance(v, str) for v in value) else 'float_list'
     raise TypeError(f'no parameter type for a default of type {type(value).__name__}')
 
 
@@ -109,7 +110,7 @@ class Row:
                 (')' if p.open_high else ']')
         if p.choices:
             return 'one of ' + ', '.join(p.choices)
-        if self.kind == 'float_list' and p.length:
+        if self.kind in ('float_list', 'str_list') and p.length:
             return f'{p.length} values'
         return ''
 
@@ -148,6 +149,8 @@ class ParameterTable:
             default = float(default)
         if kind == 'float_list':
             default = [float(v) for v in default]
+        if kind == 'str_list':
+            default = [str(v) for v in default]
         if kind == 'float' and not isinstance(default, float):
             raise TypeError(f'parameter {param.name!r}: default {default!r} is not a float')
         if kind in ('float', 'int') and (param.low is None or param.high is None):

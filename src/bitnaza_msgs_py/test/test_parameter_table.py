@@ -80,3 +80,11 @@ def test_markdown_has_one_line_per_parameter():
     text = table().markdown()
     assert text.count('\n') == 1 + 6
     assert '| `mass_kg` | float | `436.0` | [1.0, 2000.0] | kg | body mass |' in text
+
+
+def test_string_arrays_are_a_kind_of_their_own():
+    t = ParameterTable({}, [Param('channels', 'one per bus', default=('',)),
+                            Param('legs', 'legs per bus', default=['1,2'], length=1)])
+    assert [r.kind for r in t] == ['str_list', 'str_list']
+    assert t.defaults() == {'channels': [''], 'legs': ['1,2']}
+    assert t.row('legs').range_text() == '1 values'
