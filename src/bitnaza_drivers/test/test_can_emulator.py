@@ -255,3 +255,51 @@ def test_cli_status_file_and_clean_sigterm(tmp_path):
     assert proc.returncode == 0, err
     assert 'Traceback' not in err
     assert not os.path.lexists(link)
+
+
+def _read(emu, mbus, leg, index, sub):
+    """Read one object with the client's SdoUpload, as the hardware check does."""
+    upload = cia402.SdoUpload(leg, index, sub)
+    frame = upload.start(time.monotonic())
+    while frame is not None:
+        emu.process(can.Message(arbitration_id=frame[0], data=frame[1]), time.monotonic())
+        msg = mbus.recv(1.0)
+        while msg is not None and msg.arbitration_id != cia402.SDO_TX_BASE + leg:
+            msg = mbus.recv(1.0)
+        assert msg is not None, 'no SDO answer'
+        frame = upload.on_reply(bytes(msg.data), time.monotonic())
+    return upload
+
+
+def test_sdo_upload_identity_error_register_and_device_name(pair):
+    ebus, mbus = pair
+    emu = LegCanEmulator(ebus)
+    assert _read(emu, mbus, 3, 0x1018, 0).value() == 4
+    identity = [_read(emu, mbus, 3, 0x1018, sub).value() for sub in (1, 2, 3, 4)]
+    assert identity == list(emu.drives[3].identity)
+    assert identity[3] != _read(emu, mbus, 4, 0x1018, 4).value(), 'serials differ per drive'
+    name = _read(emu, mbus, 3, 0x1008, 0)
+    assert name.state == cia402.UploadState.DONE
+    assert name.text() == 'BITNAZA emulated CiA 402 cylinder' and len(name.data) > 7
+    assert _read(emu, mbus, 3, 0x1001, 0).value() == 0
+    emu.inject_drive_fault(3)
+    assert _read(emu, mbus, 3, 0x1001, 0).value() == 0x01, 'generic error bit in fault'
+
+
+def test_sdo_upload_aborts_name_the_right_code(pair):
+    ebus, mbus = pair
+    emu = LegCanEmulator(ebus)
+    missing = _read(emu, mbus, 2, 0x1234, 0)
+    assert missing.abort_code == cia402.SDO_ABORT_NO_OBJECT
+    assert 'object does not exist' in missing.error
+    assert _read(emu, mbus, 2, 0x1018, 7).abort_code == cia402.SDO_ABORT_NO_SUBINDEX
+    assert _read(emu, mbus, 2, 0x1016, 9).abort_code == cia402.SDO_ABORT_NO_SUBINDEX
+    reply = _sdo(emu, mbus, cia402.sdo_download(2, 0x1018, 1, 5, 4))
+    assert (reply.kind, reply.code) == ('abort', cia402.SDO_ABORT_READ_ONLY)
+    # A segment request with the wrong toggle is aborted with 0x05030000.
+    _sdo(emu, mbus, cia402.sdo_upload(2, 0x1008, 0))
+    reply = _sdo(emu, mbus, cia402.sdo_upload_segment_request(2, 1))
+    assert (reply.kind, reply.code) == ('abort', cia402.SDO_ABORT_TOGGLE)
+    # A segment request with no upload in progress is not a valid command.
+    reply = _sdo(emu, mbus, cia402.sdo_upload_segment_request(2, 0))
+    assert (reply.kind, reply.code) == ('abort', cia402.SDO_ABORT_UNKNOWN_COMMAND)

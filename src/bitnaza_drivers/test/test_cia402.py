@@ -228,3 +228,132 @@ def test_configurator_times_out_after_retries_without_waiting():
     # Replies of other objects or other kinds are ignored.
     config.on_reply(cia402.sdo_download_response(3, 0x1017, 0)[1])
     assert config.status.startswith('configuring 0x6007:0') and config.error is None
+
+
+# -- SDO upload, expedited and segmented ------------------------------------------------------
+class UploadServer:
+    """A minimal SDO upload server: integers expedited, bytes segmented."""
+
+    def __init__(self, objects, bad_toggle=False):
+        self.objects, self.bad_toggle = objects, bad_toggle
+        self.segmented = None
+
+    def answer(self, frame):
+        cob, data = frame
+        node = cob - cia402.SDO_RX_BASE
+        command, index, sub, _ = cia402.decode_sdo_request(data)
+        if command & 0xEF == 0x60 and self.segmented is not None:
+            payload, offset = self.segmented
+            toggle = (command >> 4) & 1
+            if self.bad_toggle:
+                toggle ^= 1
+            chunk = payload[offset:offset + 7]
+            last = offset + len(chunk) >= len(payload)
+            self.segmented = None if last else (payload, offset + len(chunk))
+            return cia402.sdo_upload_segment(node, toggle, chunk, last)[1]
+        if (index, sub) not in self.objects:
+            return cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_NO_OBJECT)[1]
+        value = self.objects[(index, sub)]
+        if isinstance(value, bytes):
+            self.segmented = (value, 0)
+            return cia402.sdo_upload_initiate_segmented(node, index, sub, len(value))[1]
+        return cia402.sdo_upload_response(node, index, sub, value[0], value[1])[1]
+
+
+def _transfer(upload, server, now_s=0.0):
+    frames = [upload.start(now_s)]
+    while frames[-1] is not None and len(frames) < 100:
+        frames.append(upload.on_reply(server.answer(frames[-1]), now_s))
+    return [f for f in frames if f is not None]
+
+
+def test_segment_golden_frames():
+    assert cia402.sdo_upload_segment_request(5, 0) == (0x605, bytes.fromhex('6000000000000000'))
+    assert cia402.sdo_upload_segment_request(5, 1)[1][0] == 0x70
+    assert cia402.sdo_upload_initiate_segmented(5, 0x1008, 0, 30) == (
+        0x585, bytes.fromhex('410810001e000000'))
+    # toggle 1, 3 bytes (n = 4 unused), last: 0x10 | 4 << 1 | 1 = 0x19
+    assert cia402.sdo_upload_segment(5, 1, b'abc', True) == (
+        0x585, bytes.fromhex('1961626300000000'))
+    assert cia402.decode_sdo_upload_segment(bytes.fromhex('1961626300000000')) == (
+        1, b'abc', True)
+    with pytest.raises(cia402.CanOpenError):
+        cia402.decode_sdo_upload_segment(bytes.fromhex('4161626300000000'))
+    with pytest.raises(cia402.CanOpenError):
+        cia402.sdo_upload_segment(5, 0, b'12345678', False)
+
+
+def test_expedited_upload():
+    server = UploadServer({(0x1018, 4): (0xC0FFEE01, 4), (0x1001, 0): (0x11, 1)})
+    upload = cia402.SdoUpload(7, 0x1018, 4)
+    frames = _transfer(upload, server)
+    assert len(frames) == 1 and frames[0] == (0x607, bytes.fromhex('4018100400000000'))
+    assert upload.state == cia402.UploadState.DONE and upload.value() == 0xC0FFEE01
+    upload = cia402.SdoUpload(7, 0x1001, 0)
+    _transfer(upload, server)
+    assert upload.data == b'\x11' and upload.value() == 0x11
+    assert cia402.error_register_text(0x11) == 'generic, communication'
+    assert cia402.error_register_text(0) == 'no error'
+
+
+@pytest.mark.parametrize('text', [b'x' * 5, b'BITNAZA cylinder', b'y' * 14, b'z' * 7])
+def test_segmented_upload_reassembles_any_length(text):
+    server = UploadServer({(0x1008, 0): text})
+    upload = cia402.SdoUpload(7, 0x1008, 0)
+    frames = _transfer(upload, server)
+    assert upload.state == cia402.UploadState.DONE and upload.text() == text.decode()
+    segments = frames[1:]
+    assert len(segments) == -(-len(text) // 7)
+    assert [f[1][0] for f in segments] == [0x60 if i % 2 == 0 else 0x70
+                                           for i in range(len(segments))], 'toggle alternates'
+
+
+def test_segmented_upload_wrong_toggle_fails():
+    server = UploadServer({(0x1008, 0): b'BITNAZA cylinder'}, bad_toggle=True)
+    upload = cia402.SdoUpload(7, 0x1008, 0)
+    _transfer(upload, server)
+    assert upload.state == cia402.UploadState.FAILED
+    assert upload.error == '0x1008:0: toggle bit not alternated' and upload.value() is None
+
+
+def test_upload_abort_is_named():
+    upload = cia402.SdoUpload(7, 0x2222, 3)
+    _transfer(upload, UploadServer({}))
+    assert upload.state == cia402.UploadState.FAILED
+    assert upload.abort_code == cia402.SDO_ABORT_NO_OBJECT
+    assert upload.error == '0x2222:3: read refused (SDO abort 0x06020000 object does not exist)'
+    assert cia402.sdo_abort_text(0x06090011) == 'SDO abort 0x06090011 sub-index does not exist'
+    assert cia402.sdo_abort_text(0x12345678).endswith('unknown code')
+
+
+def test_upload_ignores_other_objects_and_times_out_without_waiting():
+    upload = cia402.SdoUpload(7, 0x1018, 1, timeout_s=0.1)
+    upload.start(0.0)
+    other = cia402.sdo_upload_response(7, 0x1017, 0, 100, 2)[1]
+    assert upload.on_reply(other, 0.01) is None and upload.state == cia402.UploadState.WAITING
+    upload.poll(0.05)
+    assert upload.state == cia402.UploadState.WAITING
+    upload.poll(0.11)
+    assert upload.state == cia402.UploadState.FAILED
+    assert upload.error == '0x1018:1: no SDO answer within 0.1 s' and upload.abort_code == 0
+
+
+def test_reader_reads_a_list_one_at_a_time_and_retries_silence():
+    server = UploadServer({(0x1018, 1): (0xB17, 4), (0x1008, 0): b'a longer name'})
+    reader = cia402.SdoReader(3, [(0x1018, 1), (0x1008, 0), (0x1018, 9)], timeout_s=0.05)
+    sent, t, silent_once = [], 0.0, True
+    while not reader.done and t < 2.0:
+        frame = reader.step(t)
+        while frame is not None:
+            sent.append(frame)
+            if silent_once and frame[1][:4] == bytes.fromhex('40081000'):
+                silent_once = False             # the first initiate of 0x1008 is lost
+                break
+            frame = reader.on_reply(server.answer(frame), t)
+        t += 0.004
+    assert reader.done
+    assert reader.results[(0x1018, 1)].value() == 0xB17
+    assert reader.results[(0x1008, 0)].text() == 'a longer name'
+    assert reader.results[(0x1018, 9)].abort_code == cia402.SDO_ABORT_NO_OBJECT
+    initiates = [f for f in sent if f[1][0] == 0x40]
+    assert len(initiates) == 4, 'one retry after the lost initiate, no retry after an abort'

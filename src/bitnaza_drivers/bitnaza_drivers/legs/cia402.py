@@ -4,8 +4,10 @@ CANopen (CiA 301) frames and the CiA 402 drive state machine, without ROS.
 Only the few frames the leg driver needs are encoded here: NMT, SYNC, heartbeat, EMCY,
 expedited SDO download, and the compact PDO layout of the legs' drives (RPDO1 = controlword
 u16 + target velocity i32, TPDO1 = statusword u16 + position actual i32 + torque actual i16,
-all little-endian), expedited SDO upload (read-back), and :class:`SdoConfigurator`, the
-non-blocking write/read-back/compare of a drive's guard objects. :class:`DriveStateMachine`
+all little-endian), SDO upload (expedited and segmented, abort codes named:
+:class:`SdoUpload` for one object, :class:`SdoReader` for a list, both stepped, never
+waiting), and :class:`SdoConfigurator`, the non-blocking write/read-back/compare of a
+drive's guard objects. :class:`DriveStateMachine`
 is the non-blocking enable sequence: call
 :meth:`DriveStateMachine.step` once per control cycle with the last statusword; it returns
 the controlword to send and never waits.
@@ -13,7 +15,7 @@ the controlword to send and never waits.
 import enum
 import struct
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 # -- identifiers (predefined connection set) ---------------------------------------------
 NMT_ID = 0x000
@@ -342,17 +344,307 @@ def decode_sdo_reply(data: bytes) -> SdoReply:
     return SdoReply('other', index, subindex)
 
 
+SDO_ABORT_TOGGLE = 0x05030000
+SDO_ABORT_OUT_OF_MEMORY = 0x05040005
+SDO_ABORT_UNSUPPORTED_ACCESS = 0x06010000
+SDO_ABORT_WRITE_ONLY = 0x06010001
+SDO_ABORT_TYPE_MISMATCH = 0x06070010
+SDO_ABORT_NO_SUBINDEX = 0x06090011
+SDO_ABORT_GENERAL = 0x08000000
+SDO_ABORT_DEVICE_STATE = 0x08000022
+
+# CiA 301 abort codes (the ones drives send in practice).
 SDO_ABORT_TEXT = {
+    SDO_ABORT_TOGGLE: 'toggle bit not alternated',
     SDO_ABORT_TIMEOUT: 'SDO protocol timed out',
     SDO_ABORT_UNKNOWN_COMMAND: 'command specifier not valid',
+    SDO_ABORT_OUT_OF_MEMORY: 'out of memory',
+    SDO_ABORT_UNSUPPORTED_ACCESS: 'unsupported access to an object',
+    SDO_ABORT_WRITE_ONLY: 'attempt to read a write only object',
     SDO_ABORT_READ_ONLY: 'attempt to write a read only object',
     SDO_ABORT_NO_OBJECT: 'object does not exist',
-    0x06070010: 'data type does not match',
+    0x06040041: 'object cannot be mapped to the PDO',
+    0x06040042: 'PDO length exceeded',
+    0x06040043: 'general parameter incompatibility',
+    0x06040047: 'general internal incompatibility',
+    0x06060000: 'access failed due to a hardware error',
+    SDO_ABORT_TYPE_MISMATCH: 'data type does not match',
+    0x06070012: 'data type does not match, length too high',
+    0x06070013: 'data type does not match, length too low',
+    SDO_ABORT_NO_SUBINDEX: 'sub-index does not exist',
     SDO_ABORT_VALUE_RANGE: 'value range of parameter exceeded',
-    0x08000000: 'general error',
+    0x06090031: 'value of parameter written too high',
+    0x06090032: 'value of parameter written too low',
+    0x06090036: 'maximum value is less than minimum value',
+    SDO_ABORT_GENERAL: 'general error',
     0x08000020: 'data cannot be transferred or stored',
-    0x08000022: 'data cannot be transferred in the present device state',
+    0x08000021: 'data cannot be transferred or stored because of local control',
+    SDO_ABORT_DEVICE_STATE: 'data cannot be transferred in the present device state',
+    0x08000023: 'object dictionary not present',
 }
+
+
+def sdo_abort_text(code: int) -> str:
+    """Return e.g. 'SDO abort 0x06020000 object does not exist' (any code, never raises)."""
+    return f'SDO abort 0x{int(code) & 0xFFFFFFFF:08X} {SDO_ABORT_TEXT.get(code, "unknown code")}'
+
+
+# -- SDO upload (read), expedited and segmented ---------------------------------------------
+OD_DEVICE_TYPE = 0x1000
+OD_ERROR_REGISTER = 0x1001
+OD_DEVICE_NAME = 0x1008
+OD_HARDWARE_VERSION = 0x1009
+OD_SOFTWARE_VERSION = 0x100A
+OD_IDENTITY = 0x1018        # sub 1 vendor id, 2 product code, 3 revision, 4 serial number
+IDENTITY_FIELDS = ('vendor', 'product', 'revision', 'serial')
+
+# Error register 0x1001 bits (CiA 301).
+ERROR_REGISTER_BITS = ('generic', 'current', 'voltage', 'temperature', 'communication',
+                       'device profile', 'reserved', 'manufacturer')
+
+
+def error_register_text(value: int) -> str:
+    """Return the set bits of error register 0x1001 by name ('no error' for 0)."""
+    names = [n for i, n in enumerate(ERROR_REGISTER_BITS) if value & (1 << i)]
+    return ', '.join(names) if names else 'no error'
+
+
+def sdo_upload_segment_request(node: int, toggle: int) -> Frame:
+    """Return a client's upload segment request (toggle 0 or 1)."""
+    _check_node(node)
+    return SDO_RX_BASE + node, bytes((0x60 | ((toggle & 1) << 4),)) + b'\0' * 7
+
+
+def sdo_upload_initiate_segmented(node: int, index: int, subindex: int, size: int) -> Frame:
+    """Return the server's initiate response of a segmented upload of ``size`` bytes."""
+    _check_node(node)
+    return SDO_TX_BASE + node, struct.pack('<BHBI', 0x41, index, subindex, size)
+
+
+def sdo_upload_segment(node: int, toggle: int, data: bytes, last: bool) -> Frame:
+    """Return the server's upload segment carrying 1..7 bytes of ``data``."""
+    _check_node(node)
+    data = bytes(data)
+    if not 0 < len(data) <= 7:
+        raise CanOpenError(f'an SDO segment carries 1..7 bytes, got {len(data)}')
+    command = ((toggle & 1) << 4) | ((7 - len(data)) << 1) | (1 if last else 0)
+    return SDO_TX_BASE + node, bytes((command,)) + data.ljust(7, b'\0')
+
+
+def decode_sdo_upload_segment(data: bytes) -> Tuple[int, bytes, bool]:
+    """
+    Return (toggle, data bytes, last) of a server's upload segment.
+
+    :raises CanOpenError: not 8 bytes, or not an upload segment (command bits 7-5 set)
+    """
+    if len(data) != 8:
+        raise CanOpenError(f'SDO needs 8 bytes, got {len(data)}')
+    command = data[0]
+    if command & 0xE0:
+        raise CanOpenError(f'not an upload segment (command 0x{command:02X})')
+    count = 7 - ((command >> 1) & 0x7)
+    return (command >> 4) & 1, bytes(data[1:1 + count]), bool(command & 1)
+
+
+class UploadState(enum.Enum):
+    """Where one SDO upload stands."""
+
+    IDLE = 'idle'
+    WAITING = 'waiting'
+    DONE = 'done'
+    FAILED = 'failed'
+
+
+class SdoUpload:
+    """
+    Read one object by SDO upload, expedited or segmented, one frame per call, never waiting.
+
+    :meth:`start` returns the initiate request; feed every SDO reply of the node to
+    :meth:`on_reply`, which returns the next segment request (or None); call :meth:`poll`
+    now and then: it fails the transfer after ``timeout_s`` without an answer. When
+    :attr:`state` is DONE, :attr:`data` holds the bytes; FAILED sets :attr:`error` (an
+    abort names its code, see :func:`sdo_abort_text`) and :attr:`abort_code`.
+    """
+
+    def __init__(self, node: int, index: int, subindex: int = 0, timeout_s: float = 0.2,
+                 max_size: int = 4096) -> None:
+        """Create the transfer of object ``index:subindex`` of ``node`` (idle)."""
+        _check_node(node)
+        self.node = node
+        self.index = int(index)
+        self.subindex = int(subindex)
+        self.timeout_s = float(timeout_s)
+        self.max_size = int(max_size)
+        self.state = UploadState.IDLE
+        self.data = b''
+        self.error: Optional[str] = None
+        self.abort_code = 0
+        self._buffer = bytearray()
+        self._size: Optional[int] = None
+        self._toggle = 0
+        self._sent_s: Optional[float] = None
+
+    @property
+    def label(self) -> str:
+        """Return e.g. '0x1018:1'."""
+        return f'0x{self.index:04X}:{self.subindex}'
+
+    def value(self, signed: bool = False) -> Optional[int]:
+        """Return the data as a little-endian integer (None unless DONE)."""
+        if self.state != UploadState.DONE:
+            return None
+        return int.from_bytes(self.data, 'little', signed=signed)
+
+    def text(self) -> Optional[str]:
+        """Return the data as a visible string, trailing NULs removed (None unless DONE)."""
+        if self.state != UploadState.DONE:
+            return None
+        return self.data.rstrip(b'\0').decode('latin-1')
+
+    def start(self, now_s: float) -> Frame:
+        """Begin (or restart) the transfer; return the initiate request to send."""
+        self.state = UploadState.WAITING
+        self.data, self.error, self.abort_code = b'', None, 0
+        self._buffer = bytearray()
+        self._size = None
+        self._toggle = 0
+        self._sent_s = now_s
+        return sdo_upload(self.node, self.index, self.subindex)
+
+    def _fail(self, reason: str, code: int = 0) -> None:
+        self.state = UploadState.FAILED
+        self.error = f'{self.label}: {reason}'
+        self.abort_code = code
+
+    def poll(self, now_s: float) -> None:
+        """Fail the transfer when the server has been silent longer than the timeout."""
+        if self.state == UploadState.WAITING and self._sent_s is not None \
+                and now_s - self._sent_s > self.timeout_s:
+            self._fail(f'no SDO answer within {self.timeout_s} s')
+
+    def on_reply(self, data: bytes, now_s: float) -> Optional[Frame]:
+        """
+        Handle one SDO reply of the node; return the next request to send, if any.
+
+        Replies that belong to another transfer (another object's initiate or abort) are
+        ignored; a malformed segment or a wrong toggle bit fails the transfer.
+        """
+        if self.state != UploadState.WAITING or len(data) != 8:
+            return None
+        command = data[0]
+        if self._size is None and not self._buffer:      # waiting for the initiate answer
+            index, subindex = struct.unpack_from('<HB', bytes(data), 1)
+            if (index, subindex) != (self.index, self.subindex):
+                return None
+            if command == 0x80:
+                code = struct.unpack_from('<I', bytes(data), 4)[0]
+                self._fail(f'read refused ({sdo_abort_text(code)})', code)
+                return None
+            if command & 0xE2 == 0x42:                   # expedited
+                size = 4 - ((command >> 2) & 0x3) if command & 0x01 else 4
+                self.data = bytes(data[4:4 + size])
+                self.state = UploadState.DONE
+                return None
+            if command & 0xE2 == 0x40:                   # segmented
+                size = struct.unpack_from('<I', bytes(data), 4)[0] if command & 1 else None
+                if size is not None and size > self.max_size:
+                    self._fail(f'object of {size} bytes exceeds {self.max_size}')
+                    return None
+                self._size = size if size is not None else -1
+                self._sent_s = now_s
+                return sdo_upload_segment_request(self.node, self._toggle)
+            return None
+        if command == 0x80:
+            code = struct.unpack_from('<I', bytes(data), 4)[0]
+            self._fail(f'read aborted ({sdo_abort_text(code)})', code)
+            return None
+        try:
+            toggle, chunk, last = decode_sdo_upload_segment(data)
+        except CanOpenError as exc:
+            self._fail(str(exc))
+            return None
+        if toggle != self._toggle:
+            self._fail('toggle bit not alternated')
+            return None
+        self._buffer += chunk
+        if len(self._buffer) > self.max_size:
+            self._fail(f'object longer than {self.max_size} bytes')
+            return None
+        if last:
+            if self._size is not None and self._size >= 0 and len(self._buffer) != self._size:
+                self._fail(f'received {len(self._buffer)} bytes, announced {self._size}')
+                return None
+            self.data = bytes(self._buffer)
+            self.state = UploadState.DONE
+            return None
+        self._toggle ^= 1
+        self._sent_s = now_s
+        return sdo_upload_segment_request(self.node, self._toggle)
+
+
+class SdoReader:
+    """
+    Read a list of objects of one node, one upload outstanding at a time, never waiting.
+
+    Call :meth:`step` once per cycle (it returns the request to send, or None) and hand
+    every SDO reply of the node to :meth:`on_reply`. :attr:`results` maps each finished
+    object to its :class:`SdoUpload` (DONE or FAILED); :attr:`done` is True when every
+    object has been tried.
+    """
+
+    def __init__(self, node: int, objects: Sequence[Tuple[int, int]], timeout_s: float = 0.2,
+                 retries: int = 1) -> None:
+        """Create the reader of ``objects`` [(index, subindex), ...] of ``node``."""
+        _check_node(node)
+        self.node = node
+        self.objects = tuple((int(i), int(s)) for i, s in objects)
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.results: Dict[Tuple[int, int], SdoUpload] = {}
+        self._position = 0
+        self._current: Optional[SdoUpload] = None
+        self._tries = 0
+
+    @property
+    def done(self) -> bool:
+        """Return True when every object was read or failed."""
+        return self._position >= len(self.objects)
+
+    def step(self, now_s: float) -> Optional[Frame]:
+        """Return the request to send this cycle (a new transfer or a retry), if any."""
+        if self.done:
+            return None
+        if self._current is None:
+            index, subindex = self.objects[self._position]
+            self._current = SdoUpload(self.node, index, subindex, self.timeout_s)
+            self._tries = 1
+            return self._current.start(now_s)
+        self._current.poll(now_s)
+        if self._current.state == UploadState.FAILED and not self._current.abort_code \
+                and self._tries <= self.retries:
+            self._tries += 1
+            return self._current.start(now_s)
+        if self._current.state in (UploadState.DONE, UploadState.FAILED):
+            self._finish()
+            return self.step(now_s)
+        return None
+
+    def _finish(self) -> None:
+        upload = self._current
+        if upload is not None:
+            self.results[(upload.index, upload.subindex)] = upload
+        self._current = None
+        self._position += 1
+
+    def on_reply(self, data: bytes, now_s: float) -> Optional[Frame]:
+        """Handle one SDO reply of the node; return a segment request to send, if any."""
+        if self._current is None:
+            return None
+        frame = self._current.on_reply(data, now_s)
+        if self._current.state == UploadState.DONE or (
+                self._current.state == UploadState.FAILED and self._current.abort_code):
+            self._finish()
+        return frame
 
 
 @dataclass(frozen=True)
@@ -500,8 +792,7 @@ class SdoConfigurator:
             return
         verb = 'write' if self._phase == 'write' else 'read'
         if reply.kind == 'abort':
-            text = SDO_ABORT_TEXT.get(reply.code, 'abort')
-            self.error = f'{w.label}: {verb} refused (SDO abort 0x{reply.code:08X} {text})'
+            self.error = f'{w.label}: {verb} refused ({sdo_abort_text(reply.code)})'
             self.active = False
         elif self._phase == 'write' and reply.kind == 'download':
             self._phase, self._waiting, self._tries = 'read', False, 0

@@ -11,7 +11,11 @@ controlword (RPDOs applied at SYNC), CSV or PV (mode written by SDO 0x6060), rod
 with speed and stroke limits, TPDO1 on SYNC, EMCY on faults, and an object dictionary served
 by expedited SDO download and upload: 0x1016:1 heartbeat consumer ((node << 16) | time_ms),
 0x1017 producer heartbeat, 0x6007 abort-connection option, 0x6060 mode, and the
-manufacturer area 0x2000-0x5FFF (any value stored, for vendor guards such as an RPDO timeout).
+manufacturer area 0x2000-0x5FFF (any value stored, for vendor guards such as an RPDO timeout);
+read-only: identity 0x1018:0-4, error register 0x1001 (bit 0 in fault, bit 4 after a lost
+master) and the device name 0x1008 (a segmented upload). Unknown objects are aborted with
+0x06020000, unknown sub-indices of a known object with 0x06090011, writes to read-only
+objects with 0x06010002.
 The consumer, as on a real drive, is active once 0x1016 is written (``consumer='configured'``,
 the default; ``'on'``: active from power-on with ``consumer_time_s``; ``'off'``: never). On
 expiry the drive sends EMCY 0x8130 and, if operation is enabled, reacts as 0x6007 says: 3
@@ -58,6 +62,13 @@ OD_DEFAULTS: Dict[Tuple[int, int], Tuple[int, int]] = {
     (cia402.OD_ABORT_CONNECTION_OPTION, 0): (cia402.ABORT_FAULT, 2),
     (cia402.OD_MODES_OF_OPERATION, 0): (cia402.MODE_CYCLIC_SYNC_VELOCITY, 1),
 }
+# Read-only objects served by SDO upload: identity 0x1018 (sub 0 = 4 entries), error
+# register 0x1001 (from the drive's state) and the device name 0x1008 (segmented).
+EMULATOR_VENDOR_ID = 0x00000B17
+EMULATOR_PRODUCT_CODE = 0x04020001
+EMULATOR_REVISION = 0x00010003
+EMULATOR_DEVICE_NAME = 'BITNAZA emulated CiA 402 cylinder'
+READ_ONLY_OBJECTS = (cia402.OD_IDENTITY, cia402.OD_ERROR_REGISTER, cia402.OD_DEVICE_NAME)
 
 
 class EmulatedDrive:
@@ -89,6 +100,11 @@ class EmulatedDrive:
         self.sdo_refused: Dict[Tuple[int, int], int] = {}   # (index, sub) -> abort code
         self.sdo_silent = False
         self.readback_offset = 0
+        self.identity = (EMULATOR_VENDOR_ID, EMULATOR_PRODUCT_CODE, EMULATOR_REVISION,
+                         0x00C0FFEE + node)
+        self.device_name = EMULATOR_DEVICE_NAME.encode()
+        # The segmented upload in progress: (index, sub, data, offset, next toggle).
+        self.upload: Optional[Tuple[int, int, bytes, int, int]] = None
         # Heartbeat consumer: active when consumer_time_s > 0; counting from the first
         # master heartbeat seen after it was armed.
         self.consumer_time_s = 0.0
@@ -121,6 +137,31 @@ class EmulatedDrive:
             v = self.target_counts / self.counts_per_metre
             return max(-self.max_velocity_m_per_s, min(self.max_velocity_m_per_s, v))
         return 0.0
+
+    @property
+    def error_register(self) -> int:
+        """Return 0x1001: bit 0 generic in fault, bit 4 communication after a lost master."""
+        register = 0
+        if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE) or self.fault_code:
+            register |= 0x01
+        if self.consumer_expired:
+            register |= 0x10
+        return register
+
+    def read_only_object(self, index: int, sub: int) -> Optional[Tuple[int, int]]:
+        """Return (value, size) of a read-only integer object, None if there is none."""
+        if index == cia402.OD_IDENTITY:
+            if sub == 0:
+                return len(self.identity), 1
+            if 1 <= sub <= len(self.identity):
+                return self.identity[sub - 1], 4
+        elif index == cia402.OD_ERROR_REGISTER and sub == 0:
+            return self.error_register, 1
+        return None
+
+    def has_index(self, index: int) -> bool:
+        """Return True if the object dictionary has any sub-index of ``index``."""
+        return index in READ_ONLY_OBJECTS or any(i == index for i, _ in self.od)
 
     @property
     def statusword(self) -> int:
@@ -541,14 +582,18 @@ class LegCanEmulator:
         if (index, sub) in drive.sdo_refused:
             self._send(*cia402.sdo_abort(node, index, sub, drive.sdo_refused[(index, sub)]))
             return
+        if command & 0xEF == 0x60 and data[1:] == b'\0' * 7 and drive.upload is not None:
+            self._upload_segment(drive, (command >> 4) & 1)
+            return
+        drive.upload = None
         known = (index, sub) in drive.od or 0x2000 <= index <= 0x5FFF
         if command == 0x40:                                  # upload (read)
-            if (index, sub) not in drive.od:
-                self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_NO_OBJECT))
-                return
-            stored, size = drive.od[(index, sub)]
-            self._send(*cia402.sdo_upload_response(node, index, sub,
-                                                   stored + drive.readback_offset, size))
+            self._upload(drive, index, sub)
+            return
+        if index in READ_ONLY_OBJECTS:
+            code = cia402.SDO_ABORT_READ_ONLY if value is not None \
+                else cia402.SDO_ABORT_UNKNOWN_COMMAND
+            self._send(*cia402.sdo_abort(node, index, sub, code))
             return
         if value is None:
             self._send(*cia402.sdo_abort(node, index, sub, cia402.SDO_ABORT_UNKNOWN_COMMAND))
@@ -580,6 +625,37 @@ class LegCanEmulator:
                 drive.consumer_expired = False
         drive.od[(index, sub)] = (value, size)
         self._send(*cia402.sdo_download_response(node, index, sub))
+
+    def _upload(self, drive: EmulatedDrive, index: int, sub: int) -> None:
+        node = drive.node
+        if index == cia402.OD_DEVICE_NAME and sub == 0:
+            data = drive.device_name
+            drive.upload = (index, sub, data, 0, 0)
+            self._send(*cia402.sdo_upload_initiate_segmented(node, index, sub, len(data)))
+            return
+        entry = drive.read_only_object(index, sub)
+        if entry is None and (index, sub) in drive.od:
+            stored, size = drive.od[(index, sub)]
+            entry = stored + drive.readback_offset, size
+        if entry is None:
+            code = cia402.SDO_ABORT_NO_SUBINDEX if drive.has_index(index) \
+                else cia402.SDO_ABORT_NO_OBJECT
+            self._send(*cia402.sdo_abort(node, index, sub, code))
+            return
+        self._send(*cia402.sdo_upload_response(node, index, sub, entry[0], entry[1]))
+
+    def _upload_segment(self, drive: EmulatedDrive, toggle: int) -> None:
+        if drive.upload is None:
+            return
+        index, sub, data, offset, expected = drive.upload
+        if toggle != expected:
+            drive.upload = None
+            self._send(*cia402.sdo_abort(drive.node, index, sub, cia402.SDO_ABORT_TOGGLE))
+            return
+        chunk = data[offset:offset + 7]
+        last = offset + len(chunk) >= len(data)
+        drive.upload = None if last else (index, sub, data, offset + len(chunk), toggle ^ 1)
+        self._send(*cia402.sdo_upload_segment(drive.node, toggle, chunk, last))
 
     def _sync(self, now_s: float) -> None:
         self.sync_count += 1
