@@ -232,7 +232,12 @@ def lipschitz_psi(params: FunnelParameters) -> float:
 
 
 def omega(params: FunnelParameters) -> float:
-    """Return Omega = sup|dF*/dt| + sup|disturbance rate| + L_psi [N/s] (erratum 2)."""
+    """
+    Return Omega = sup|dF*/dt| + sup|d| + L_psi [N/s] (erratum 2).
+
+    sup|d| (``disturbance_rate_bound_n_per_s``) is the force rate the terrain imposes
+    without any rod motion; :func:`terrain_disturbance` derives it from a course and speed.
+    """
     return (params.force_rate_bound_n_per_s + params.disturbance_rate_bound_n_per_s
             + lipschitz_psi(params))
 
@@ -366,6 +371,120 @@ def feasibility(params: FunnelParameters, initial_error_n: float = 0.0) -> Feasi
         return _infeasible(reasons + [f'numeric fault in the feasibility check: {exc}'])
     return FeasibilityReport(not reasons, reasons, om, l_psi, max_rate, rho5_bound, varrho_u,
                              varpi, delta, threshold, psi0)
+
+
+# ---------------------------------------------------------------------------------------
+# The terrain's disturbance budget (Theorem 1's sup|d|)
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TerrainDisturbance:
+    """
+    The force-rate disturbance a terrain profile puts on one leg's force loop.
+
+    A wheel driven at speed v over ground h(x) has its spring compressed at v dh/dx, so the
+    leg force F = K S + B dS/dt changes at ``K v dh/dx`` without any rod motion: that is the
+    disturbance d of the force loop dy/dt = kp u + d. Where the grade changes abruptly (the
+    kinks of a ramp) the damper term ``B v dh/dx`` jumps by ``B v |change of dh/dx|``: a
+    step of the force, not a rate, which Theorem 1 (continuous d) does not cover.
+
+    :param rate_n_per_s: sup |d| = K v sup |dh/dx| [N/s]
+    :param jump_n: the largest force step B v |change of dh/dx| at a kink [N]
+    :param max_grade: sup |dh/dx| [1]
+    :param speed_m_per_s: v [m/s]
+    """
+
+    rate_n_per_s: float
+    jump_n: float
+    max_grade: float
+    speed_m_per_s: float
+
+
+def terrain_disturbance(x_m, height_m, speed_m_per_s: float,
+                        stiffness_n_per_m: float = robot.SPRING_STIFFNESS_N_PER_M,
+                        damping_n_s_per_m: float = robot.SPRING_DAMPING_N_S_PER_M
+                        ) -> TerrainDisturbance:
+    """
+    Return the disturbance budget of a wheel crossing the profile ``height_m(x_m)``.
+
+    ``x_m`` is increasing (a fine sampling, e.g. 1 mm, catches every kink; a kink between
+    two samples shows as the change of the grade across three samples). The smooth-curvature
+    term B v^2 |d2h/dx2| of the rate is left out: on the courses it is below 1 % of
+    K v |dh/dx| (the ramps are straight, the rough ground's curvature is small), and the
+    kinks, where it is a Dirac, are the jumps.
+
+    :param x_m: sample positions along the wheel's path [m], increasing, at least 3
+    :param height_m: ground height at those positions [m]
+    :param speed_m_per_s: the robot's speed v [m/s] (>= 0)
+    :param stiffness_n_per_m: K of the leg spring [N/m]
+    :param damping_n_s_per_m: B of the leg spring [N s/m]
+    :returns: the budget
+    :raises ValueError: fewer than 3 samples, non-increasing x, non-finite values
+    """
+    xs = [float(v) for v in x_m]
+    hs = [float(v) for v in height_m]
+    if len(xs) != len(hs) or len(xs) < 3:
+        raise ValueError('need at least 3 (x, h) samples of equal count')
+    if not all(math.isfinite(v) for v in xs + hs + [speed_m_per_s, stiffness_n_per_m,
+                                                    damping_n_s_per_m]):
+        raise ValueError('profile, speed, stiffness and damping must be finite')
+    if speed_m_per_s < 0.0 or stiffness_n_per_m <= 0.0 or damping_n_s_per_m < 0.0:
+        raise ValueError('need speed >= 0, stiffness > 0, damping >= 0')
+    grades = []
+    for i in range(len(xs) - 1):
+        dx = xs[i + 1] - xs[i]
+        if not dx > 0.0:
+            raise ValueError('x_m must be strictly increasing')
+        grades.append((hs[i + 1] - hs[i]) / dx)
+    max_grade = max(abs(g) for g in grades)
+    # Segment grades two apart: a kink that falls between samples splits its change
+    # over two neighbouring segment pairs.
+    change = max((abs(grades[i + 2] - grades[i]) for i in range(len(grades) - 2)),
+                 default=abs(grades[-1] - grades[0]))
+    v = float(speed_m_per_s)
+    return TerrainDisturbance(rate_n_per_s=stiffness_n_per_m * v * max_grade,
+                              jump_n=damping_n_s_per_m * v * change, max_grade=max_grade,
+                              speed_m_per_s=v)
+
+
+@dataclass(frozen=True)
+class TerrainCheck:
+    """
+    The corrected Theorem 1 for one funnel set against a terrain's disturbance budget.
+
+    ``inside`` holds when the rate conditions hold with sup|d| = the terrain's rate
+    (``report.feasible``) and every force jump at a kink is smaller than varpi, the margin
+    Theorem 1 keeps between |e| and psi (a smaller step cannot push e out of the funnel).
+    """
+
+    disturbance: TerrainDisturbance
+    report: FeasibilityReport
+    jump_inside: bool
+    inside: bool
+    reasons: Tuple[str, ...]
+
+
+def check_terrain(params: FunnelParameters, disturbance: TerrainDisturbance) -> TerrainCheck:
+    """
+    Return whether ``params`` satisfy the corrected Theorem 1 with the terrain's budget.
+
+    The parameters' own ``disturbance_rate_bound_n_per_s`` is replaced by the terrain's
+    rate (the value the configuration would need on that course); never raises.
+
+    :param params: the funnel set and plant
+    :param disturbance: from :func:`terrain_disturbance`
+    :returns: the check, with reasons when outside
+    """
+    with_d = FunnelParameters(**{**asdict(params),
+                                 'disturbance_rate_bound_n_per_s': disturbance.rate_n_per_s})
+    report = feasibility(with_d)
+    reasons = list(report.reasons)
+    jump_inside = bool(report.varpi_n > disturbance.jump_n) if math.isfinite(
+        report.varpi_n) else False
+    if not jump_inside:
+        reasons.append(f'force jump at a kink {disturbance.jump_n:.1f} N is not below '
+                       f'varpi = {report.varpi_n:.1f} N')
+    return TerrainCheck(disturbance, report, jump_inside, report.feasible and jump_inside,
+                        tuple(reasons))
 
 
 @dataclass
@@ -548,8 +667,11 @@ class FunnelController:
         psi = p.a_n * math.exp(-p.b_per_s * tau) + p.xi_n if tau > 0.0 else psi0
         event = breach = violation = False
         if abs_e >= psi:
-            # Erratum 4: outside the funnel the raw law feeds back positively.
-            breach = event = True
+            # Erratum 4: outside the funnel the raw law feeds back positively. At tau = 0
+            # (psi = psi(0) already, t_k = t) the forced event would not move t_k: it is a
+            # violation tick, not an event.
+            breach = True
+            event = t_s != state.event_time_s
             state.event_time_s = t_s
             psi = psi0
             if abs_e >= psi0:

@@ -6,10 +6,11 @@ from hypothesis import given, settings, strategies as st
 
 from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.messages import build_funnel_state, parse_funnel_state
-from bitnaza_posture.funnel import (event_threshold_error_n, feasibility, funnel_boundary,
-                                    funnel_ratio, FunnelController, FunnelParameters,
-                                    FunnelStep, lipschitz_psi, make_parameters, omega,
-                                    PAPER_FUNNEL_SETS, saturate, sign)
+from bitnaza_posture.funnel import (check_terrain, event_threshold_error_n, feasibility,
+                                    funnel_boundary, funnel_ratio, FunnelController,
+                                    FunnelParameters, FunnelStep, lipschitz_psi,
+                                    make_parameters, omega, PAPER_FUNNEL_SETS, saturate, sign,
+                                    terrain_disturbance)
 
 P = FunnelParameters()          # [750, 7.20, 250], rho5 0.2, varrho 0.4, U-hat 2
 
@@ -115,6 +116,20 @@ def test_violation_outside_psi0_applies_full_input_every_tick():
     assert ctrl.counters.violations == 3
     step = ctrl.step(0.04, -1000.0, 0.0)          # |e| = psi(0) exactly: still a violation
     assert step.violation and step.u == -P.u_max
+
+
+def test_violation_tick_at_tau_zero_is_not_an_event():
+    ctrl = FunnelController(P)
+    ctrl.reset(0.0, 0.0, 0.0)                     # t_k = 0
+    step = ctrl.step(0.0, 1500.0, 0.0)            # tau = 0, |e| >= psi(0): a violation
+    assert step.violation and step.breach and not step.event
+    assert step.event_time_s == 0.0 and step.u == P.u_max
+    assert ctrl.counters.events == 0 and ctrl.counters.violations == 1
+    again = ctrl.step(0.0, 1500.0, 0.0)           # same stamp again: t_k does not move
+    assert not again.event and ctrl.counters.events == 0
+    later = ctrl.step(0.004, 1500.0, 0.0)         # a new stamp: t_k moves, an event
+    assert later.event and later.violation and later.event_time_s == 0.004
+    assert ctrl.counters.events == 1 and ctrl.counters.violations == 3
 
 
 def test_at_most_one_event_per_tick():
@@ -407,3 +422,77 @@ def test_validation_and_feasibility_never_raise(values):
         assert not report.feasible
     else:
         FunnelController(params)        # an accepted set builds a controller
+
+
+# -- the terrain's disturbance budget (Theorem 1's sup|d|) --------------------------------
+def _ramp(height_m, step_m=0.001, ramp_m=0.3, plateau_m=0.5, start_m=1.5):
+    n = int(round(2.0 / step_m))
+    xs = [1.0 + i * step_m for i in range(n)]
+    corners = (start_m, start_m + ramp_m, start_m + ramp_m + plateau_m,
+               start_m + 2 * ramp_m + plateau_m)
+
+    def h(x):
+        if x <= corners[0] or x >= corners[3]:
+            return 0.0
+        if x < corners[1]:
+            return height_m * (x - corners[0]) / ramp_m
+        if x <= corners[2]:
+            return height_m
+        return height_m * (corners[3] - x) / ramp_m
+    return xs, [h(x) for x in xs]
+
+
+def test_terrain_disturbance_of_the_110_mm_ramp():
+    xs, hs = _ramp(0.110)
+    d = terrain_disturbance(xs, hs, 0.3)
+    # K v |dh/dx| = 36000 * 0.3 * 0.110 / 0.3 and B v |change of dh/dx| = 1000 * 0.3 * 0.367
+    assert d.max_grade == pytest.approx(0.110 / 0.3, rel=1e-6)
+    assert d.rate_n_per_s == pytest.approx(3960.0, rel=1e-6)
+    assert d.jump_n == pytest.approx(110.0, rel=1e-6)
+    fast = terrain_disturbance(xs, hs, 0.6)
+    assert fast.rate_n_per_s == pytest.approx(2 * d.rate_n_per_s)
+    assert fast.jump_n == pytest.approx(2 * d.jump_n)
+    flat = terrain_disturbance(xs, [0.0] * len(xs), 0.3)
+    assert flat.rate_n_per_s == 0.0 and flat.jump_n == 0.0
+
+
+def test_terrain_disturbance_finds_a_kink_between_coarse_samples():
+    xs, hs = _ramp(0.110, step_m=0.0137)          # the corners fall between samples
+    d = terrain_disturbance(xs, hs, 0.3)
+    assert d.rate_n_per_s == pytest.approx(3960.0, rel=1e-6)
+    assert d.jump_n == pytest.approx(110.0, rel=1e-6)
+
+
+@pytest.mark.parametrize('xs, hs, speed', [
+    ([0.0, 1.0], [0.0, 0.0], 0.3),                 # too few samples
+    ([0.0, 1.0, 1.0], [0.0, 0.0, 0.0], 0.3),       # x not increasing
+    ([0.0, 1.0, 2.0], [0.0, math.nan, 0.0], 0.3),  # non-finite height
+    ([0.0, 1.0, 2.0], [0.0, 0.0, 0.0], -0.1),      # negative speed
+])
+def test_terrain_disturbance_rejects_bad_profiles(xs, hs, speed):
+    with pytest.raises(ValueError):
+        terrain_disturbance(xs, hs, speed)
+
+
+def test_theorem_1_with_the_terrain_per_funnel_set():
+    steep = terrain_disturbance(*_ramp(0.110), 0.3)
+    gentle = terrain_disturbance(*_ramp(0.050), 0.3)
+    best = make_parameters(*PAPER_FUNNEL_SETS[0])
+    slow = make_parameters(*PAPER_FUNNEL_SETS[1])
+    # [750, 7.20, 250] on the 110 mm ramp: Omega = 2000 + 3960 + 5400 > kp*Umax = 10000.
+    check = check_terrain(best, steep)
+    assert not check.inside and not check.report.feasible
+    assert check.report.omega_n_per_s == pytest.approx(11360.0)
+    assert any('must exceed Omega' in r for r in check.reasons)
+    # [750, 1.25, 250]: the rates fit (Omega = 6897.5 N/s) but the 110 N kink step does not
+    # fit inside varpi = kp (1 - rho5) xi / (2 Omega) = 72.5 N.
+    check = check_terrain(slow, steep)
+    assert check.report.feasible and not check.jump_inside and not check.inside
+    assert check.report.varpi_n == pytest.approx(5000 * 0.8 * 250 / (2 * 6897.5))
+    # On the 50 mm ramp (1800 N/s, 50 N steps) the slow funnel is inside, the best is not.
+    assert check_terrain(slow, gentle).inside
+    assert not check_terrain(best, gentle).inside
+    # The parameters' own sup|d| is replaced, not added to.
+    assert check_terrain(FunnelParameters(**{**best.__dict__,
+                                             'disturbance_rate_bound_n_per_s': 1e5}),
+                         gentle).report.omega_n_per_s == pytest.approx(2000 + 1800 + 5400)
