@@ -153,6 +153,24 @@ def vertical_acceleration_m_per_s2(roll_rad: float, pitch_rad: float,
     return up - gravity_m_per_s2
 
 
+def euler_rates(roll_rad: float, pitch_rad: float,
+                body_rates_rad_per_s: Sequence[float]) -> Tuple[float, float]:
+    """
+    Return (roll rate, pitch rate) [rad/s] from a gyro's body rates p, q, r (the inverse of W).
+
+    The planner's law is written in Euler-angle rates; a gyro measures body rates. The node
+    and the fast path both convert with this function.
+
+    :raises ValueError: pitch at +-90 deg (the conversion is singular)
+    """
+    p, q, r = (float(v) for v in body_rates_rad_per_s)
+    cr, sr, cp = math.cos(roll_rad), math.sin(roll_rad), math.cos(pitch_rad)
+    if abs(cp) < 1e-6:
+        raise ValueError('pitch at +-90 deg')
+    tp = math.tan(pitch_rad)
+    return p + (q * sr + r * cr) * tp, q * cr - r * sr
+
+
 # ---------------------------------------------------------------------------------------
 # Allocation
 # ---------------------------------------------------------------------------------------

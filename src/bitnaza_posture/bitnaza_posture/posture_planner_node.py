@@ -27,7 +27,7 @@ from bitnaza_msgs_py import contract, messages, robot
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_posture.imu_check import ImuCheckConfig, ImuPlausibility, RULES as IMU_RULES
-from bitnaza_posture.planner import LAWS, PlannerConfig, PosturePlanner, \
+from bitnaza_posture.planner import euler_rates, LAWS, PlannerConfig, PosturePlanner, \
     vertical_acceleration_m_per_s2
 
 MAX_REFERENCE_RAD = 0.3
@@ -248,11 +248,7 @@ class PosturePlannerNode(Node):
     @staticmethod
     def _euler_rates(roll: float, pitch: float, body_rates) -> tuple:
         """Return (roll', pitch') from body rates p, q, r (the inverse of W)."""
-        p, q, r = body_rates
-        cr, sr, cp, tp = math.cos(roll), math.sin(roll), math.cos(pitch), math.tan(pitch)
-        if abs(cp) < 1e-6:
-            raise ValueError('pitch at +-90 deg')
-        return p + (q * sr + r * cr) * tp, q * cr - r * sr
+        return euler_rates(roll, pitch, body_rates)
 
     def _on_force(self, msg: JointState) -> None:
         try:

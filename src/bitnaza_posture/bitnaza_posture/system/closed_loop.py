@@ -13,14 +13,14 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from bitnaza_drivers.mock.courses import load_course
+from bitnaza_drivers.mock.courses import Course, load_course
 from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.contract import LEG_COUNT
 from bitnaza_posture.funnel import (FunnelController, FunnelParameters, make_parameters,
                                     PAPER_FUNNEL_SETS)
 from bitnaza_posture.impedance import ImpedanceConfig, ImpedanceLegController
-from bitnaza_posture.planner import PlannerConfig, PosturePlanner
+from bitnaza_posture.planner import euler_rates, PlannerConfig, PosturePlanner
 
 PAPER_BEST_FUNNEL: Tuple[float, float, float] = PAPER_FUNNEL_SETS[0]
 
@@ -99,29 +99,36 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
                 speed_m_per_s: float = 0.3, planner_config: Optional[PlannerConfig] = None,
                 impedance_config: Optional[ImpedanceConfig] = None,
                 sim_params: Optional[SimulationParameters] = None,
-                force_reference: str = 'static', name: str = '') -> PostureRun:
+                force_reference: str = 'static', name: str = '',
+                funnel_options: Optional[Dict[str, float]] = None) -> PostureRun:
     """
     Cross a course with the planner and six leg controllers; return the time series.
 
-    :param course: course name (config/courses) or path
+    :param course: course name (config/courses), path, or a ``Course`` (e.g. with its map
+        error changed)
     :param controller: ``funnel`` (planner + six funnel controllers) or ``impedance``
         (the paper's baseline with the preset foot trajectory)
     :param funnel: the funnel set [a, b, xi] for ``funnel``
     :param rate_hz: force-loop rate (force samples, commands, planner output)
-    :param force_reference: impedance input reference, ``static`` (m g / 6) or ``planner``
+    :param force_reference: impedance input reference, ``static`` (m g / 6, the paper's
+        baseline: no posture feedback) or ``planner`` (a named variant)
+    :param funnel_options: FunnelParameters fields other than [a, b, xi] (rho5, varrho,
+        the assumed stiffness, ...) for every leg
     """
     import time as _time
     if controller not in ('funnel', 'impedance'):
         raise ValueError(f'controller must be funnel or impedance, got {controller!r}')
     params = sim_params or SimulationParameters()
     params = params.with_(speed_m_per_s=speed_m_per_s)
-    sim = RobotSimulator(params, load_course(course, seed=seed), seed=seed)
+    terrain = course if isinstance(course, Course) else load_course(course, seed=seed)
+    sim = RobotSimulator(params, terrain, seed=seed)
     planner = PosturePlanner(planner_config or PlannerConfig())
     dt = 1.0 / rate_hz
     imu_period = 1.0 / imu_rate_hz
     end_s = duration_s if duration_s is not None else sim.course_duration_s()
     n = int(round(end_s * rate_hz))
-    fparams = funnel_parameters(funnel) if controller == 'funnel' else None
+    fparams = funnel_parameters(funnel, **(funnel_options or {})) \
+        if controller == 'funnel' else None
     funnels = [FunnelController(fparams) for _ in range(LEG_COUNT)] if fparams else []
     impedances = [ImpedanceLegController(impedance_config or ImpedanceConfig())
                   for _ in range(LEG_COUNT)] if controller == 'impedance' else []
@@ -151,9 +158,10 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
             # The planner refreshes its target on IMU samples: the rod state is needed then.
             planner.update_rods(t, sim.rod_extension_m(), sim.rod_velocity_m_per_s())
             reading = sim.imu_sample()
-            planner.update_imu(t, reading.roll_rad, reading.pitch_rad,
-                               reading.angular_velocity_rad_per_s[0],
-                               reading.angular_velocity_rad_per_s[1])
+            # The gyro gives body rates; the planner's law wants Euler-angle rates.
+            roll_rate, pitch_rate = euler_rates(reading.roll_rad, reading.pitch_rad,
+                                                reading.angular_velocity_rad_per_s)
+            planner.update_imu(t, reading.roll_rad, reading.pitch_rad, roll_rate, pitch_rate)
             imu_t.append(t)
             imu_roll.append(reading.roll_rad)
             imu_pitch.append(reading.pitch_rad)
@@ -193,7 +201,8 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
         sim.step(dt, commands)
     wall = _time.perf_counter() - wall0
     return PostureRun(
-        name=name or f'{controller}-{course}', controller=controller, course=course,
+        name=name or f'{controller}-{terrain.name}', controller=controller,
+        course=terrain.name,
         funnel=tuple(float(v) for v in funnel) if controller == 'funnel' else None,
         rate_hz=rate_hz, imu_time_s=np.array(imu_t), imu_roll_rad=np.array(imu_roll),
         imu_pitch_rad=np.array(imu_pitch), time_s=times, true_roll_rad=true_roll,
