@@ -14,4 +14,5 @@
     desired_stamp_max_age_s: 0.25 # [s] largest age of an F* stamp (hard max 0.5 s)
     force_desired_min_n: 100.0    # [N] accepted F* range: the planner's
     force_desired_max_n: 3000.0   #     force_min_n / force_max_n
-    force_reference: planner      # planner (/legs/force_desired) | static (m*g/6)
+    force_reference: static       # the paper's baseline (m*g/6, no posture feedback), as on the
+                                  # fast path; planner (/legs/force_desired) is a named variant
