@@ -27,6 +27,7 @@ Reader threads only call ``bus.recv(timeout)`` and append frames to a deque; a f
 exponential back-off through a bus factory. Nothing here blocks longer than a send timeout.
 """
 import collections
+import enum
 import math
 import threading
 import time
@@ -138,6 +139,23 @@ class MasterConfig:
         return tuple(writes) + tuple(self.extra_sdo_writes)
 
 
+class GuardState(enum.Enum):
+    """Where the configuration of one drive's guard objects stands."""
+
+    OFF = 'off'                        # nothing to write (configure_drives False)
+    NOT_CONFIGURED = 'not configured'  # not started yet
+    CONFIGURING = 'configuring'
+    CONFIGURED = 'configured'
+    FAILED = 'failed'                  # abort, wrong read-back or silence: cannot be enabled
+
+
+class LinkState(enum.Enum):
+    """Health of one bus."""
+
+    UP = 'up'
+    DOWN = 'down'
+
+
 @dataclass
 class DriveInfo:
     """What the master knows about one leg's drive."""
@@ -162,6 +180,23 @@ class DriveInfo:
     def configured(self) -> bool:
         """Return True once every guard object was written and read back equal."""
         return self.config is None or self.config.done
+
+    @property
+    def guard_state(self) -> GuardState:
+        """Return where the configuration of the drive's guards stands."""
+        config = self.config
+        if config is None:
+            return GuardState.OFF
+        if config.error:
+            return GuardState.FAILED
+        if config.done:
+            return GuardState.CONFIGURED
+        return GuardState.CONFIGURING if config.active else GuardState.NOT_CONFIGURED
+
+    @property
+    def guard_detail(self) -> str:
+        """Return the configuration's status text (the object in transfer, the error)."""
+        return self.config.status if self.config is not None else GuardState.OFF.value
 
 
 @dataclass
@@ -227,6 +262,11 @@ class BusLink:
     def up(self) -> bool:
         """Return True while the bus is open and healthy."""
         return self.bus is not None and self.down_since_s is None
+
+    @property
+    def state(self) -> LinkState:
+        """Return the bus's health as a state."""
+        return LinkState.UP if self.up else LinkState.DOWN
 
     def _start_reader(self) -> None:
         self._stop = threading.Event()

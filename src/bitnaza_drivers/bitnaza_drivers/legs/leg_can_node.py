@@ -15,13 +15,13 @@ the cycle at SCHED_FIFO with that priority where the OS permits (CAP_SYS_NICE or
 limit), with a warning otherwise. ``destroy_node`` (every way the process ends that runs
 Python) sends zero velocity with quick stop, then disable voltage, and releases the buses.
 """
+import dataclasses
 import os
 import sys
 import time
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import cast, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import can
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -29,19 +29,84 @@ from sensor_msgs.msg import JointState
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path
 from bitnaza_drivers.legs.force_sensor import ForceSensorBank
-from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig
+from bitnaza_drivers.legs.leg_can_bus import BusLink, GuardState, LegCanMaster, MasterConfig
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
-from bitnaza_drivers.legs.operator_interface import (create_command_subscriptions,
-                                                     create_leg_services,
-                                                     declare_safety_parameters, MAX_TIMEOUT_S,
-                                                     READ_ONLY, safety_config)
+from bitnaza_drivers.legs.operator_interface import (check_stop_rules,
+                                                     create_command_subscriptions,
+                                                     create_leg_services, MAX_TIMEOUT_S,
+                                                     READ_ONLY, SAFETY, STOP_RULE_PARAMS,
+                                                     STOP_RULE_SOURCES)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
-                                      build_leg_forces)
+                                      build_leg_forces, diagnostic_level)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 
 BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
+MASTER = 'master'
+
+# The node's parameters: the CAN master's settings (defaults from MasterConfig), the
+# stop rules shared with mock_hardware (operator_interface), and the node's own (buses,
+# rates, the DBC). Every one is read-only except the soft stroke limits.
+TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES}, [
+    Param('interface', 'python-can interface', default='socketcan',
+          choices=('socketcan', 'slcan', 'virtual', 'pcan', 'kvaser'), read_only=True),
+    Param('channel', 'python-can channel (one bus for all legs when buses.channels is '
+          'empty)', default='can0', read_only=True),
+    Param('bitrate', 'CAN bit rate [bit/s]', 'bit/s', 10_000, 1_000_000,
+          field='master.bitrate', read_only=True),
+    Param('buses.channels', 'one channel per bus (empty: channel)', default=('',),
+          kind='str_list', read_only=True),
+    Param('buses.legs', "legs on each bus, e.g. ['1,2,3', '4,5,6']", default=('',),
+          kind='str_list', read_only=True),
+    Param('dbc_file', 'force sensor DBC (empty: share/bitnaza_drivers/config/legs.dbc)',
+          default='', read_only=True),
+    Param('cycle_rate_hz', 'control cycle rate', 'Hz', 10.0, 2000.0, default=250.0,
+          read_only=True),
+    Param('counts_per_metre', 'drive units per metre', 'count/m', 1.0, 1e9,
+          field='master.counts_per_metre', read_only=True),
+    Param('mode', 'drive mode of operation', field='master.mode',
+          choices=tuple(sorted(cia402.MODES)), read_only=True),
+    *STOP_RULE_PARAMS,
+    Param('heartbeat_timeout_s', f'a drive heartbeat silent this long is a fault '
+          f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.01, MAX_TIMEOUT_S,
+          field='master.heartbeat_timeout_s', read_only=True),
+    Param('master_heartbeat_period_s', f'period of our own heartbeat, sent from the control '
+          f'cycle (at most once per cycle) ({READ_ONLY})', 's', 0.001, 0.15,
+          field='master.master_heartbeat_period_s', read_only=True),
+    Param('master_node_id', 'node id of our heartbeat (the drives consume it)', '', 1, 127,
+          field='master.master_node_id', read_only=True),
+    Param('heartbeat_consumer_time_s', f'the drives stop (0x6007) when our heartbeat is '
+          f'silent this long; written to 0x1016:1; 0 = three master_heartbeat_period_s '
+          f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.0, MAX_TIMEOUT_S,
+          field='master.heartbeat_consumer_time_s', read_only=True),
+    Param('abort_connection_option', f'0x6007 written to every drive, what it does when our '
+          f'heartbeat is lost (CiA 402: 1 fault, 2 disable voltage, 3 quick stop: ramp down, '
+          f'then fault; 0 "no action" is not allowed) ({READ_ONLY})', '', 1, 3,
+          field='master.abort_connection_option', read_only=True),
+    Param('drive_heartbeat_period_s', f'producer heartbeat 0x1017 written to every drive; '
+          f'must be < heartbeat_timeout_s / 2 ({READ_ONLY})', 's', 0.01, 0.25,
+          field='master.drive_heartbeat_period_s', read_only=True),
+    Param('drive_sdo_writes', 'extra SDO writes to every drive after the guards, '
+          '"index,subindex,size,value" each (e.g. a vendor RPDO timeout "0x2010,0,2,20"); '
+          'written, read back and compared; read-only', default=('',), kind='str_list',
+          read_only=True),
+    Param('sdo_timeout_s', 'time to wait for one SDO answer', 's', 0.005, 1.0,
+          field='master.sdo_timeout_s', read_only=True),
+    Param('sdo_retries', 'retries of an unanswered SDO transfer before the drive counts as '
+          'unconfigurable (it cannot be enabled)', '', 0, 20, field='master.sdo_retries',
+          read_only=True),
+    Param('cycle_thread_priority', 'SCHED_FIFO priority of the thread running the control '
+          'cycle (0: normal scheduling; needs CAP_SYS_NICE or an rtprio limit, else a '
+          'warning) (read-only after start-up)', '', 0, 99, default=0, read_only=True),
+    Param('enable_timeout_s', 'no enable progress this long is a fault', 's', 0.05, 30.0,
+          field='master.enable_timeout_s', read_only=True),
+    Param('rated_torque_nm', 'rated torque (torque actual is per mille)', 'N m', 0.0, 1e4,
+          field='master.rated_torque_nm', read_only=True),
+    Param('diagnostics_period_s', 'diagnostics publishing period', 's', 0.05, 60.0,
+          default=1.0, read_only=True),
+])
 
 
 def parse_leg_groups(groups: Sequence[str]) -> List[Tuple[int, ...]]:
@@ -54,6 +119,26 @@ def parse_leg_groups(groups: Sequence[str]) -> List[Tuple[int, ...]]:
             raise ValueError(f'buses.legs entry {text!r} is not a comma-separated list') \
                 from exc
     return out
+
+
+def parse_sdo_writes(texts: Sequence[str]) -> Tuple[cia402.SdoWrite, ...]:
+    """Parse the ``drive_sdo_writes`` entries (empty ones skipped); raise ValueError."""
+    writes = []
+    for text in texts:
+        if not text:
+            continue
+        try:
+            writes.append(cia402.parse_sdo_write(text))
+        except cia402.CanOpenError as exc:
+            raise ValueError(f'drive_sdo_writes: {exc}') from exc
+    return tuple(writes)
+
+
+def master_config(values: Mapping[str, object]) -> MasterConfig:
+    """Return the CAN master's settings from the node's parameter values."""
+    config = cast(MasterConfig, TABLE.build(values)[MASTER])
+    return dataclasses.replace(config, extra_sdo_writes=parse_sdo_writes(
+        [str(t) for t in values.get('drive_sdo_writes', ())]))
 
 
 class LegCanDriverNode(Node):
@@ -71,82 +156,22 @@ class LegCanDriverNode(Node):
         super().__init__('leg_can_driver', **kwargs)
         p = ParameterSet(self, on_change=self._apply)
         self.params = p
-        p.declare_string('interface', 'socketcan', 'python-can interface',
-                         choices=['socketcan', 'slcan', 'virtual', 'pcan', 'kvaser'],
-                         read_only=True)
-        p.declare_string('channel', 'can0', 'python-can channel (one bus for all legs when '
-                         'buses.channels is empty)', read_only=True)
-        p.declare_int('bitrate', 1_000_000, 'CAN bit rate [bit/s]', 10_000, 1_000_000,
-                      read_only=True)
-        self._declare_string_array('buses.channels', 'one channel per bus (empty: channel)')
-        self._declare_string_array('buses.legs', "legs on each bus, e.g. ['1,2,3', '4,5,6']")
-        p.declare_string('dbc_file', '', 'force sensor DBC (empty: share/bitnaza_drivers/'
-                         'config/legs.dbc)', read_only=True)
-        p.declare_float('cycle_rate_hz', 250.0, 'control cycle rate', 'Hz', 10.0, 2000.0,
-                        read_only=True)
-        p.declare_float('counts_per_metre', 1_000_000.0, 'drive units per metre', 'count/m',
-                        1.0, 1e9, read_only=True)
-        p.declare_string('mode', 'csv', 'drive mode of operation', choices=['csv', 'pv'],
-                         read_only=True)
-        declare_safety_parameters(p)
-        p.declare_float('heartbeat_timeout_s', 0.5, f'a drive heartbeat silent this long is a '
-                        f'fault ({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.01,
-                        MAX_TIMEOUT_S, read_only=True)
-        p.declare_float('master_heartbeat_period_s', 0.1, f'period of our own heartbeat, sent '
-                        f'from the control cycle (at most once per cycle) ({READ_ONLY})', 's',
-                        0.001, 0.15, read_only=True)
-        p.declare_int('master_node_id', 127, 'node id of our heartbeat (the drives consume '
-                      'it)', 1, 127, read_only=True)
-        p.declare_float('heartbeat_consumer_time_s', 0.0, f'the drives stop (0x6007) when our '
-                        f'heartbeat is silent this long; written to 0x1016:1; 0 = three '
-                        f'master_heartbeat_period_s ({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)',
-                        's', 0.0, MAX_TIMEOUT_S, read_only=True)
-        p.declare_int('abort_connection_option', cia402.ABORT_QUICK_STOP,
-                      f'0x6007 written to every drive, what it does when our heartbeat is lost '
-                      f'(CiA 402: 1 fault, 2 disable voltage, 3 quick stop: ramp down, then '
-                      f'fault; 0 "no action" is not allowed) ({READ_ONLY})', 1, 3,
-                      read_only=True)
-        p.declare_float('drive_heartbeat_period_s', 0.1, f'producer heartbeat 0x1017 written to '
-                        f'every drive; must be < heartbeat_timeout_s / 2 ({READ_ONLY})', 's',
-                        0.01, 0.25, read_only=True)
-        self._declare_string_array('drive_sdo_writes', 'extra SDO writes to every drive after '
-                                   'the guards, "index,subindex,size,value" each (e.g. a '
-                                   'vendor RPDO timeout "0x2010,0,2,20"); written, read back '
-                                   'and compared; read-only')
-        p.declare_float('sdo_timeout_s', 0.1, 'time to wait for one SDO answer', 's', 0.005,
-                        1.0, read_only=True)
-        p.declare_int('sdo_retries', 3, 'retries of an unanswered SDO transfer before the '
-                      'drive counts as unconfigurable (it cannot be enabled)', 0, 20,
-                      read_only=True)
-        p.declare_int('cycle_thread_priority', 0, 'SCHED_FIFO priority of the thread running '
-                      'the control cycle (0: normal scheduling; needs CAP_SYS_NICE or an '
-                      'rtprio limit, else a warning) (read-only after start-up)', 0, 99,
-                      read_only=True)
-        p.declare_float('enable_timeout_s', 2.0, 'no enable progress this long is a fault',
-                        's', 0.05, 30.0, read_only=True)
-        p.declare_float('rated_torque_nm', 1.0, 'rated torque (torque actual is per mille)',
-                        'N m', 0.0, 1e4, read_only=True)
-        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics publishing period', 's',
-                        0.05, 60.0, read_only=True)
-        p.add_check(lambda v: 'stroke_min_m must be < stroke_max_m'
-                    if v['stroke_min_m'] >= v['stroke_max_m'] else None)
+        v = p.declare_table(TABLE)
+        p.add_check(check_stop_rules)
         p.add_check(self._check_heartbeats)
-        self.supervisor = LegSafetySupervisor(self._safety_config(p.values))
+        p.add_check(self._check_sdo_writes)
+        # What the parameters apply to exists before they are applied (p.finish); the
+        # buses open only after the start-up values passed every check.
+        self.supervisor = LegSafetySupervisor()
+        self.sensors = ForceSensorBank(str(v['dbc_file']) or default_dbc_path())
+        self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
+                                            cycle_time_sum_s=0.0, bad_commands=0)
+        self.last_result = None
+        self.priority_applied: Optional[bool] = None   # None: not asked for
+        self._last_tick_s: Optional[float] = None
         p.finish()
         v = p.values
-        self.config = MasterConfig(
-            counts_per_metre=v['counts_per_metre'], mode=v['mode'],
-            heartbeat_timeout_s=v['heartbeat_timeout_s'], master_node_id=v['master_node_id'],
-            master_heartbeat_period_s=v['master_heartbeat_period_s'],
-            enable_timeout_s=v['enable_timeout_s'], rated_torque_nm=v['rated_torque_nm'],
-            bitrate=v['bitrate'], heartbeat_consumer_time_s=v['heartbeat_consumer_time_s'],
-            abort_connection_option=v['abort_connection_option'],
-            drive_heartbeat_period_s=v['drive_heartbeat_period_s'],
-            extra_sdo_writes=self._sdo_writes(), sdo_timeout_s=v['sdo_timeout_s'],
-            sdo_retries=v['sdo_retries'])
-        dbc = v['dbc_file'] or default_dbc_path()
-        self.sensors = ForceSensorBank(dbc, timeout_s=v['force_timeout_s'],
-                                       range_n=(v['force_min_n'], v['force_max_n']))
+        self.config = master_config(v)
         links, owned = self._links(buses)
         self.master = LegCanMaster(links, self.sensors, self.supervisor, self.config,
                                    owns_buses=owned)
@@ -162,11 +187,6 @@ class LegCanDriverNode(Node):
         create_leg_services(self, self.master.enable, self.master.quick_stop,
                             self.master.recover)
         self._diag = DiagnosticsPublisher(self)
-        self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
-                                            cycle_time_sum_s=0.0, bad_commands=0)
-        self.last_result = None
-        self.priority_applied: Optional[bool] = None   # None: not asked for
-        self._last_tick_s: Optional[float] = None
         # The cycle is the drives' heartbeat: always on the steady clock, never on a simulated
         # one (use_sim_time only changes the stamps).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -180,15 +200,6 @@ class LegCanDriverNode(Node):
             f'{self.config.abort_connection_option})')
 
     # -- set-up ---------------------------------------------------------------------------
-    def _declare_string_array(self, name: str, description: str) -> None:
-        self.declare_parameter(name, [''], ParameterDescriptor(
-            name=name, type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
-            description=description))
-
-    @staticmethod
-    def _safety_config(v: Dict[str, object]) -> SafetyConfig:
-        return safety_config(v)
-
     @staticmethod
     def _check_heartbeats(v: Dict[str, object]) -> Optional[str]:
         period = max(float(v['master_heartbeat_period_s']), 1.0 / float(v['cycle_rate_hz']))
@@ -200,15 +211,13 @@ class LegCanDriverNode(Node):
             return 'drive_heartbeat_period_s must be < heartbeat_timeout_s / 2'
         return None
 
-    def _sdo_writes(self) -> Tuple[cia402.SdoWrite, ...]:
-        texts = [t for t in self.get_parameter('drive_sdo_writes').value if t]
-        writes = []
-        for text in texts:
-            try:
-                writes.append(cia402.parse_sdo_write(text))
-            except cia402.CanOpenError as exc:
-                raise ValueError(f'drive_sdo_writes: {exc}') from exc
-        return tuple(writes)
+    @staticmethod
+    def _check_sdo_writes(v: Dict[str, object]) -> Optional[str]:
+        try:
+            parse_sdo_writes([str(t) for t in v['drive_sdo_writes']])
+        except ValueError as exc:
+            return str(exc)
+        return None
 
     def _apply_priority(self) -> None:
         priority = int(self.params.values['cycle_thread_priority'])
@@ -227,11 +236,10 @@ class LegCanDriverNode(Node):
                 f'docs/leg_can_driver.md)')
 
     def _apply(self, values: Dict[str, object]) -> None:
-        if hasattr(self, 'supervisor'):
-            self.supervisor.config = self._safety_config(values)
-        if hasattr(self, 'sensors'):
-            self.sensors.timeout_s = float(values['force_timeout_s'])
-            self.sensors.range_n = (float(values['force_min_n']), float(values['force_max_n']))
+        safety = cast(SafetyConfig, TABLE.build(values)[SAFETY])
+        self.supervisor.config = safety
+        self.sensors.timeout_s = safety.force_timeout_s
+        self.sensors.range_n = (safety.force_min_n, safety.force_max_n)
 
     def _links(self, buses: Optional[BusSpec]) -> Tuple[List[BusLink], bool]:
         if isinstance(buses, can.BusABC):
@@ -239,8 +247,8 @@ class LegCanDriverNode(Node):
         if buses is not None:
             return [BusLink(bus, legs, f'bus{i}') for i, (bus, legs) in enumerate(buses)], False
         v = self.params.values
-        channels = [c for c in self.get_parameter('buses.channels').value if c]
-        groups = parse_leg_groups([g for g in self.get_parameter('buses.legs').value if g])
+        channels = [str(c) for c in v['buses.channels'] if c]
+        groups = parse_leg_groups([str(g) for g in v['buses.legs'] if g])
         if not channels:
             channels, groups = [v['channel']], [contract.LEG_NUMBERS]
         if len(groups) != len(channels):
@@ -291,9 +299,9 @@ class LegCanDriverNode(Node):
         result = self.last_result
         s = self.stats
         decision = result.decision if result else None
-        level = 'OK' if decision and decision.enabled else 'WARN'
-        if decision and (decision.quick_stop or self.supervisor.faults()):
-            level = 'ERROR'
+        level = diagnostic_level(
+            fault=bool(decision and decision.quick_stop) or bool(self.supervisor.faults()),
+            degraded=not (decision and decision.enabled))
         cycles = max(1, s['cycles'])
         out = [build_diagnostic_status(
             'leg_can_driver', level,
@@ -308,19 +316,20 @@ class LegCanDriverNode(Node):
              'consumer_time_s': f'{self.config.consumer_time_s:.3f}',
              'cycle_thread_priority': self.params.values['cycle_thread_priority'],
              'priority_applied': self.priority_applied,
-             'enabled': self.supervisor.enabled})]
+             'enabled': self.supervisor.enabled,
+             'supervisor_state': self.supervisor.state.value})]
         for leg, drive in self.master.drives.items():
             reading = self.sensors.reading(leg, now)
             hb_age = '' if drive.heartbeat_s is None else f'{now - drive.heartbeat_s:.3f}'
             ok = reading.valid and not drive.in_fault and not drive.heartbeat_lost
-            config = drive.config
-            config_error = config.error if config is not None else None
+            guards = drive.guard_state
+            failed = guards is GuardState.FAILED
+            level = diagnostic_level(fault=not ok or failed, degraded=not drive.configured)
             message = 'ok' if ok else (reading.reason or drive.last_emcy or 'drive fault')
-            level = 'OK' if ok else 'ERROR'
-            if config_error:
-                level, message = 'ERROR', f'guards not configured: {config_error}'
+            if failed:
+                message = f'guards not configured: {drive.guard_detail}'
             elif ok and not drive.configured:
-                level, message = 'WARN', config.status if config is not None else ''
+                message = drive.guard_detail
             out.append(build_diagnostic_status(
                 f'leg_can_driver: leg_{leg}', level, message,
                 {'force_valid': reading.valid, 'force_reason': reading.reason,
@@ -328,16 +337,18 @@ class LegCanDriverNode(Node):
                  'drive_error': drive.machine.error or '',
                  'nmt_state': drive.nmt_state, 'heartbeat_age_s': hb_age,
                  'heartbeat_lost': drive.heartbeat_lost, 'last_emcy': drive.last_emcy,
-                 'configuration': config.status if config is not None else 'off',
+                 'configuration': guards.value,
+                 'configuration_detail': drive.guard_detail,
                  'rejected_commands': sum(self.intake.rejected[leg].values()),
                  **self.sensors.counts(leg)}, hardware_id=f'node {leg}'))
         loads = self.master.bus_load(now - self._start_s)
         for link in self.master.links:
             st = link.stats
             out.append(build_diagnostic_status(
-                f'leg_can_driver: bus {link.name}', 'OK' if link.up else 'ERROR',
-                'up' if link.up else f'down: {st.last_error}',
-                {'legs': ','.join(map(str, link.legs)), 'frames_sent': st.frames_sent,
+                f'leg_can_driver: bus {link.name}', diagnostic_level(fault=not link.up),
+                link.state.value if link.up else f'{link.state.value}: {st.last_error}',
+                {'state': link.state.value, 'legs': ','.join(map(str, link.legs)),
+                 'frames_sent': st.frames_sent,
                  'frames_received': st.frames_received, 'send_errors': st.send_errors,
                  'error_frames': st.error_frames, 'extended_frames': st.extended_frames,
                  'remote_frames': st.remote_frames, 'bus_off': st.bus_off,

@@ -30,22 +30,37 @@ Rules:
 Legs are numbered 1..6 as in :mod:`bitnaza_msgs_py.contract`; times are seconds on one
 monotonic clock chosen by the owner.
 """
+import enum
 import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 from bitnaza_msgs_py.contract import LEG_COUNT, LEG_NUMBERS as LEGS
-from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
+from bitnaza_msgs_py.robot import (CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N,
+                                   STROKE_M)
+
+# The soft stroke limits sit this far inside the cylinders' stroke: a rod stopped at a soft
+# limit (one cycle of travel at top speed, 1.2 mm at 250 Hz) never reaches the end stop.
+STROKE_MARGIN_M = 0.002
 
 
 class SafetyInputError(ValueError):
     """An input to the supervisor is malformed (unknown leg, non-finite value)."""
 
 
+class SupervisorState(enum.Enum):
+    """Whether the cylinders may move."""
+
+    DISABLED = 'disabled'    # not enabled (at start, after disable or recover)
+    ENABLED = 'enabled'      # enabled and not tripped: commands pass (limited)
+    STOPPING = 'stopping'    # a trip or quick stop is latched until enabled or recovered
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """
-    Limits of the supervisor.
+    Limits of the supervisor; the defaults are the robot's (the stop-rule parameters of
+    :mod:`bitnaza_drivers.legs.operator_interface` take them from here).
 
     :param command_timeout_s: a received command older than this trips the supervisor
     :param force_timeout_s: a force sensor without a valid sample for this long is stale
@@ -61,10 +76,10 @@ class SafetyConfig:
 
     command_timeout_s: float = 0.1
     force_timeout_s: float = 0.05
-    stroke_min_m: float = 0.002
-    stroke_max_m: float = 0.158
-    max_velocity_m_per_s: float = 0.1
-    quick_stop_delay_s: float = 0.0
+    stroke_min_m: float = STROKE_M[0] + STROKE_MARGIN_M
+    stroke_max_m: float = STROKE_M[1] - STROKE_MARGIN_M
+    max_velocity_m_per_s: float = CYLINDER_TOP_SPEED_M_PER_S
+    quick_stop_delay_s: float = 0.02
     force_min_n: float = FORCE_SENSOR_RANGE_N[0]
     force_max_n: float = FORCE_SENSOR_RANGE_N[1]
     force_stuck_noise_n: float = 0.005
@@ -270,6 +285,13 @@ class LegSafetySupervisor:
     def enabled(self) -> bool:
         """Return True while enabled and not tripped."""
         return self._enabled and not self._stop_reasons
+
+    @property
+    def state(self) -> SupervisorState:
+        """Return whether the cylinders may move (a latched stop wins over disabled)."""
+        if self._stop_reasons:
+            return SupervisorState.STOPPING
+        return SupervisorState.ENABLED if self._enabled else SupervisorState.DISABLED
 
     @property
     def stopping(self) -> bool:

@@ -1,13 +1,24 @@
 """
-The legs' operator services, one implementation for the CAN driver and the mock robot.
+The legs' operator interface, one implementation for the CAN driver and the mock robot.
 
 ``/legs/enable`` (std_srvs/SetBool), ``/legs/stop`` and ``/legs/recover`` (std_srvs/Trigger)
 answer and log the same way on the robot and on the mock, so that nothing above the driver
-can tell them apart.
+can tell them apart. The stop-rule parameters (:data:`STOP_RULE_PARAMS`, rows for each
+node's parameter table with the defaults of
+:class:`~bitnaza_drivers.legs.leg_safety.SafetyConfig`) and the command intake
+(:func:`create_command_subscriptions`) are shared the same way.
+
+A node composes its table from its own rows and these::
+
+    TABLE = ParameterTable({'mine': MyConfig(), **STOP_RULE_SOURCES},
+                           [*MY_ROWS, *STOP_RULE_PARAMS])
+    params.declare_table(TABLE)
+    params.add_check(check_stop_rules)
+    supervisor.config = TABLE.build(values)[SAFETY]
 """
 import math
 import time
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, cast, Dict, Mapping, Optional, Tuple
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -17,68 +28,88 @@ from bitnaza_drivers.legs.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
 from bitnaza_msgs_py.node_tools import ParameterSet
+from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.robot import (CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N,
                                    STROKE_M)
 
 RECOVER_MESSAGE = 'faults reset; legs stay disabled until /legs/enable'
-SAFETY_KEYS = ('command_timeout_s', 'force_timeout_s', 'stroke_min_m', 'stroke_max_m',
-               'max_velocity_m_per_s', 'quick_stop_delay_s', 'force_min_n', 'force_max_n',
-               'force_stuck_noise_n', 'force_stuck_time_s')
 # Hard limits no parameter may exceed: the cylinders' top speed, timeouts of a few hundred ms.
 MAX_TIMEOUT_S = 0.5
 READ_ONLY = 'read-only after start-up'
 COMMAND_LOG_PERIOD_S = 1.0
+SAFETY = 'safety'
+
+# The stop-rule parameters, the same on leg_can_driver and mock_hardware: rows of each
+# node's parameter table (:mod:`bitnaza_msgs_py.parameter_table`), defaults from
+# :class:`SafetyConfig` (source ``STOP_RULE_SOURCES``). The limits that could loosen the
+# safety (timeouts, velocity, quick-stop delay, force plausibility) are read-only after
+# start-up and bounded by hard limits; the descriptor says so (``ros2 param describe``).
+_FORCE_LOW_N, _FORCE_HIGH_N = FORCE_SENSOR_RANGE_N
+STOP_RULE_SOURCES: Mapping[str, object] = {SAFETY: SafetyConfig()}
+STOP_RULE_PARAMS: Tuple[Param, ...] = (
+    Param('command_timeout_s', f'a command older than this stops all legs ({READ_ONLY}; '
+          f'hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
+          field='safety.command_timeout_s', read_only=True),
+    Param('force_timeout_s', f'a force sensor silent this long is invalid ({READ_ONLY}; '
+          f'hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
+          field='safety.force_timeout_s', read_only=True),
+    Param('stroke_min_m', 'soft lower stroke limit (live; bounded by the stroke)', 'm',
+          STROKE_M[0], STROKE_M[1], field='safety.stroke_min_m'),
+    Param('stroke_max_m', 'soft upper stroke limit (live; bounded by the stroke)', 'm',
+          STROKE_M[0], STROKE_M[1], field='safety.stroke_max_m'),
+    Param('max_velocity_m_per_s', f'rod velocity clamp ({READ_ONLY}; hard limit: the top '
+          f'speed of the cylinders {CYLINDER_TOP_SPEED_M_PER_S} m/s)', 'm/s', 0.0,
+          CYLINDER_TOP_SPEED_M_PER_S, open_low=True, field='safety.max_velocity_m_per_s',
+          read_only=True),
+    Param('quick_stop_delay_s', f'zero target this long, then quick stop ({READ_ONLY}; hard '
+          f'limit {MAX_TIMEOUT_S} s)', 's', 0.0, MAX_TIMEOUT_S,
+          field='safety.quick_stop_delay_s', read_only=True),
+    Param('force_min_n', f'a force below this is invalid and stops the legs ({READ_ONLY}; '
+          f'may only narrow the rated range of the sensors)', 'N', _FORCE_LOW_N,
+          _FORCE_HIGH_N, field='safety.force_min_n', read_only=True),
+    Param('force_max_n', f'a force above this is invalid and stops the legs ({READ_ONLY}; '
+          f'may only narrow the rated range of the sensors)', 'N', _FORCE_LOW_N,
+          _FORCE_HIGH_N, field='safety.force_max_n', read_only=True),
+    Param('force_stuck_noise_n', f'a force that moves by no more than this for '
+          f'force_stuck_time_s is stuck (invalid) ({READ_ONLY})', 'N', 0.0, 100.0,
+          field='safety.force_stuck_noise_n', read_only=True),
+    Param('force_stuck_time_s', f'time without movement beyond force_stuck_noise_n that '
+          f'makes a sensor stuck ({READ_ONLY}; hard limit 5 s)', 's', 0.05, 5.0,
+          field='safety.force_stuck_time_s', read_only=True),
+    # Read by the command intake (create_command_subscriptions), not by the supervisor.
+    Param('command_stamp_tolerance_s', f'a command stamped further than this in the future '
+          f'or in the past is rejected and counted ({READ_ONLY}; hard limit '
+          f'{MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S, default=0.1, read_only=True),
+)
+SAFETY_KEYS = tuple(p.name for p in STOP_RULE_PARAMS if p.field is not None)
+_STOP_RULE_TABLE = ParameterTable(STOP_RULE_SOURCES, STOP_RULE_PARAMS)
+
+
+def stop_rule_table() -> ParameterTable:
+    """Return the stop-rule rows alone as a table (docs, tests; nodes add their own rows)."""
+    return _STOP_RULE_TABLE
+
+
+def check_stop_rules(values: Mapping[str, object]) -> Optional[str]:
+    """Return why the stop-rule values are inconsistent (a ParameterSet check), or None."""
+    if values['force_min_n'] >= values['force_max_n']:
+        return 'force_min_n must be < force_max_n'
+    if values['stroke_min_m'] >= values['stroke_max_m']:
+        return 'stroke_min_m must be < stroke_max_m'
+    return None
 
 
 def declare_safety_parameters(p: ParameterSet) -> None:
-    """
-    Declare the stop-rule parameters (the same names, ranges and defaults everywhere).
-
-    The limits that could loosen the safety (timeouts, velocity, quick-stop delay, force
-    plausibility) are read-only after start-up and bounded by hard limits; the descriptor
-    says so (``ros2 param describe``).
-    """
-    p.declare_float('command_timeout_s', 0.1, f'a command older than this stops all legs '
-                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
-                    read_only=True)
-    p.declare_float('force_timeout_s', 0.05, f'a force sensor silent this long is invalid '
-                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S,
-                    read_only=True)
-    p.declare_float('stroke_min_m', STROKE_M[0] + 0.002, 'soft lower stroke limit (live; '
-                    'bounded by the stroke)', 'm', STROKE_M[0], STROKE_M[1])
-    p.declare_float('stroke_max_m', STROKE_M[1] - 0.002, 'soft upper stroke limit (live; '
-                    'bounded by the stroke)', 'm', STROKE_M[0], STROKE_M[1])
-    p.declare_float('max_velocity_m_per_s', CYLINDER_TOP_SPEED_M_PER_S,
-                    f'rod velocity clamp ({READ_ONLY}; hard limit: the top speed of the cylinders '
-                    f'{CYLINDER_TOP_SPEED_M_PER_S} m/s)', 'm/s', 0.0,
-                    CYLINDER_TOP_SPEED_M_PER_S, open_low=True, read_only=True)
-    p.declare_float('quick_stop_delay_s', 0.02, f'zero target this long, then quick stop '
-                    f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.0, MAX_TIMEOUT_S,
-                    read_only=True)
-    low, high = FORCE_SENSOR_RANGE_N
-    p.declare_float('force_min_n', low, f'a force below this is invalid and stops the legs '
-                    f'({READ_ONLY}; may only narrow the rated range of the sensors)', 'N', low,
-                    high, read_only=True)
-    p.declare_float('force_max_n', high, f'a force above this is invalid and stops the legs '
-                    f'({READ_ONLY}; may only narrow the rated range of the sensors)', 'N', low,
-                    high, read_only=True)
-    p.declare_float('force_stuck_noise_n', 0.005, f'a force that moves by no more than this '
-                    f'for force_stuck_time_s is stuck (invalid) ({READ_ONLY})', 'N', 0.0, 100.0,
-                    read_only=True)
-    p.declare_float('force_stuck_time_s', 0.5, f'time without movement beyond '
-                    f'force_stuck_noise_n that makes a sensor stuck ({READ_ONLY}; hard limit '
-                    f'5 s)', 's', 0.05, 5.0, read_only=True)
-    p.declare_float('command_stamp_tolerance_s', 0.1, f'a command stamped further than this '
-                    f'in the future or in the past is rejected and counted ({READ_ONLY}; hard '
-                    f'limit {MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S, read_only=True)
-    p.add_check(lambda v: 'force_min_n must be < force_max_n'
-                if v['force_min_n'] >= v['force_max_n'] else None)
+    """Declare the stop-rule rows alone on ``p``, with :func:`check_stop_rules`."""
+    p.declare_table(_STOP_RULE_TABLE)
+    p.add_check(check_stop_rules)
 
 
-def safety_config(values: Dict[str, object]) -> SafetyConfig:
+def safety_config(values: Mapping[str, object]) -> SafetyConfig:
     """Return the supervisor's settings from the stop-rule parameter values."""
-    return SafetyConfig(**{k: float(values[k]) for k in SAFETY_KEYS if k in values})
+    built = _STOP_RULE_TABLE.build({k: float(values[k]) for k in SAFETY_KEYS if k in values})
+    return cast(SafetyConfig, built[SAFETY])
 
 
 def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, str]],
