@@ -15,25 +15,131 @@ while the IMU is lost (stale), implausible or (with ``stop_legs``) not there yet
 ``stop_legs`` publishes no /legs/force_desired at all, so that every force controller's
 desired-force watchdog holds zero velocity within its ``watchdog_timeout_s``.
 """
+import enum
 import math
 import sys
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from bitnaza_msgs_py import contract, messages, robot
+from bitnaza_msgs_py.messages import diagnostic_level, Level
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_posture.imu_check import ImuCheckConfig, ImuPlausibility, RULES as IMU_RULES
-from bitnaza_posture.planner import euler_rates, LAWS, PlannerConfig, PosturePlanner, \
-    vertical_acceleration_m_per_s2
+from bitnaza_posture.planner import euler_rates, LAWS, PlannerConfig, PlannerStatus, \
+    PosturePlanner, vertical_acceleration_m_per_s2
 
 MAX_REFERENCE_RAD = 0.3
-IMU_FAULT_POLICIES = ('hold_static', 'stop_legs')
 # Hard limit of the IMU timeout: it cannot be loosened live beyond this.
 IMU_TIMEOUT_RANGE_S = (0.01, 0.5)
+
+
+class ImuFaultPolicy(str, enum.Enum):
+    """What the planner does while the IMU is lost, implausible or not there yet."""
+
+    HOLD_STATIC = 'hold_static'     # the static share m*g/6, with an ERROR
+    STOP_LEGS = 'stop_legs'         # no /legs/force_desired: the controllers hold zero
+
+
+class ImuState(str, enum.Enum):
+    """The IMU as the planner sees it."""
+
+    WAITING = 'waiting'             # no sample yet
+    OK = 'ok'
+    STALE = 'stale'                 # older than imu_timeout_s
+    IMPLAUSIBLE = 'implausible'     # orientation and accelerometer disagree
+
+    @property
+    def usable(self) -> bool:
+        """Return whether the planner may act on the IMU."""
+        return self is ImuState.OK
+
+
+def imu_state(status: PlannerStatus) -> ImuState:
+    """Return the IMU state of a planner status."""
+    if status.imu_fault is not None:
+        return ImuState.IMPLAUSIBLE
+    if not status.imu_received:
+        return ImuState.WAITING
+    return ImuState.OK if status.imu_fresh else ImuState.STALE
+
+
+_I = 'imu_check.'
+# The node's parameters: the planner's from PlannerConfig, the IMU check's from
+# ImuCheckConfig, and the node's own (reference, fault policy, rates).
+TABLE = ParameterTable({'planner': PlannerConfig(), 'imu_check': ImuCheckConfig()}, [
+    Param('law', 'posture law: virtual_model (erratum 10) or paper (eq. (6), K_P = 0, '
+          'drifts)', field='planner.law', choices=LAWS),
+    Param('gains.kp_roll', 'roll stiffness K_P (omega_n^2)', '1/s^2', 0.0, 2500.0,
+          field='planner.kp_roll'),
+    Param('gains.kd_roll', 'roll damping K_D (2 zeta omega_n)', '1/s', 0.0, 200.0,
+          field='planner.kd_roll'),
+    Param('gains.kp_pitch', 'pitch stiffness K_P (omega_n^2)', '1/s^2', 0.0, 2500.0,
+          field='planner.kp_pitch'),
+    Param('gains.kd_pitch', 'pitch damping K_D (2 zeta omega_n)', '1/s', 0.0, 200.0,
+          field='planner.kd_pitch'),
+    Param('gains.kd_heave', 'heave damping on the leaky vertical velocity', '1/s', 0.0, 50.0,
+          field='planner.kd_heave'),
+    Param('heave.leak_time_s', 'time constant of the leaky integral of the vertical '
+          'acceleration', 's', 0.01, 100.0, field='planner.heave_leak_time_s'),
+    Param('reference.roll_rad', 'reference roll', 'rad', -MAX_REFERENCE_RAD,
+          MAX_REFERENCE_RAD, default=0.0),
+    Param('reference.pitch_rad', 'reference pitch', 'rad', -MAX_REFERENCE_RAD,
+          MAX_REFERENCE_RAD, default=0.0),
+    Param('mass_kg', 'body mass (box inertia from it)', 'kg', 1.0, 2000.0, open_low=True,
+          field='planner.mass_kg'),
+    Param('force_min_n', 'lowest desired leg force (a wheel cannot pull)', 'N', 0.0, 5000.0,
+          open_low=True, field='planner.force_min_n'),
+    Param('force_max_n', 'highest desired leg force (at most the load cells rated range)',
+          'N', 1.0, robot.FORCE_SENSOR_RANGE_N[1], field='planner.force_max_n'),
+    Param('force_rate_limit_n_per_s', 'largest |dF*/dt| per leg (the funnel feasibility '
+          'bound)', 'N/s', 1.0, 100000.0, field='planner.force_rate_limit_n_per_s'),
+    Param('filter_time_constant_s', 'first-order filter of F* before the rate limit, 0 = off',
+          's', 0.0, 5.0, field='planner.filter_time_constant_s'),
+    Param('imu_timeout_s', 'IMU age beyond which the IMU is lost and imu_fault_policy '
+          f'applies (safety limit: hard maximum {IMU_TIMEOUT_RANGE_S[1]} s)', 's',
+          *IMU_TIMEOUT_RANGE_S, field='planner.imu_timeout_s'),
+    Param('imu_fault_policy', 'what the planner does while the IMU is lost or implausible: '
+          'hold_static (static share m*g/6, ERROR) or stop_legs (no /legs/force_desired: the '
+          'controllers hold zero velocity; also before the first IMU sample)',
+          default=ImuFaultPolicy.HOLD_STATIC.value,
+          choices=tuple(p.value for p in ImuFaultPolicy)),
+    Param(_I + 'spike_acceleration_m_per_s2', 'largest acceleration jump between two IMU '
+          'samples (else a spike)', 'm/s^2', 1.0, 2.0 * robot.IMU_ACCELERATION_RANGE_M_PER_S2,
+          field='imu_check.spike_acceleration_m_per_s2'),
+    Param(_I + 'spike_rate_rad_per_s', 'largest rate jump between two IMU samples', 'rad/s',
+          0.1, 2.0 * robot.IMU_ANGULAR_RATE_RANGE_RAD_PER_S,
+          field='imu_check.spike_rate_rad_per_s'),
+    Param(_I + 'spike_angle_rad', 'largest roll or pitch jump between two IMU samples', 'rad',
+          0.01, 1.0, field='imu_check.spike_angle_rad'),
+    Param(_I + 'quasi_static_accel_m_per_s2', 'quasi-static when ||a| - g| is below this',
+          'm/s^2', 0.01, 5.0, field='imu_check.quasi_static_accel_m_per_s2'),
+    Param(_I + 'quasi_static_rate_rad_per_s', 'quasi-static when every |rate| is below this',
+          'rad/s', 0.001, 2.0, field='imu_check.quasi_static_rate_rad_per_s'),
+    Param(_I + 'gravity_angle_max_rad', 'largest angle between the orientation and the '
+          'accelerometer gravity direction while quasi-static (beyond: ERROR, IMU '
+          'implausible)', 'rad', 0.005, 0.5, field='imu_check.gravity_angle_max_rad'),
+    Param(_I + 'gravity_samples', 'consecutive quasi-static samples that set or clear the '
+          'gravity_mismatch fault', '', 1, 1000, field='imu_check.gravity_samples'),
+    Param('rate_hz', 'fallback publication rate without a force stream', 'Hz', 1.0, 1000.0,
+          default=100.0),
+    Param('force_stream_timeout_s', 'force-stream silence before the timer publishes', 's',
+          0.001, 10.0, default=0.1),
+    Param('diagnostics_period_s', 'period of /diagnostics', 's', 0.05, 60.0, default=1.0),
+    Param('rod_centering.gain_per_s2', 'heave stiffness that steers the mean rod extension '
+          'back to the working extension (0 = off)', '1/s^2', 0.0, 100.0,
+          field='planner.rod_centering_gain_per_s2'),
+    Param('rod_centering.damping_per_s', 'damping on the mean rod velocity', '1/s', 0.0,
+          100.0, field='planner.rod_centering_damping_per_s'),
+    Param('rod_centering.working_extension_m', 'rod extension to centre on', 'm', 0.0, 1.0,
+          field='planner.working_extension_m'),
+    Param('rod_centering.timeout_s', 'rod state age beyond which the centring is off', 's',
+          0.01, 10.0, field='planner.rod_timeout_s'),
+])
 
 
 class PosturePlannerNode(Node):
@@ -41,85 +147,21 @@ class PosturePlannerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('posture_planner', **kwargs)
-        self._planner: Optional[PosturePlanner] = None
+        self._planner = PosturePlanner(PlannerConfig())
+        self._imu_check = ImuPlausibility(ImuCheckConfig())
+        self._policy = ImuFaultPolicy.HOLD_STATIC
+        self._force_stream_timeout_s = 0.0
         self._last_force_t: Optional[float] = None
-        self._last_level = ''
+        self._last_level: Optional[Level] = None
         self._applied: Dict[str, object] = {'reference': None, 'periods': None}
-        self._imu_check: Optional[ImuPlausibility] = None
+        self._timer = None
+        self._diag_timer = None
         self.published_count = 0
         self.withheld_count = 0
         self.imu_rejected: Dict[str, int] = {rule: 0 for rule in IMU_RULES}
         self.params = ParameterSet(self, on_change=self._apply)
-        p = self.params
-        p.declare_string('law', 'virtual_model', 'posture law: virtual_model (erratum 10) '
-                         'or paper (eq. (6), K_P = 0, drifts)', choices=list(LAWS))
-        for axis in ('roll', 'pitch'):
-            p.declare_float(f'gains.kp_{axis}', 400.0, f'{axis} stiffness K_P (omega_n^2)',
-                            '1/s^2', 0.0, 2500.0)
-            p.declare_float(f'gains.kd_{axis}', 32.0, f'{axis} damping K_D (2 zeta omega_n)',
-                            '1/s', 0.0, 200.0)
-        p.declare_float('gains.kd_heave', 2.0, 'heave damping on the leaky vertical velocity',
-                        '1/s', 0.0, 50.0)
-        p.declare_float('heave.leak_time_s', 1.0, 'time constant of the leaky integral of '
-                        'the vertical acceleration', 's', 0.01, 100.0)
-        p.declare_float('reference.roll_rad', 0.0, 'reference roll', 'rad',
-                        -MAX_REFERENCE_RAD, MAX_REFERENCE_RAD)
-        p.declare_float('reference.pitch_rad', 0.0, 'reference pitch', 'rad',
-                        -MAX_REFERENCE_RAD, MAX_REFERENCE_RAD)
-        p.declare_float('mass_kg', robot.BODY_MASS_KG, 'body mass (box inertia from it)', 'kg',
-                        1.0, 2000.0, open_low=True)
-        p.declare_float('force_min_n', 100.0, 'lowest desired leg force (a wheel cannot '
-                        'pull)', 'N', 0.0, 5000.0, open_low=True)
-        p.declare_float('force_max_n', 3000.0, 'highest desired leg force (at most the load '
-                        'cells rated range)', 'N', 1.0, robot.FORCE_SENSOR_RANGE_N[1])
-        p.declare_float('force_rate_limit_n_per_s', 2000.0, 'largest |dF*/dt| per leg (the '
-                        'funnel feasibility bound)', 'N/s', 1.0, 100000.0)
-        p.declare_float('filter_time_constant_s', 0.0, 'first-order filter of F* before the '
-                        'rate limit, 0 = off', 's', 0.0, 5.0)
-        p.declare_float('imu_timeout_s', 0.25, 'IMU age beyond which the IMU is lost and '
-                        'imu_fault_policy applies (safety limit: hard maximum '
-                        f'{IMU_TIMEOUT_RANGE_S[1]} s)', 's', *IMU_TIMEOUT_RANGE_S)
-        p.declare_string('imu_fault_policy', 'hold_static', 'what the planner does while the '
-                         'IMU is lost or implausible: hold_static (static share m*g/6, ERROR) '
-                         'or stop_legs (no /legs/force_desired: the controllers hold zero '
-                         'velocity; also before the first IMU sample)',
-                         choices=list(IMU_FAULT_POLICIES))
-        d = ImuCheckConfig()
-        p.declare_float('imu_check.spike_acceleration_m_per_s2', d.spike_acceleration_m_per_s2,
-                        'largest acceleration jump between two IMU samples (else a spike)',
-                        'm/s^2', 1.0, 2.0 * robot.IMU_ACCELERATION_RANGE_M_PER_S2)
-        p.declare_float('imu_check.spike_rate_rad_per_s', d.spike_rate_rad_per_s,
-                        'largest rate jump between two IMU samples', 'rad/s', 0.1,
-                        2.0 * robot.IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
-        p.declare_float('imu_check.spike_angle_rad', d.spike_angle_rad, 'largest roll or '
-                        'pitch jump between two IMU samples', 'rad', 0.01, 1.0)
-        p.declare_float('imu_check.quasi_static_accel_m_per_s2', d.quasi_static_accel_m_per_s2,
-                        'quasi-static when ||a| - g| is below this', 'm/s^2', 0.01, 5.0)
-        p.declare_float('imu_check.quasi_static_rate_rad_per_s', d.quasi_static_rate_rad_per_s,
-                        'quasi-static when every |rate| is below this', 'rad/s', 0.001, 2.0)
-        p.declare_float('imu_check.gravity_angle_max_rad', d.gravity_angle_max_rad,
-                        'largest angle between the orientation and the accelerometer gravity '
-                        'direction while quasi-static (beyond: ERROR, IMU implausible)', 'rad',
-                        0.005, 0.5)
-        p.declare_int('imu_check.gravity_samples', d.gravity_samples, 'consecutive '
-                      'quasi-static samples that set or clear the gravity_mismatch fault', 1,
-                      1000)
-        p.declare_float('rate_hz', 100.0, 'fallback publication rate without a force stream',
-                        'Hz', 1.0, 1000.0)
-        p.declare_float('force_stream_timeout_s', 0.1, 'force-stream silence before the '
-                        'timer publishes', 's', 0.001, 10.0)
-        p.declare_float('diagnostics_period_s', 1.0, 'period of /diagnostics', 's', 0.05,
-                        60.0)
-        p.declare_float('rod_centering.gain_per_s2', 4.0, 'heave stiffness that steers the '
-                        'mean rod extension back to the working extension (0 = off)',
-                        '1/s^2', 0.0, 100.0)
-        p.declare_float('rod_centering.damping_per_s', 2.8, 'damping on the mean rod velocity',
-                        '1/s', 0.0, 100.0)
-        p.declare_float('rod_centering.working_extension_m', robot.WORKING_EXTENSION_M,
-                        'rod extension to centre on', 'm', 0.0, 1.0)
-        p.declare_float('rod_centering.timeout_s', 0.25, 'rod state age beyond which the '
-                        'centring is off', 's', 0.01, 10.0)
-        p.add_check(self._cross_check)
+        self.params.declare_table(TABLE)
+        self.params.add_check(self._cross_check)
         self._rod_sub = self.create_subscription(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                  self._on_cylinder_state,
                                                  qos_for(contract.LEGS_CYLINDER_STATE))
@@ -135,58 +177,41 @@ class PosturePlannerNode(Node):
         self._pub = self.create_publisher(JointState, contract.LEGS_FORCE_DESIRED.name,
                                           qos_for(contract.LEGS_FORCE_DESIRED))
         self._diagnostics = DiagnosticsPublisher(self)
-        self._timer = None
-        self._diag_timer = None
-        p.finish()
+        self.params.finish()
+
+    # -- public state --------------------------------------------------------------------
+    @property
+    def planner(self) -> PosturePlanner:
+        """Return the core PosturePlanner (for tests and tools)."""
+        return self._planner
+
+    @property
+    def imu_fault_policy(self) -> ImuFaultPolicy:
+        """Return the IMU fault policy in use."""
+        return self._policy
+
+    @property
+    def imu_state(self) -> ImuState:
+        """Return the IMU state now."""
+        return imu_state(self._planner.status(self._now_s()))
 
     # -- parameters ----------------------------------------------------------------------
-    @staticmethod
-    def _config(values: Dict[str, object]) -> PlannerConfig:
-        return PlannerConfig(
-            law=values['law'], kp_roll=values['gains.kp_roll'],
-            kd_roll=values['gains.kd_roll'], kp_pitch=values['gains.kp_pitch'],
-            kd_pitch=values['gains.kd_pitch'], kd_heave=values['gains.kd_heave'],
-            heave_leak_time_s=values['heave.leak_time_s'], mass_kg=values['mass_kg'],
-            force_min_n=values['force_min_n'], force_max_n=values['force_max_n'],
-            force_rate_limit_n_per_s=values['force_rate_limit_n_per_s'],
-            filter_time_constant_s=values['filter_time_constant_s'],
-            imu_timeout_s=values['imu_timeout_s'],
-            rod_centering_gain_per_s2=values['rod_centering.gain_per_s2'],
-            rod_centering_damping_per_s=values['rod_centering.damping_per_s'],
-            working_extension_m=values['rod_centering.working_extension_m'],
-            rod_timeout_s=values['rod_centering.timeout_s'])
-
-    @staticmethod
-    def _imu_check_config(values: Dict[str, object]) -> ImuCheckConfig:
-        return ImuCheckConfig(
-            spike_acceleration_m_per_s2=values['imu_check.spike_acceleration_m_per_s2'],
-            spike_rate_rad_per_s=values['imu_check.spike_rate_rad_per_s'],
-            spike_angle_rad=values['imu_check.spike_angle_rad'],
-            quasi_static_accel_m_per_s2=values['imu_check.quasi_static_accel_m_per_s2'],
-            quasi_static_rate_rad_per_s=values['imu_check.quasi_static_rate_rad_per_s'],
-            gravity_angle_max_rad=values['imu_check.gravity_angle_max_rad'],
-            gravity_samples=values['imu_check.gravity_samples'])
-
     def _cross_check(self, values: Dict[str, object]) -> Optional[str]:
         """Return why a would-be parameter set is rejected (None: accepted); never raises."""
         try:
-            self._config(values).validate()
-            self._imu_check_config(values).validate()
+            built = TABLE.build(values)
+            built['planner'].validate()
+            built['imu_check'].validate()
         except (TypeError, ValueError, ArithmeticError) as exc:
             return str(exc)
         return None
 
     def _apply(self, values: Dict[str, object]) -> None:
-        config = self._config(values)
-        if self._planner is None:
-            self._planner = PosturePlanner(config)
-        else:
-            self._planner.configure(config)
-        imu_config = self._imu_check_config(values)
-        if self._imu_check is None:
-            self._imu_check = ImuPlausibility(imu_config)
-        else:
-            self._imu_check.configure(imu_config)
+        built = TABLE.build(values)
+        self._planner.configure(built['planner'])
+        self._imu_check.configure(built['imu_check'])
+        self._policy = ImuFaultPolicy(values['imu_fault_policy'])
+        self._force_stream_timeout_s = values['force_stream_timeout_s']
         # The latest of parameter and topic wins: re-apply only a changed parameter.
         reference = (values['reference.roll_rad'], values['reference.pitch_rad'])
         if reference != self._applied['reference']:
@@ -262,8 +287,7 @@ class PosturePlannerNode(Node):
 
     def _on_timer(self) -> None:
         now = self._now_s()
-        timeout = self.params.values['force_stream_timeout_s']
-        if self._last_force_t is None or now - self._last_force_t > timeout:
+        if self._last_force_t is None or now - self._last_force_t > self._force_stream_timeout_s:
             self._publish(self.get_clock().now().to_msg())
 
     def _on_reference(self, msg: Vector3Stamped) -> None:
@@ -280,20 +304,17 @@ class PosturePlannerNode(Node):
         self._planner.set_reference(roll, pitch)
 
     # -- output --------------------------------------------------------------------------
-    def _imu_usable(self, status) -> bool:
-        return status.imu_received and status.imu_fresh and status.imu_fault is None
-
     def _publish(self, stamp) -> None:
         now = self._now_s()
         forces = self._planner.desired_forces(now)     # keeps the rate limit's state
-        values = self.params.values
-        if values['imu_fault_policy'] == 'stop_legs' \
-                and not self._imu_usable(self._planner.status(now)):
+        if self._policy is ImuFaultPolicy.STOP_LEGS \
+                and not imu_state(self._planner.status(now)).usable:
             # No F* at all: every controller's desired-force watchdog holds zero velocity.
             self.withheld_count += 1
             self._update_level()
             return
-        low, high = values['force_min_n'], values['force_max_n']
+        config = self._planner.config
+        low, high = config.force_min_n, config.force_max_n
         if not all(math.isfinite(f) and low <= f <= high for f in forces):
             self.withheld_count += 1        # the core guarantees this; never publish it
             return
@@ -301,20 +322,26 @@ class PosturePlannerNode(Node):
         self.published_count += 1
         self._update_level()
 
-    def _level(self) -> tuple:
+    def _level(self) -> Tuple[Level, str, PlannerStatus]:
         status = self._planner.status(self._now_s())
-        stop = self.params.values['imu_fault_policy'] == 'stop_legs'
-        action = ('legs stopped (no /legs/force_desired published)' if stop
+        state = imu_state(status)
+        action = ('legs stopped (no /legs/force_desired published)'
+                  if self._policy is ImuFaultPolicy.STOP_LEGS
                   else 'holding the static share m*g/6')
-        if status.imu_fault is not None:
-            return 'ERROR', f'IMU implausible ({status.imu_fault}): {action}', status
-        if not status.imu_received:
-            return 'WARN', f'waiting for /imu/data: {action}', status
-        if not status.imu_fresh:
-            return 'ERROR', f'IMU stale: {action}', status
-        if status.residual_norm > 1.0 or status.saturated_legs:
-            return 'WARN', 'demanded wrench not reachable within the force limits', status
-        return 'OK', f'planning ({status.law})', status
+        unreachable = status.residual_norm > 1.0 or bool(status.saturated_legs)
+        level = diagnostic_level(fault=state in (ImuState.IMPLAUSIBLE, ImuState.STALE),
+                                 degraded=state is ImuState.WAITING or unreachable)
+        if state is ImuState.IMPLAUSIBLE:
+            message = f'IMU implausible ({status.imu_fault}): {action}'
+        elif state is ImuState.WAITING:
+            message = f'waiting for /imu/data: {action}'
+        elif state is ImuState.STALE:
+            message = f'IMU stale: {action}'
+        elif unreachable:
+            message = 'demanded wrench not reachable within the force limits'
+        else:
+            message = f'planning ({status.law})'
+        return level, message, status
 
     def _update_level(self) -> None:
         level = self._level()[0]
@@ -324,21 +351,22 @@ class PosturePlannerNode(Node):
     def _publish_diagnostics(self) -> None:
         level, message, status = self._level()
         if level != self._last_level:
-            if level == 'ERROR':
+            if level is Level.ERROR:
                 self.get_logger().error(message)
-            elif level == 'WARN' and not status.imu_received:
+            elif level is Level.WARN and not status.imu_received:
                 self.get_logger().info(message)       # start-up: quiet, not an error
-            elif level == 'WARN':
+            elif level is Level.WARN:
                 self.get_logger().warning(message)
         self._last_level = level
         values = {'law': status.law, 'imu_fresh': status.imu_fresh,
+                  'imu_state': imu_state(status).value,
                   'residual_norm': f'{status.residual_norm:.3f}',
                   'saturated_legs': status.saturated_legs,
                   'rate_limited': status.rate_limited,
                   'reference_roll_rad': f'{self._planner.reference[0]:.4f}',
                   'reference_pitch_rad': f'{self._planner.reference[1]:.4f}',
                   'force_sum_n': f'{float(status.output_n.sum()):.1f}',
-                  'imu_fault_policy': self.params.values['imu_fault_policy'],
+                  'imu_fault_policy': self._policy.value,
                   'imu_fault': status.imu_fault or '',
                   'numeric_faults': status.numeric_faults,
                   'published': self.published_count, 'withheld': self.withheld_count}

@@ -66,10 +66,10 @@ class Harness:
         """Publish this leg's desired force; wait until the node has taken it (fresh)."""
         forces = [700.0] * 6
         forces[LEG - 1] = desired_n
-        before = self.node._desired_rx_s
+        before = self.node.desired_updates
         self.desired_pub.publish(build_leg_forces(self.now().to_msg(), forces))
         assert wait_for(self.executor, lambda: self.node.desired_force_n == desired_n
-                        and self.node._desired_rx_s > before, 5.0)
+                        and self.node.desired_updates > before, 5.0)
         self.desired_n = desired_n
 
     def send_force(self, force_n, stamp=None, others=700.0, refresh=True):
@@ -419,7 +419,7 @@ def test_invalid_force_before_any_valid_sample_is_waiting_after_one_a_fault(ros_
             assert _velocity(h.send_force(math.nan)) == 0.0
             h.spin_for(0.02)
         assert h.node.stops == 0 and h.node.rejected['force_invalid'] == 0
-        assert 'waiting for a valid force sample' in h.node._stop_reason
+        assert 'waiting for a valid force sample' in h.node.stop_reason
         assert all(s.level == DiagnosticStatus.WARN for s in h.statuses()), \
             [(s.level, s.message) for s in h.statuses()]
         h.send_force(800.0)                              # a valid sample: control starts

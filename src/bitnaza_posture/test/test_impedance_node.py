@@ -94,7 +94,7 @@ def test_more_force_retracts_leg_one_command_per_sample(ros_context):
         assert len(replies) >= 30
         assert all(math.isfinite(v) for v in rig.velocities())
         assert messages.parse_cylinder_command(replies[-1], LEG) < 0.0    # yields
-        assert rig.node._controller.displacement_m() < 0.0
+        assert rig.node.controller.displacement_m() < 0.0
         assert DiagnosticStatus.ERROR not in rig.levels()[-1:]
     finally:
         rig.close()
@@ -152,7 +152,7 @@ def test_leg_is_read_only_and_bad_set_rejected(ros_context):
         assert not result.successful
         result = rig.node.set_parameters([Parameter('impedance.k', value=200.0)])[0]
         assert result.successful
-        assert rig.node._controller.filter.dc_gain() == pytest.approx(1 / 200.0)
+        assert rig.node.controller.filter.dc_gain() == pytest.approx(1 / 200.0)
     finally:
         rig.close()
 
@@ -224,7 +224,7 @@ def test_future_and_old_force_stamps_stop_the_rod_and_are_counted(ros_context):
             assert wait_for(rig.executor, lambda: rig.node.rejected[rule] == 1, 5.0), rule
             assert wait_for(rig.executor, lambda: rig.velocities()[-1] == 0.0, 5.0)
             assert not any(m.header.stamp == bad for m in rig.commands)   # node-clock stamp
-            assert rule in rig.node._fault_rule
+            assert rule in rig.node.stop_kind.value
         _prime(rig)                                        # fresh samples: control again
     finally:
         rig.close()
@@ -239,13 +239,13 @@ def test_desired_force_outside_the_planner_limits_is_rejected(ros_context):
             rig.desired.publish(messages.build_leg_forces(rig.now(), [value] * 6))
             assert wait_for(rig.executor,
                             lambda: rig.node.rejected['desired_range'] == before + 1, 5.0)
-            assert rig.node._force_desired_n == SHARE
+            assert rig.node.force_desired_n == SHARE
         rig.desired.publish(messages.build_leg_forces(_offset(rig, 1000.0), [900.0] * 6))
         assert wait_for(rig.executor, lambda: rig.node.rejected['desired_stamp'] == 1, 5.0)
-        assert rig.node._force_desired_n == SHARE
+        assert rig.node.force_desired_n == SHARE
         rig.state.publish(messages.build_cylinder_state(rig.now(), [1e300] * 6, [0.0] * 6))
         assert wait_for(rig.executor, lambda: rig.node.rejected['position_range'] == 1, 5.0)
-        assert rig.node._rod_position_m == pytest.approx(0.08)
+        assert rig.node.rod_position_m == pytest.approx(0.08)
     finally:
         rig.close()
 

@@ -71,7 +71,7 @@ def test_force_desired_per_force_sample_sum_and_sign(ros_context):
     rig = _Rig(ros_context, [Parameter('rate_hz', value=5.0)])
     try:
         rig.send_imu()
-        assert wait_for(rig.executor, lambda: rig.node._planner.status(0.0).imu_received, 5.0)
+        assert wait_for(rig.executor, lambda: rig.node.planner.status(0.0).imu_received, 5.0)
         stamps = []
         for k in range(20):
             stamp = 100.0 + 0.004 * k
@@ -114,7 +114,7 @@ def test_reference_via_parameter_service_and_topic(ros_context):
     try:
         result = _set(rig, 'reference.roll_rad', 0.05)
         assert result.successful, result.reason
-        assert rig.node._planner.reference[0] == pytest.approx(0.05)
+        assert rig.node.planner.reference[0] == pytest.approx(0.05)
         result = _set(rig, 'reference.roll_rad', 0.5)
         assert not result.successful and 'reference.roll_rad' in result.reason
         result = _set(rig, 'force_min_n', 900.0)     # above the static share
@@ -125,21 +125,21 @@ def test_reference_via_parameter_service_and_topic(ros_context):
         msg.vector.x, msg.vector.y = -0.02, 0.03
         rig.ref.publish(msg)
         assert wait_for(rig.executor,
-                        lambda: rig.node._planner.reference == pytest.approx((-0.02, 0.03)),
+                        lambda: rig.node.planner.reference == pytest.approx((-0.02, 0.03)),
                         5.0)
         bad = Vector3Stamped()
         bad.vector.x = math.nan
         rig.ref.publish(bad)
         rig.spin(0.3)
-        assert rig.node._planner.reference == pytest.approx((-0.02, 0.03))
+        assert rig.node.planner.reference == pytest.approx((-0.02, 0.03))
         # Level body, reference roll -0.02: the moment rolls toward negative roll.
         rig.send_imu()
         assert wait_for(rig.executor, lambda: len(rig.received) > 0 and (
             rig.last_forces()[RIGHT].sum() - rig.last_forces()[LEFT].sum()) > 5.0, 5.0)
         # A gain change keeps the topic's reference.
         assert _set(rig, 'gains.kp_roll', 20.0).successful
-        assert rig.node._planner.reference == pytest.approx((-0.02, 0.03))
-        assert rig.node._planner.config.kp_roll == 20.0
+        assert rig.node.planner.reference == pytest.approx((-0.02, 0.03))
+        assert rig.node.planner.config.kp_roll == 20.0
     finally:
         rig.close()
 
@@ -172,7 +172,7 @@ def test_bad_messages_are_ignored_without_crash(ros_context):
                                                effort=[SHARE] * 6)
         rig.force.publish(wrong)
         rig.spin(0.5)
-        assert not rig.node._planner.status(0.0).imu_received
+        assert not rig.node.planner.status(0.0).imu_received
         before = len(rig.received)
         for k in range(5):
             rig.force.publish(wrong)
@@ -182,7 +182,7 @@ def test_bad_messages_are_ignored_without_crash(ros_context):
         rig.force.publish(messages.build_leg_forces(5.0, [SHARE] * 6))
         assert wait_for(rig.executor, lambda: any(
             messages.seconds_from_time(m.header.stamp) == 5.0 for m in rig.received), 5.0)
-        assert rig.node._planner.status(0.0).imu_received
+        assert rig.node.planner.status(0.0).imu_received
     finally:
         rig.close()
 
@@ -263,7 +263,7 @@ def test_roll_bias_against_gravity_is_an_error_and_not_levelled(ros_context):
                                   accel=[robot.GRAVITY_M_PER_S2 * v for v in
                                          (0.0, math.sin(math.radians(2.0)),
                                           math.cos(math.radians(2.0)))]))
-        assert rig.node._planner.imu_fault is None
+        assert rig.node.planner.imu_fault is None
         assert rig.last_forces()[RIGHT].sum() - rig.last_forces()[LEFT].sum() > 10.0
     finally:
         rig.close()
