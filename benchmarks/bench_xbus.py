@@ -22,7 +22,8 @@ TOP = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SRC_PATHS = [os.path.join(TOP, 'src', p) for p in ('bitnaza_msgs_py', 'bitnaza_drivers')]
 sys.path[:0] = SRC_PATHS
 
-from bitnaza_drivers.imu import xbus  # noqa: E402
+from bitnaza_drivers.imu import mtdata2  # noqa: E402
+from bitnaza_drivers.imu import xbus_framing as framing  # noqa: E402
 from bitnaza_msgs_py.geometry import rpy_to_quaternion  # noqa: E402
 
 
@@ -31,22 +32,22 @@ def bench_parser(frames: int = 100_000, chunk: int = 4096) -> dict:
     one = []
     for k in range(100):
         q = rpy_to_quaternion(0.001 * k, -0.002 * k, 0.5)
-        payload = xbus.encode_mtdata2(packet_counter=k, sample_time_fine=k * 25, quaternion=q,
-                                      acceleration_m_per_s2=(0.1, 0.2, 9.81),
-                                      rate_of_turn_rad_per_s=(0.01, 0.02, 0.03),
-                                      status_word=3)
-        one.append(xbus.encode_frame(xbus.MID_MTDATA2, payload))
+        payload = mtdata2.encode_mtdata2(packet_counter=k, sample_time_fine=k * 25,
+                                         quaternion=q, acceleration_m_per_s2=(0.1, 0.2, 9.81),
+                                         rate_of_turn_rad_per_s=(0.01, 0.02, 0.03),
+                                         status_word=3)
+        one.append(framing.encode_frame(framing.MID_MTDATA2, payload))
     stream = b''.join(one) * (frames // 100)
     chunks = [stream[i:i + chunk] for i in range(0, len(stream), chunk)]
-    parser = xbus.XbusParser()
+    parser = framing.XbusParser()
     t0 = time.perf_counter()
     count = sum(len(parser.feed(c)) for c in chunks)
     parse_s = time.perf_counter() - t0
-    parser = xbus.XbusParser()
+    parser = framing.XbusParser()
     t0 = time.perf_counter()
     for c in chunks:
         for msg in parser.feed(c):
-            xbus.decode_mtdata2(msg.payload).orientation_enu()
+            mtdata2.decode_mtdata2(msg.payload).orientation_enu()
     decode_s = time.perf_counter() - t0
     return dict(frames=count, frame_bytes=len(one[0]), parse_frames_per_s=count / parse_s,
                 parse_mb_per_s=len(stream) / parse_s / 1e6,

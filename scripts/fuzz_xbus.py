@@ -34,19 +34,21 @@ for _pkg in ('bitnaza_msgs_py', 'bitnaza_drivers'):
     if _path not in sys.path:
         sys.path.insert(0, _path)
 
-from bitnaza_drivers.imu import xbus  # noqa: E402
-from bitnaza_msgs_py.geometry import rpy_to_quaternion  # noqa: E402
+from bitnaza_drivers.imu import mtdata2  # noqa: E402
+from bitnaza_drivers.imu import xbus_framing as framing  # noqa: E402
+from bitnaza_msgs_py.geometry import (quaternion_to_matrix, quaternion_to_rpy,  # noqa: E402
+                                      rpy_to_quaternion)
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,  # noqa: E402
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
 
 GRAVITY = 9.80665
 # request MID -> (reply MID, payload; None echoes the request's payload)
 _DEVICE_REPLIES = {
-    xbus.MID_GOTO_CONFIG: (xbus.MID_GOTO_CONFIG_ACK, b''),
-    xbus.MID_REQ_DID: (xbus.MID_DEVICE_ID, bytes.fromhex('03701234')),
-    xbus.MID_REQ_FW_REV: (xbus.MID_FIRMWARE_REV, bytes((1, 8, 2))),
-    xbus.MID_SET_OUTPUT_CONFIGURATION: (xbus.MID_OUTPUT_CONFIGURATION, None),
-    xbus.MID_GOTO_MEASUREMENT: (xbus.MID_GOTO_MEASUREMENT_ACK, b''),
+    framing.MID_GOTO_CONFIG: (framing.MID_GOTO_CONFIG_ACK, b''),
+    framing.MID_REQ_DID: (framing.MID_DEVICE_ID, bytes.fromhex('03701234')),
+    framing.MID_REQ_FW_REV: (framing.MID_FIRMWARE_REV, bytes((1, 8, 2))),
+    framing.MID_SET_OUTPUT_CONFIGURATION: (framing.MID_OUTPUT_CONFIGURATION, None),
+    framing.MID_GOTO_MEASUREMENT: (framing.MID_GOTO_MEASUREMENT_ACK, b''),
 }
 SPECIALS = (math.nan, math.inf, -math.inf, 1e30, -1e30, 1e6, 3.4e38, 250.0, -8.0, 0.0)
 
@@ -65,7 +67,7 @@ class FuzzPort:
         self.written = 0
         self.device = device
         self.measurement_acks = 0
-        self._parser = xbus.XbusParser()
+        self._parser = framing.XbusParser()
 
     def queue(self, data: bytes) -> None:
         """Queue bytes for the node's next read."""
@@ -88,9 +90,9 @@ class FuzzPort:
         if self.device:
             for msg in self._parser.feed(data):
                 reply = _DEVICE_REPLIES.get(msg.mid)
-                self.measurement_acks += msg.mid == xbus.MID_GOTO_MEASUREMENT
+                self.measurement_acks += msg.mid == framing.MID_GOTO_MEASUREMENT
                 if reply is not None:
-                    self._data += xbus.encode_frame(
+                    self._data += framing.encode_frame(
                         reply[0], msg.payload if reply[1] is None else reply[1])
         return len(data)
 
@@ -114,9 +116,9 @@ class Truth:
 
 
 def _frame(rng: random.Random, i: int, truth: Truth) -> bytes:
-    precision = rng.choice((xbus.FLOAT32, xbus.FP1220, xbus.FP1632, xbus.FLOAT64))
-    frame = rng.choice((xbus.FRAME_ENU, xbus.FRAME_NED, xbus.FRAME_NWU))
-    q = xbus.from_enu(truth.quaternion, frame)
+    precision = rng.choice((mtdata2.FLOAT32, mtdata2.FP1220, mtdata2.FP1632, mtdata2.FLOAT64))
+    frame = rng.choice((mtdata2.FRAME_ENU, mtdata2.FRAME_NED, mtdata2.FRAME_NWU))
+    q = mtdata2.from_enu(truth.quaternion, frame)
     kind = rng.random()
     args: Dict[str, object] = dict(packet_counter=i & 0xFFFF, sample_time_fine=i * 250,
                                    precision=precision, frame=frame,
@@ -125,25 +127,25 @@ def _frame(rng: random.Random, i: int, truth: Truth) -> bytes:
     if kind < 0.8:
         args['quaternion'] = q
     elif kind < 0.9:
-        args['rotation_matrix'] = xbus.quaternion_to_matrix(q)
+        args['rotation_matrix'] = quaternion_to_matrix(q)
     else:
-        args['euler_deg'] = xbus.quaternion_to_euler_deg(q)
+        args['euler_deg'] = quaternion_to_rpy(*q, degrees=True)
     if rng.random() < 0.1:
         args['free_acceleration_m_per_s2'] = (0.1, -0.1, 0.2)
         args['magnetic_field'] = (0.3, 0.1, -0.9)
         args['temperature_c'] = 31.5
     if rng.random() < 0.03:
         args['extra_items'] = [(0x5042, bytes(rng.randrange(256) for _ in range(24)))]
-    return xbus.encode_frame(xbus.MID_MTDATA2, xbus.encode_mtdata2(**args))
+    return framing.encode_frame(framing.MID_MTDATA2, mtdata2.encode_mtdata2(**args))
 
 
 def _fix_checksum(frame: bytearray) -> bytearray:
-    frame[-1] = xbus.checksum(bytes(frame[1:-1]))
+    frame[-1] = framing.checksum(bytes(frame[1:-1]))
     return frame
 
 
 def _payload_start(frame: bytes) -> int:
-    return 6 if len(frame) > 3 and frame[3] == xbus.EXTENDED_LENGTH else 4
+    return 6 if len(frame) > 3 and frame[3] == framing.EXTENDED_LENGTH else 4
 
 
 def _mutate(rng: random.Random, frame: bytes, previous: bytes) -> bytes:
@@ -173,7 +175,7 @@ def _mutate(rng: random.Random, frame: bytes, previous: bytes) -> bytes:
         _fix_checksum(f)
     elif choice == 8:                                 # corrupted item header, valid checksum
         payload = bytes(f[_payload_start(f):-1])
-        items = list(xbus.iter_items(payload))
+        items = list(mtdata2.iter_items(payload))
         k = rng.randrange(len(items))
         out = bytearray()
         for j, (xdi, data) in enumerate(items):
@@ -186,39 +188,40 @@ def _mutate(rng: random.Random, frame: bytes, previous: bytes) -> bytes:
                 else:
                     data = data[:rng.randrange(len(data) + 1)]
             out += struct.pack('>HB', xdi, len(data)) + data
-        f = bytearray(xbus.encode_frame(xbus.MID_MTDATA2, bytes(out)))
+        f = bytearray(framing.encode_frame(framing.MID_MTDATA2, bytes(out)))
     elif choice == 9:                                 # a special value, valid checksum
         payload = bytes(f[_payload_start(f):-1])
         out = bytearray()
-        for xdi, data in xbus.iter_items(payload):
-            kind = xdi & xbus.XDI_TYPE_MASK
-            if kind in (xbus.XDI_ACCELERATION, xbus.XDI_RATE_OF_TURN, xbus.XDI_QUATERNION,
-                        xbus.XDI_ROTATION_MATRIX, xbus.XDI_EULER_ANGLES) and rng.random() < 0.5:
-                precision = xdi & xbus.XDI_PRECISION_MASK
-                width = xbus.PRECISION_BYTES[precision]
+        for xdi, data in mtdata2.iter_items(payload):
+            kind = xdi & mtdata2.XDI_TYPE_MASK
+            if kind in (mtdata2.XDI_ACCELERATION, mtdata2.XDI_RATE_OF_TURN,
+                        mtdata2.XDI_QUATERNION, mtdata2.XDI_ROTATION_MATRIX,
+                        mtdata2.XDI_EULER_ANGLES) and rng.random() < 0.5:
+                precision = xdi & mtdata2.XDI_PRECISION_MASK
+                width = mtdata2.PRECISION_BYTES[precision]
                 count = len(data) // width
-                values = list(xbus.decode_reals(data, precision, count))
+                values = list(mtdata2.decode_reals(data, precision, count))
                 values[rng.randrange(count)] = rng.choice(SPECIALS)
-                if precision in (xbus.FLOAT32, xbus.FLOAT64):
-                    fmt = '>%d%s' % (count, 'f' if precision == xbus.FLOAT32 else 'd')
+                if precision in (mtdata2.FLOAT32, mtdata2.FLOAT64):
+                    fmt = '>%d%s' % (count, 'f' if precision == mtdata2.FLOAT32 else 'd')
                     try:
                         data = struct.pack(fmt, *values)
                     except (OverflowError, struct.error):
                         pass
                 else:
                     try:
-                        data = xbus.encode_reals(values, precision)
-                    except xbus.PayloadError:
+                        data = mtdata2.encode_reals(values, precision)
+                    except framing.PayloadError:
                         pass
             out += struct.pack('>HB', xdi, len(data)) + data
-        f = bytearray(xbus.encode_frame(xbus.MID_MTDATA2, bytes(out)))
+        f = bytearray(framing.encode_frame(framing.MID_MTDATA2, bytes(out)))
     elif choice == 10:                                # random MID, random payload
         payload = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 80)))
-        f = bytearray(xbus.encode_frame(rng.randrange(256), payload))
+        f = bytearray(framing.encode_frame(rng.randrange(256), payload))
     elif choice == 11:                                # garbage, maybe with FA FF inside
         garbage = bytearray(rng.randrange(256) for _ in range(rng.randrange(1, 60)))
         if rng.random() < 0.5:
-            garbage[rng.randrange(len(garbage))] = xbus.PREAMBLE
+            garbage[rng.randrange(len(garbage))] = framing.PREAMBLE
         f = garbage + f
     elif choice == 12:                                # inserted or deleted bytes
         pos = rng.randrange(n)
@@ -235,7 +238,7 @@ def _mutate(rng: random.Random, frame: bytes, previous: bytes) -> bytes:
         f = f + _fix_checksum(g)
     else:                                             # extended-length frame, random payload
         payload = bytes(rng.randrange(256) for _ in range(rng.randrange(255, 600)))
-        f = bytearray(xbus.encode_frame(rng.choice((xbus.MID_MTDATA2, 0x91)), payload))
+        f = bytearray(framing.encode_frame(rng.choice((framing.MID_MTDATA2, 0x91)), payload))
         if rng.random() < 0.5:
             f[4] = rng.randrange(256)
     return bytes(f)

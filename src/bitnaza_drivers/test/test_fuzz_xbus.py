@@ -5,7 +5,7 @@ import os
 import pytest
 
 from bitnaza_drivers.imu import mti300_plausibility
-from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu import xbus_framing as framing
 
 pytestmark = pytest.mark.ros
 
@@ -45,7 +45,7 @@ def test_the_fuzz_finds_implausible_values_without_the_checks(fuzz, ros_context,
     def accept_everything(self, packet, time_s):
         try:
             q = packet.orientation_enu()
-        except xbus.PayloadError:
+        except framing.PayloadError:
             q = None
         values = mti300_plausibility.ImuValues(
             q if packet.orientation_valid else None, packet.rate_of_turn_rad_per_s,

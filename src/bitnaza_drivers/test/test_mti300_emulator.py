@@ -8,7 +8,9 @@ import time
 import pytest
 import serial
 
-from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu import mtdata2
+from bitnaza_drivers.imu import xbus_framing as framing
+from bitnaza_drivers.imu import xbus_handshake as handshake
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 
@@ -18,7 +20,7 @@ class Link:
 
     def __init__(self, path):
         self.port = serial.Serial(path, 115200, timeout=0.05)
-        self.parser = xbus.XbusParser()
+        self.parser = framing.XbusParser()
         self.queue = []
 
     def read_until(self, mid, timeout_s=3.0):
@@ -35,7 +37,7 @@ class Link:
         raise AssertionError(f'no 0x{mid:02X} in {[hex(m.mid) for m in seen]}')
 
     def request(self, mid, payload=b'', reply=None):
-        self.port.write(xbus.encode_frame(mid, payload))
+        self.port.write(framing.encode_frame(mid, payload))
         return self.read_until(mid + 1 if reply is None else reply)[0]
 
 
@@ -49,29 +51,30 @@ def emulator():
 
 def test_streams_at_power_up_then_answers_configuration(emulator):
     link = Link(emulator.link_path)
-    msg, _ = link.read_until(xbus.MID_MTDATA2)
-    packet = xbus.decode_mtdata2(msg.payload)
+    msg, _ = link.read_until(framing.MID_MTDATA2)
+    packet = mtdata2.decode_mtdata2(msg.payload)
     rpy = quaternion_to_rpy(*packet.orientation_enu())
     assert rpy == pytest.approx((0.2, 0.1, -1.0), abs=1e-5)
     assert packet.orientation_valid and packet.sample_time_fine is not None
-    assert link.request(xbus.MID_GOTO_CONFIG).payload == b''
+    assert link.request(framing.MID_GOTO_CONFIG).payload == b''
     assert not emulator.measuring
-    did = xbus.decode_device_id(link.request(xbus.MID_REQ_DID).payload)
+    did = handshake.decode_device_id(link.request(framing.MID_REQ_DID).payload)
     assert did >> 16 == 0x0370
-    assert link.request(xbus.MID_REQ_FW_REV).payload == bytes((1, 8, 2))
-    config = xbus.driver_output_configuration(40, xbus.FLOAT64, xbus.FRAME_NED)
-    echo = link.request(xbus.MID_SET_OUTPUT_CONFIGURATION,
-                        xbus.encode_output_configuration(config))
-    assert xbus.decode_output_configuration(echo.payload) == config
-    error = link.request(0x77, reply=xbus.MID_ERROR)
+    assert link.request(framing.MID_REQ_FW_REV).payload == bytes((1, 8, 2))
+    config = mtdata2.driver_output_configuration(40, mtdata2.FLOAT64, mtdata2.FRAME_NED)
+    echo = link.request(framing.MID_SET_OUTPUT_CONFIGURATION,
+                        mtdata2.encode_output_configuration(config))
+    assert mtdata2.decode_output_configuration(echo.payload) == config
+    error = link.request(0x77, reply=framing.MID_ERROR)
     assert error.payload == b'\x04'
-    bad = link.request(xbus.MID_SET_OUTPUT_CONFIGURATION,
-                       xbus.encode_output_configuration([(0x2010, 30)]), reply=xbus.MID_ERROR)
+    bad = link.request(framing.MID_SET_OUTPUT_CONFIGURATION,
+                       mtdata2.encode_output_configuration([(0x2010, 30)]),
+                       reply=framing.MID_ERROR)
     assert bad.payload == b'\x35'
-    link.request(xbus.MID_GOTO_MEASUREMENT)
-    msgs = [link.read_until(xbus.MID_MTDATA2)[0] for _ in range(6)]
-    packets = [xbus.decode_mtdata2(m.payload) for m in msgs]
-    assert packets[-1].orientation_frame == xbus.FRAME_NED
+    link.request(framing.MID_GOTO_MEASUREMENT)
+    msgs = [link.read_until(framing.MID_MTDATA2)[0] for _ in range(6)]
+    packets = [mtdata2.decode_mtdata2(m.payload) for m in msgs]
+    assert packets[-1].orientation_frame == mtdata2.FRAME_NED
     assert quaternion_to_rpy(*packets[-1].orientation_enu()) == pytest.approx(
         (0.2, 0.1, -1.0), abs=1e-9)
     ticks = [p.sample_time_fine for p in packets]
@@ -83,14 +86,14 @@ def test_streams_at_power_up_then_answers_configuration(emulator):
 
 def test_config_messages_refused_while_measuring(emulator):
     link = Link(emulator.link_path)
-    error = link.request(xbus.MID_REQ_FW_REV, reply=xbus.MID_ERROR)
+    error = link.request(framing.MID_REQ_FW_REV, reply=framing.MID_ERROR)
     assert error.payload == b'\x04'
     link.port.close()
 
 
 def test_unplug_replug_keeps_the_symlink_path(emulator):
     link = Link(emulator.link_path)
-    link.read_until(xbus.MID_MTDATA2)
+    link.read_until(framing.MID_MTDATA2)
     old_target = os.readlink(emulator.link_path)
     emulator.unplug()
     assert not os.path.lexists(emulator.link_path)
@@ -101,18 +104,18 @@ def test_unplug_replug_keeps_the_symlink_path(emulator):
     emulator.replug()
     assert os.path.islink(emulator.link_path)
     link = Link(emulator.link_path)
-    msg, seen = link.read_until(xbus.MID_MTDATA2)
+    msg, seen = link.read_until(framing.MID_MTDATA2)
     assert os.readlink(emulator.link_path) != old_target or seen
     link.port.close()
 
 
 def test_faults_reach_the_wire(emulator):
     link = Link(emulator.link_path)
-    link.read_until(xbus.MID_MTDATA2)
+    link.read_until(framing.MID_MTDATA2)
     emulator.corrupt_checksums(2)
     emulator.skip_packets(5)
     emulator.inject_garbage(50)
-    counters = [xbus.decode_mtdata2(link.read_until(xbus.MID_MTDATA2)[0].payload)
+    counters = [mtdata2.decode_mtdata2(link.read_until(framing.MID_MTDATA2)[0].payload)
                 .packet_counter for _ in range(8)]
     assert link.parser.checksum_failures >= 2
     assert link.parser.resyncs >= 50
@@ -128,7 +131,7 @@ def test_source_callable_and_tuple_form():
         return (0.0, 0.3, 0.0, (0.0, 0.0, 0.1), (0.0, 0.0, 9.81), 0x3)
     with Mti300Emulator(source=source) as emu:
         link = Link(emu.link_path)
-        packet = xbus.decode_mtdata2(link.read_until(xbus.MID_MTDATA2)[0].payload)
+        packet = mtdata2.decode_mtdata2(link.read_until(framing.MID_MTDATA2)[0].payload)
         assert quaternion_to_rpy(*packet.orientation_enu())[1] == pytest.approx(0.3, abs=1e-6)
         assert packet.rate_of_turn_rad_per_s == pytest.approx((0.0, 0.0, 0.1))
         link.port.close()
@@ -144,7 +147,7 @@ def test_standalone_process_prints_the_path(tmp_path):
     try:
         assert proc.stdout.readline().strip() == link
         port = Link(link)
-        packet = xbus.decode_mtdata2(port.read_until(xbus.MID_MTDATA2)[0].payload)
+        packet = mtdata2.decode_mtdata2(port.read_until(framing.MID_MTDATA2)[0].payload)
         assert quaternion_to_rpy(*packet.orientation_enu())[0] == pytest.approx(
             0.17453, abs=1e-4)
         port.port.close()
@@ -164,7 +167,7 @@ def test_standalone_process_ends_cleanly_on_signals(tmp_path, signum):
         assert proc.stdout.readline().strip() == link
         assert os.path.islink(link)
         port = Link(link)
-        port.read_until(xbus.MID_MTDATA2)          # it streams: the pty is live
+        port.read_until(framing.MID_MTDATA2)          # it streams: the pty is live
         proc.send_signal(signum)
         code = proc.wait(timeout=10)
         _, err = proc.communicate(timeout=5)

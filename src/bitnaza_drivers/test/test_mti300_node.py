@@ -14,7 +14,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 import yaml
 
-from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu import mtdata2
+from bitnaza_drivers.imu import xbus_framing as framing
 from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
@@ -171,8 +172,8 @@ def test_garbage_corrupt_checksums_and_gaps_are_counted(rig_factory):
     assert parse_imu(rig.imu[-1][1]).pitch_rad == pytest.approx(0.25, abs=1e-5)
 
 
-@pytest.mark.parametrize('precision, frame', [(xbus.FP1632, xbus.FRAME_NED),
-                                              (xbus.FP1220, xbus.FRAME_NWU)])
+@pytest.mark.parametrize('precision, frame', [(mtdata2.FP1632, mtdata2.FRAME_NED),
+                                              (mtdata2.FP1220, mtdata2.FRAME_NWU)])
 def test_other_precisions_and_frames_from_the_device(rig_factory, precision, frame):
     # The emulator ignores the requested format (as a misconfigured device would).
     rig = rig_factory(Mti300Emulator(state=ImuState(roll_rad=-0.4, pitch_rad=0.15,
@@ -281,7 +282,7 @@ def test_out_of_range_acceleration_is_never_published_and_named(rig_factory):
     rig = rig_factory(rate_hz=50)
     assert rig.wait(lambda: len(rig.imu) >= 3)
     rig.emulator.set_state(acceleration_m_per_s2=(0.0, 0.0, 1e6))   # issue 7 item 8
-    assert rig.wait(lambda: rig.node._plausibility.counters['acceleration_range'] >= 10, 5.0)
+    assert rig.wait(lambda: rig.node.plausibility_counters['acceleration_range'] >= 10, 5.0)
     assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.ERROR
                     and 'acceleration_range' in rig.last_status().message, 5.0), \
         rig.last_status()
@@ -307,22 +308,22 @@ def test_single_spike_is_rejected_and_a_real_step_passes(rig_factory):
     rig = rig_factory(Mti300Emulator(source=source), rate_hz=50)
     assert rig.wait(lambda: len(rig.imu) >= 5)
     plan['spike_at'] = plan['n'] + 3
-    assert rig.wait(lambda: rig.node._plausibility.counters['spike'] >= 1, 5.0)
+    assert rig.wait(lambda: rig.node.plausibility_counters['spike'] >= 1, 5.0)
     rig.spin_for(0.3)
     assert all(m.linear_acceleration.z < 10.0 for _, m in rig.imu), 'the spike was published'
     plan['az'] = 30.0                                       # a real, sustained step
     assert rig.wait(lambda: rig.imu[-1][1].linear_acceleration.z == pytest.approx(30.0), 5.0)
-    assert rig.node._plausibility.counters['confirmed_steps'] >= 2      # start + the step
-    assert rig.node._plausibility.counters['spike'] >= 2               # held one sample
+    assert rig.node.plausibility_counters['confirmed_steps'] >= 2      # start + the step
+    assert rig.node.plausibility_counters['spike'] >= 2               # held one sample
     _published_ok(rig)
 
 
 def test_packets_without_a_valid_field_are_not_published(rig_factory):
     # A device streaming only counters, time and status (like a GNSS-only packet).
-    config = [(xbus.XDI_PACKET_COUNTER, 20), (xbus.XDI_SAMPLE_TIME_FINE, 20),
-              (xbus.XDI_STATUS_WORD, 20)]
+    config = [(mtdata2.XDI_PACKET_COUNTER, 20), (mtdata2.XDI_SAMPLE_TIME_FINE, 20),
+              (mtdata2.XDI_STATUS_WORD, 20)]
     rig = rig_factory(Mti300Emulator(configuration=config), configure_device=False)
-    assert rig.wait(lambda: rig.node._plausibility.counters['no_valid_field'] >= 5, 5.0)
+    assert rig.wait(lambda: rig.node.plausibility_counters['no_valid_field'] >= 5, 5.0)
     assert rig.wait(lambda: rig.diag and rig.last_values().get('session') == 'measuring', 5.0)
     assert rig.imu == []
     assert rig.node.counters['imu_published'] == 0
@@ -434,7 +435,7 @@ class _RefusingEmulator(Mti300Emulator):
     """A device that answers SetOutputConfiguration with error 0x28 (device error)."""
 
     def _set_output(self, payload):
-        self._reply(xbus.MID_ERROR, b'\x28')
+        self._reply(framing.MID_ERROR, b'\x28')
 
 
 def test_device_fault_at_start_up_is_an_error_but_a_silent_port_is_not(rig_factory):
@@ -451,9 +452,9 @@ def test_a_flowing_stream_that_turns_empty_is_an_error(rig_factory):
     rig = rig_factory(rate_hz=50, read_timeout_s=0.3)
     assert rig.wait(lambda: len(rig.imu) >= 3)
     assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.OK, 5.0)
-    with rig.emulator._lock:        # the device now sends packets without a valid field
-        rig.emulator.configuration = [(xbus.XDI_PACKET_COUNTER, 50),
-                                      (xbus.XDI_STATUS_WORD, 50)]
+    # The device now sends packets without a valid field (one attribute rebinding: atomic).
+    rig.emulator.configuration = [(mtdata2.XDI_PACKET_COUNTER, 50),
+                                  (mtdata2.XDI_STATUS_WORD, 50)]
     assert rig.wait(lambda: rig.last_status().level == DiagnosticStatus.ERROR
                     and 'no plausible IMU sample' in rig.last_status().message, 5.0), \
         rig.last_status()

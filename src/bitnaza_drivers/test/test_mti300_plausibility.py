@@ -4,7 +4,8 @@ import random
 
 import pytest
 
-from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu import mtdata2
+from bitnaza_drivers.imu import xbus_framing as framing
 from bitnaza_drivers.imu.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
 from bitnaza_msgs_py.geometry import rpy_to_quaternion
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
@@ -21,7 +22,7 @@ def packet(i, roll=0.0, rates=(0.0, 0.0, 0.0), accel=(0.0, 0.0, G), **fields):
                 rate_of_turn_rad_per_s=rates, status_word=0x3)
     args.update(fields)
     args = {k: v for k, v in args.items() if v is not None}
-    return xbus.decode_mtdata2(xbus.encode_mtdata2(**args))
+    return mtdata2.decode_mtdata2(mtdata2.encode_mtdata2(**args))
 
 
 class Stream:
@@ -203,16 +204,17 @@ def test_random_frame_corruption_never_yields_an_implausible_sample():
         roll = 0.3 * math.sin(i * 0.01)
         accel = (0.2 * math.sin(i * 0.03), 0.0, G)
         rates = (0.03 * math.cos(i * 0.01), 0.0, 0.0)
-        payload = bytearray(xbus.encode_mtdata2(
+        payload = bytearray(mtdata2.encode_mtdata2(
             packet_counter=i & 0xFFFF, quaternion=rpy_to_quaternion(roll, 0.0, 0.0),
             acceleration_m_per_s2=accel, rate_of_turn_rad_per_s=rates, status_word=0x3,
-            precision=rng.choice((xbus.FLOAT32, xbus.FP1220, xbus.FP1632, xbus.FLOAT64))))
+            precision=rng.choice((mtdata2.FLOAT32, mtdata2.FP1220, mtdata2.FP1632,
+                                  mtdata2.FLOAT64))))
         if rng.random() < 0.5:
             for _ in range(rng.randint(1, 3)):
                 payload[rng.randrange(len(payload))] = rng.randrange(256)
         try:
-            p = xbus.decode_mtdata2(bytes(payload))
-        except xbus.PayloadError:
+            p = mtdata2.decode_mtdata2(bytes(payload))
+        except framing.PayloadError:
             continue
         verdict = check.check(p, i * 0.0025)
         if not verdict.accepted:

@@ -5,9 +5,11 @@ import struct
 from hypothesis import given, HealthCheck, settings, strategies as st
 import pytest
 
-from bitnaza_drivers.imu import xbus
-from bitnaza_drivers.imu.xbus import (decode_frame, decode_mtdata2, decode_reals, encode_frame,
-                                      encode_mtdata2, encode_reals, XbusParser)
+from bitnaza_drivers.imu import mtdata2
+from bitnaza_drivers.imu import xbus_framing as framing
+from bitnaza_drivers.imu import xbus_handshake as handshake
+from bitnaza_drivers.imu.mtdata2 import decode_mtdata2, decode_reals, encode_mtdata2, encode_reals
+from bitnaza_drivers.imu.xbus_framing import decode_frame, encode_frame, XbusParser
 from bitnaza_msgs_py.geometry import quaternion_to_rpy, rpy_to_quaternion
 
 GOTO_CONFIG = bytes.fromhex('FA FF 30 00 D1')
@@ -23,39 +25,39 @@ def _sample_stream():
     data = encode_mtdata2(packet_counter=7, sample_time_fine=123456, quaternion=q,
                           acceleration_m_per_s2=(0.1, 0.2, 9.81),
                           rate_of_turn_rad_per_s=(0.01, -0.02, 0.03), status_word=3)
-    return [GOTO_CONFIG, MTDATA2_SMALL, encode_frame(xbus.MID_MTDATA2, data), EXTENDED,
+    return [GOTO_CONFIG, MTDATA2_SMALL, encode_frame(framing.MID_MTDATA2, data), EXTENDED,
             GOTO_MEASUREMENT]
 
 
 # -- golden vectors ---------------------------------------------------------------------
 def test_golden_command_frames():
-    assert encode_frame(xbus.MID_GOTO_CONFIG) == GOTO_CONFIG
-    assert encode_frame(xbus.MID_GOTO_MEASUREMENT) == GOTO_MEASUREMENT
+    assert encode_frame(framing.MID_GOTO_CONFIG) == GOTO_CONFIG
+    assert encode_frame(framing.MID_GOTO_MEASUREMENT) == GOTO_MEASUREMENT
     assert decode_frame(GOTO_CONFIG).mid == 0x30
 
 
 def test_golden_mtdata2_frame():
     payload = encode_mtdata2(packet_counter=0x0102, status_word=3)
-    assert encode_frame(xbus.MID_MTDATA2, payload) == MTDATA2_SMALL
+    assert encode_frame(framing.MID_MTDATA2, payload) == MTDATA2_SMALL
     packet = decode_mtdata2(decode_frame(MTDATA2_SMALL).payload)
     assert packet.packet_counter == 0x0102
     assert packet.status_word == 3 and packet.orientation_valid
 
 
 def test_extended_length_frame():
-    assert encode_frame(xbus.MID_EMTS, bytes(255)) == EXTENDED
+    assert encode_frame(framing.MID_EMTS, bytes(255)) == EXTENDED
     msg = decode_frame(EXTENDED)
     assert (msg.mid, len(msg.payload), msg.size) == (0x91, 255, 255 + 7)
     assert len(encode_frame(0x36, bytes(254))) == 254 + 5       # last standard length
     assert encode_frame(0x36, bytes(2048))[3:6] == bytes.fromhex('FF 08 00')
-    with pytest.raises(xbus.FrameError):
+    with pytest.raises(framing.FrameError):
         encode_frame(0x36, bytes(2049))
 
 
 def test_oversized_extended_length_is_corrupt():
     body = bytes.fromhex('FF 36 FF 08 01') + bytes(2049)
-    frame = b'\xfa' + body + bytes([xbus.checksum(body)])
-    with pytest.raises(xbus.FrameError):
+    frame = b'\xfa' + body + bytes([framing.checksum(body)])
+    with pytest.raises(framing.FrameError):
         decode_frame(frame)
     parser = XbusParser()
     got = parser.feed(frame + GOTO_CONFIG)
@@ -64,19 +66,19 @@ def test_oversized_extended_length_is_corrupt():
 
 
 def test_bad_checksum_raises_typed():
-    with pytest.raises(xbus.ChecksumError):
+    with pytest.raises(framing.ChecksumError):
         decode_frame(GOTO_CONFIG[:-1] + b'\xd2')
-    with pytest.raises(xbus.XbusError):
+    with pytest.raises(framing.XbusError):
         decode_frame(b'\xfa\xfe\x30\x00\xd2')
 
 
 @pytest.mark.parametrize('precision, value, wire', [
-    (xbus.FLOAT32, 1.0, '3F 80 00 00'),
-    (xbus.FP1220, 1.0, '00 10 00 00'),
-    (xbus.FP1220, -1.0, 'FF F0 00 00'),
-    (xbus.FP1632, -0.5, '80 00 00 00 FF FF'),
-    (xbus.FP1632, 1.5, '80 00 00 00 00 01'),
-    (xbus.FLOAT64, 1.0, '3F F0 00 00 00 00 00 00'),
+    (mtdata2.FLOAT32, 1.0, '3F 80 00 00'),
+    (mtdata2.FP1220, 1.0, '00 10 00 00'),
+    (mtdata2.FP1220, -1.0, 'FF F0 00 00'),
+    (mtdata2.FP1632, -0.5, '80 00 00 00 FF FF'),
+    (mtdata2.FP1632, 1.5, '80 00 00 00 00 01'),
+    (mtdata2.FLOAT64, 1.0, '3F F0 00 00 00 00 00 00'),
 ])
 def test_number_formats(precision, value, wire):
     assert encode_reals([value], precision) == bytes.fromhex(wire)
@@ -84,12 +86,13 @@ def test_number_formats(precision, value, wire):
 
 
 @pytest.mark.parametrize('precision, tolerance', [
-    (xbus.FLOAT32, 1e-6), (xbus.FP1220, 2e-6), (xbus.FP1632, 1e-9), (xbus.FLOAT64, 1e-12)])
-@pytest.mark.parametrize('frame', [xbus.FRAME_ENU, xbus.FRAME_NED, xbus.FRAME_NWU])
+    (mtdata2.FLOAT32, 1e-6), (mtdata2.FP1220, 2e-6), (mtdata2.FP1632, 1e-9),
+    (mtdata2.FLOAT64, 1e-12)])
+@pytest.mark.parametrize('frame', [mtdata2.FRAME_ENU, mtdata2.FRAME_NED, mtdata2.FRAME_NWU])
 def test_each_precision_and_frame_gives_enu(precision, tolerance, frame):
     rpy = (0.2, -0.3, 1.1)
     q_enu = rpy_to_quaternion(*rpy)
-    payload = encode_mtdata2(quaternion=xbus.from_enu(q_enu, frame),
+    payload = encode_mtdata2(quaternion=mtdata2.from_enu(q_enu, frame),
                              acceleration_m_per_s2=(0.5, -0.25, 9.8),
                              rate_of_turn_rad_per_s=(0.125, 0.0, -0.5),
                              precision=precision, frame=frame)
@@ -104,20 +107,20 @@ def test_each_precision_and_frame_gives_enu(precision, tolerance, frame):
 def test_ned_level_heading_north_is_yaw_90_in_enu():
     # Level, x towards north: in NED that is roll 180 deg (sensor z up = -D).
     packet = decode_mtdata2(encode_mtdata2(quaternion=(0.0, 1.0, 0.0, 0.0),
-                                           frame=xbus.FRAME_NED))
+                                           frame=mtdata2.FRAME_NED))
     assert quaternion_to_rpy(*packet.orientation_enu()) == pytest.approx(
         (0.0, 0.0, math.pi / 2), abs=1e-6)
     # Same pose in NWU: sensor x = N = x_nwu, z up: identity.
     packet = decode_mtdata2(encode_mtdata2(quaternion=(1.0, 0.0, 0.0, 0.0),
-                                           frame=xbus.FRAME_NWU))
+                                           frame=mtdata2.FRAME_NWU))
     assert quaternion_to_rpy(*packet.orientation_enu()) == pytest.approx(
         (0.0, 0.0, math.pi / 2), abs=1e-6)
 
 
 def test_rotation_matrix_is_column_major():
     # Rz(90 deg): rows (0 -1 0), (1 0 0), (0 0 1); column-major wire order 0 1 0 -1 0 0 0 0 1.
-    wire = encode_reals([0, 1, 0, -1, 0, 0, 0, 0, 1], xbus.FLOAT32)
-    payload = xbus.encode_item(xbus.XDI_ROTATION_MATRIX, wire)
+    wire = encode_reals([0, 1, 0, -1, 0, 0, 0, 0, 1], mtdata2.FLOAT32)
+    payload = mtdata2.encode_item(mtdata2.XDI_ROTATION_MATRIX, wire)
     packet = decode_mtdata2(payload)
     assert packet.rotation_matrix == ((0, -1, 0), (1, 0, 0), (0, 0, 1))
     assert quaternion_to_rpy(*packet.orientation_enu()) == pytest.approx(
@@ -132,9 +135,9 @@ def test_euler_angles_in_degrees():
 
 
 def test_unknown_items_skipped_by_size():
-    payload = (xbus.encode_item(0x7777, b'\x01\x02\x03\x04\x05')
+    payload = (mtdata2.encode_item(0x7777, b'\x01\x02\x03\x04\x05')
                + encode_mtdata2(packet_counter=9, status_word=1)
-               + xbus.encode_item(0x0000, b''))
+               + mtdata2.encode_item(0x0000, b''))
     packet = decode_mtdata2(payload)
     assert packet.packet_counter == 9
     assert packet.status_word == 1 and not packet.orientation_valid
@@ -142,13 +145,13 @@ def test_unknown_items_skipped_by_size():
 
 
 def test_malformed_items_raise_payload_error():
-    with pytest.raises(xbus.PayloadError):
+    with pytest.raises(framing.PayloadError):
         decode_mtdata2(bytes.fromhex('10 20 05 00 01'))          # runs past the end
-    with pytest.raises(xbus.PayloadError):
+    with pytest.raises(framing.PayloadError):
         decode_mtdata2(bytes.fromhex('20 10 03 00 00 00'))       # 3 bytes of quaternion
-    with pytest.raises(xbus.PayloadError):
+    with pytest.raises(framing.PayloadError):
         decode_mtdata2(bytes.fromhex('10 20 02 00 01 E0'))       # trailing byte
-    with pytest.raises(xbus.PayloadError):
+    with pytest.raises(framing.PayloadError):
         decode_mtdata2(encode_mtdata2(quaternion=(0, 0, 0, 0))).orientation_enu()
 
 
@@ -243,10 +246,10 @@ def test_random_mutations_never_raise_and_later_frames_survive(mutations, chunk)
         got += parser.feed(bytes(stream[i:i + chunk]))
     assert [m.mid for m in got[-2:]] == [0x30, 0x10]
     for msg in got:
-        if msg.mid == xbus.MID_MTDATA2:
+        if msg.mid == framing.MID_MTDATA2:
             try:
                 decode_mtdata2(msg.payload).orientation_enu()
-            except xbus.XbusError:
+            except framing.XbusError:
                 pass
 
 
@@ -262,9 +265,9 @@ def test_encode_decode_round_trip(mid, payload):
 
 @settings(max_examples=1000, deadline=None)
 @given(st.floats(-30000.0, 30000.0, allow_nan=False),
-       st.sampled_from([xbus.FP1220, xbus.FP1632, xbus.FLOAT64]))
+       st.sampled_from([mtdata2.FP1220, mtdata2.FP1632, mtdata2.FLOAT64]))
 def test_fixed_point_round_trip(value, precision):
-    if precision == xbus.FP1220:
+    if precision == mtdata2.FP1220:
         value = max(-2000.0, min(2000.0, value))
         tolerance = 2.0 ** -20
     else:
@@ -274,10 +277,10 @@ def test_fixed_point_round_trip(value, precision):
 
 
 def test_out_of_range_fixed_point_raises():
-    with pytest.raises(xbus.PayloadError):
-        encode_reals([4096.0], xbus.FP1220)
-    with pytest.raises(xbus.PayloadError):
-        encode_reals([math.nan], xbus.FP1632)
+    with pytest.raises(framing.PayloadError):
+        encode_reals([4096.0], mtdata2.FP1220)
+    with pytest.raises(framing.PayloadError):
+        encode_reals([math.nan], mtdata2.FP1632)
 
 
 def test_nan_in_float_payload_does_not_crash():
@@ -285,42 +288,42 @@ def test_nan_in_float_payload_does_not_crash():
         math.nan, math.inf, 0.0))
     packet = decode_mtdata2(payload)
     assert math.isnan(packet.acceleration_m_per_s2[0])
-    with pytest.raises(xbus.PayloadError):
+    with pytest.raises(framing.PayloadError):
         packet.orientation_enu()
 
 
 # -- configuration messages ---------------------------------------------------------------
 def test_output_configuration_round_trip_and_rates():
-    config = xbus.driver_output_configuration(20, xbus.FP1632, xbus.FRAME_NED)
-    payload = xbus.encode_output_configuration(config)
+    config = mtdata2.driver_output_configuration(20, mtdata2.FP1632, mtdata2.FRAME_NED)
+    payload = mtdata2.encode_output_configuration(config)
     assert payload[:4] == struct.pack('>HH', 0x1060, 20)
-    assert xbus.decode_output_configuration(payload) == config
+    assert mtdata2.decode_output_configuration(payload) == config
     assert (0x2016, 20) in config
-    assert xbus.rate_error(20) is None and xbus.rate_error(400) is None
-    assert 'divisor' in xbus.rate_error(30)
+    assert mtdata2.rate_error(20) is None and mtdata2.rate_error(400) is None
+    assert 'divisor' in mtdata2.rate_error(30)
     with pytest.raises(ValueError):
-        xbus.driver_output_configuration(0)
+        mtdata2.driver_output_configuration(0)
 
 
 def test_frame_size_and_link_load():
-    config = xbus.driver_output_configuration(20)
-    payload = xbus.encode_mtdata2(packet_counter=1, sample_time_fine=2, quaternion=(1, 0, 0, 0),
-                                  acceleration_m_per_s2=(0, 0, 0),
-                                  rate_of_turn_rad_per_s=(0, 0, 0), status_word=3)
-    assert xbus.mtdata2_frame_bytes(config) == len(encode_frame(0x36, payload)) == 73
-    assert xbus.link_load(config, 115200) == pytest.approx(20 * 73 * 10 / 115200)
-    assert xbus.link_load(xbus.driver_output_configuration(400), 115200) > 1.0
+    config = mtdata2.driver_output_configuration(20)
+    payload = mtdata2.encode_mtdata2(packet_counter=1, sample_time_fine=2,
+                                     quaternion=(1, 0, 0, 0), acceleration_m_per_s2=(0, 0, 0),
+                                     rate_of_turn_rad_per_s=(0, 0, 0), status_word=3)
+    assert mtdata2.mtdata2_frame_bytes(config) == len(encode_frame(0x36, payload)) == 73
+    assert mtdata2.link_load(config, 115200) == pytest.approx(20 * 73 * 10 / 115200)
+    assert mtdata2.link_load(mtdata2.driver_output_configuration(400), 115200) > 1.0
 
 
 def test_device_error_names():
-    err = xbus.DeviceError(0x04)
+    err = framing.DeviceError(0x04)
     assert err.name == 'invalid message' and '0x04' in str(err)
-    assert xbus.error_name(0x29).startswith('data overflow')
-    assert 'unknown' in xbus.error_name(0x99)
+    assert framing.error_name(0x29).startswith('data overflow')
+    assert 'unknown' in framing.error_name(0x99)
 
 
 def test_firmware_and_device_id():
-    assert xbus.decode_firmware_revision(b'\x01\x08\x02') == '1.8.2'
-    assert xbus.decode_device_id(bytes.fromhex('03701234')) == 0x03701234
-    with pytest.raises(xbus.PayloadError):
-        xbus.decode_device_id(b'\x01')
+    assert handshake.decode_firmware_revision(b'\x01\x08\x02') == '1.8.2'
+    assert handshake.decode_device_id(bytes.fromhex('03701234')) == 0x03701234
+    with pytest.raises(framing.PayloadError):
+        handshake.decode_device_id(b'\x01')

@@ -1,15 +1,17 @@
 """
 ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), node ``mti300_driver``.
 
-Thin over :mod:`bitnaza_drivers.imu.xbus`: one timer drains the non-blocking serial port,
+Thin over the ROS-free Xbus modules (:mod:`~bitnaza_drivers.imu.xbus_framing`,
+:mod:`~bitnaza_drivers.imu.mtdata2`, :mod:`~bitnaza_drivers.imu.xbus_handshake`,
+:mod:`~bitnaza_drivers.imu.sample_time`): one timer drains the non-blocking serial port,
 steps the configuration handshake, publishes ``imu/data`` (REP-145) and ``imu/rpy``, and
 reconnects with back-off when the cable goes; a second timer publishes ``/diagnostics``.
 Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
-machine stepped by the poll timer.
+machine stepped by the poll timer. The parameters are :data:`TABLE`.
 """
 import sys
 import time
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
@@ -17,19 +19,79 @@ from rclpy.node import Node
 import serial
 from sensor_msgs.msg import Imu
 
-from bitnaza_drivers.imu import xbus
-from bitnaza_drivers.imu.mti300_plausibility import ImuPlausibility, PlausibilityLimits, RULES
+from bitnaza_drivers.imu.mtdata2 import (decode_mtdata2, driver_output_configuration,
+                                         OutputConfiguration, PRECISION_NAMES, rate_error)
+from bitnaza_drivers.imu.mti300_plausibility import (ImuPlausibility, PlausibilityLimits,
+                                                     RULES)
+from bitnaza_drivers.imu.mti300_settings import (DriverSettings, frame_id_error, link_error,
+                                                 Session)
+from bitnaza_drivers.imu.sample_time import StampEstimator, wire_time_s
+from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, MID_ERROR,
+                                              MID_MTDATA2, MID_WAKEUP, XbusError, XbusParser)
+from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
-                                      ContractError, time_from_seconds)
+                                      ContractError, diagnostic_level, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
+from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 
 PortFactory = Callable[[str, int], object]
 _PORT_ERRORS = (serial.SerialException, OSError, ValueError)
 _IMU_TOPIC = contract.IMU_DATA.name.lstrip('/')     # relative: imu/data
 _RPY_TOPIC = contract.IMU_RPY.name.lstrip('/')      # relative: imu/rpy
+_RESEND_S = 0.1             # a request unanswered this long is sent again
+_NOT_IMPLAUSIBLE = ('start', 'no_valid_field')      # rejections that are not a fault
+
+# Plausibility limits are safety limits: read-only (they cannot be loosened live).
+TABLE = ParameterTable({'driver': DriverSettings(), 'plausibility': PlausibilityLimits()}, [
+    Param('port', 'serial device of the IMU (RS422 adapter)', field='driver.port',
+          read_only=True),
+    Param('baudrate', 'serial baud rate (8N1), as set in the device', 'Bd', 9600, 921600,
+          field='driver.baudrate', read_only=True),
+    Param('rate_hz', 'output rate [Hz], a divisor of 400 Hz', 'Hz', 1, 400,
+          field='driver.rate_hz'),
+    Param('precision', 'number format of the configured output', field='driver.precision',
+          choices=tuple(sorted(PRECISION_NAMES))),
+    Param('frame_id', 'frame_id of imu/data and imu/rpy', field='driver.frame_id'),
+    Param('configure_device', 'send GoToConfig, output configuration, GoToMeasurement on '
+          'connect', field='driver.configure_device', read_only=True),
+    Param('use_sample_time_fine', 'de-jitter host stamps with the device SampleTimeFine',
+          field='driver.use_sample_time_fine'),
+    Param('orientation_stddev_rad', 'orientation standard deviation', 'rad', 0.0, 10.0,
+          field='driver.orientation_stddev_rad'),
+    Param('angular_velocity_stddev_rad_per_s', 'rate of turn standard deviation', 'rad/s',
+          0.0, 10.0, field='driver.angular_velocity_stddev_rad_per_s'),
+    Param('linear_acceleration_stddev_m_per_s2', 'acceleration standard deviation', 'm/s^2',
+          0.0, 100.0, field='driver.linear_acceleration_stddev_m_per_s2'),
+    Param('read_timeout_s', 'no frame for this long while measuring = timeout and reconnect',
+          's', 0.05, 60.0, field='driver.read_timeout_s'),
+    Param('configure_timeout_s', 'time for each configuration step', 's', 0.1, 30.0,
+          field='driver.configure_timeout_s'),
+    Param('reconnect_backoff_min_s', 'first reconnection delay', 's', 0.0, 60.0,
+          field='driver.reconnect_backoff_min_s'),
+    Param('reconnect_backoff_max_s', 'reconnection delay limit (the delay doubles per '
+          'failure)', 's', 0.0, 600.0, field='driver.reconnect_backoff_max_s'),
+    Param('poll_period_s', 'serial drain period (adds up to this latency, not to the stamps)',
+          's', 0.0005, 0.1, default=0.01, read_only=True),
+    Param('diagnostics_period_s', 'diagnostics period', 's', 0.1, 60.0, default=1.0,
+          read_only=True),
+    Param('plausibility.spike_acceleration_m_per_s2', 'largest jump of any acceleration axis '
+          'from the median of the last samples; beyond it a sample is a spike until the next '
+          'one confirms it', 'm/s^2', 0.5, 400.0,
+          field='plausibility.spike_acceleration_m_per_s2', read_only=True),
+    Param('plausibility.spike_rate_rad_per_s', 'largest jump of any rate-of-turn axis from the '
+          'median of the last samples', 'rad/s', 0.05, 15.7,
+          field='plausibility.spike_rate_rad_per_s', read_only=True),
+    Param('plausibility.spike_orientation_rad', 'orientation jump allowed on top of 1.5 |w| dt',
+          'rad', 0.001, 3.1416, field='plausibility.spike_orientation_rad', read_only=True),
+    Param('plausibility.quaternion_norm_tolerance', 'largest deviation of the quaternion norm '
+          'from 1 (also the orthonormality of a rotation matrix)', '1', 1e-6, 0.5,
+          field='plausibility.quaternion_norm_tolerance', read_only=True),
+    Param('plausibility.history', 'accepted samples whose median distance the jump test uses',
+          '', 3, 15, field='plausibility.history', read_only=True),
+])
 
 
 def open_serial_port(path: str, baudrate: int) -> serial.Serial:
@@ -53,10 +115,13 @@ class Mti300DriverNode(Node):
         self._given_port = port
         self._factory = port_factory or open_serial_port
         self._port = None
-        self._session = 'disconnected'        # disconnected, configuring, measuring
-        self._handshake: Optional[xbus.Handshake] = None
-        self._parser = xbus.XbusParser()
-        self._estimator: Optional[xbus.StampEstimator] = None
+        self._settings = DriverSettings()
+        self._session = Session.DISCONNECTED
+        self._handshake: Optional[Handshake] = None
+        self._parser = XbusParser()
+        self._estimator = StampEstimator(self._settings.baudrate,
+                                         self._settings.use_sample_time_fine)
+        self._plausibility = ImuPlausibility(PlausibilityLimits())
         self._reconfigure = False
         now = time.monotonic()
         self._next_connect_s = now
@@ -78,76 +143,24 @@ class Mti300DriverNode(Node):
         self._device_fault = False           # the last handshake failed on a device fault
         self._last_accepted_s = 0.0          # monotonic time of the last published sample
         self._streaming = False              # an accepted sample since this connection
-        self._period_start = (0, {})         # MTData2 frames, rejections at the last status
+        self._period_start: Tuple[int, Dict[str, int]] = (0, {})   # frames, rejections
+        # Filled-in Imu templates by (orientation, rates, acceleration) present, and the
+        # reused imu/rpy message: rebuilt when frame_id or a stddev changes.
+        self._templates: Dict[Tuple[bool, bool, bool], Imu] = {}
+        self._rpy_msg = build_rpy(0.0, 0.0, 0.0, 0.0, self._settings.frame_id)
+        # imu/rpy is for people and plots: skip the second publish while nobody listens
+        # (checked once per diagnostics period, not per sample).
+        self._rpy_wanted = True
 
         p = self.params = ParameterSet(self, on_change=self._apply)
-        p.declare_string('port', '/dev/ttyUSB0', 'serial device of the IMU (RS422 adapter)',
-                         read_only=True)
-        p.declare_int('baudrate', 115200, 'serial baud rate (8N1), as set in the device',
-                      9600, 921600, read_only=True)
-        p.declare_int('rate_hz', 20, 'output rate [Hz], a divisor of 400 Hz', 1, 400)
-        p.declare_string('precision', 'float32', 'number format of the configured output',
-                         choices=sorted(xbus.PRECISION_NAMES))
-        p.declare_string('frame_id', contract.IMU_FRAME_ID, 'frame_id of imu/data and imu/rpy')
-        p.declare_bool('configure_device', True,
-                       'send GoToConfig, output configuration, GoToMeasurement on connect',
-                       read_only=True)
-        p.declare_bool('use_sample_time_fine', True,
-                       'de-jitter host stamps with the device SampleTimeFine')
-        p.declare_float('orientation_stddev_rad', 0.0035, 'orientation standard deviation',
-                        'rad', 0.0, 10.0)
-        p.declare_float('angular_velocity_stddev_rad_per_s', 0.002,
-                        'rate of turn standard deviation', 'rad/s', 0.0, 10.0)
-        p.declare_float('linear_acceleration_stddev_m_per_s2', 0.01,
-                        'acceleration standard deviation', 'm/s^2', 0.0, 100.0)
-        p.declare_float('read_timeout_s', 0.5,
-                        'no frame for this long while measuring = timeout and reconnect',
-                        's', 0.05, 60.0)
-        p.declare_float('configure_timeout_s', 2.0, 'time for each configuration step', 's',
-                        0.1, 30.0)
-        p.declare_float('reconnect_backoff_min_s', 0.2, 'first reconnection delay', 's',
-                        0.0, 60.0)
-        p.declare_float('reconnect_backoff_max_s', 5.0,
-                        'reconnection delay limit (the delay doubles per failure)', 's',
-                        0.0, 600.0)
-        p.declare_float('poll_period_s', 0.01,
-                        'serial drain period (adds up to this latency, not to the stamps)',
-                        's', 0.0005, 0.1, read_only=True)
-        p.declare_float('diagnostics_period_s', 1.0, 'diagnostics period', 's', 0.1, 60.0,
-                        read_only=True)
-        # Plausibility limits are safety limits: read-only (they cannot be loosened live).
-        p.declare_float('plausibility.spike_acceleration_m_per_s2', 15.0,
-                        'largest jump of any acceleration axis from the median of the last '
-                        'samples; beyond it a sample is a spike until the next one confirms it',
-                        'm/s^2', 0.5, 400.0, read_only=True)
-        p.declare_float('plausibility.spike_rate_rad_per_s', 1.5,
-                        'largest jump of any rate-of-turn axis from the median of the last '
-                        'samples', 'rad/s',
-                        0.05, 15.7, read_only=True)
-        p.declare_float('plausibility.spike_orientation_rad', 0.05,
-                        'orientation jump allowed on top of 1.5 |w| dt', 'rad',
-                        0.001, 3.1416, read_only=True)
-        p.declare_float('plausibility.quaternion_norm_tolerance', 0.01,
-                        'largest deviation of the quaternion norm from 1 (also the '
-                        'orthonormality of a rotation matrix)', '1', 1e-6, 0.5, read_only=True)
-        p.declare_int('plausibility.history', 3,
-                      'accepted samples whose median distance the jump test uses', 3, 15,
-                      read_only=True)
-        p.add_check(lambda v: xbus.rate_error(v['rate_hz']))
+        p.declare_table(TABLE)
+        p.add_check(lambda v: rate_error(v['rate_hz']))
         p.add_check(lambda v: 'reconnect_backoff_min_s must not exceed reconnect_backoff_max_s'
                     if v['reconnect_backoff_min_s'] > v['reconnect_backoff_max_s'] else None)
-        p.add_check(self._link_check)
-        p.add_check(lambda v: None if _valid_frame_id(v['frame_id']) else
-                    f'frame_id = {v["frame_id"]!r} must be a non-empty name without a '
-                    'leading slash or spaces (REP-103)')
+        p.add_check(lambda v: link_error(v['rate_hz'], v['precision'], v['baudrate'],
+                                         v['configure_device']))
+        p.add_check(lambda v: frame_id_error(v['frame_id']))
         p.finish()
-        v = p.values
-        self._plausibility = ImuPlausibility(PlausibilityLimits(
-            spike_acceleration_m_per_s2=v['plausibility.spike_acceleration_m_per_s2'],
-            spike_rate_rad_per_s=v['plausibility.spike_rate_rad_per_s'],
-            spike_orientation_rad=v['plausibility.spike_orientation_rad'],
-            quaternion_norm_tolerance=v['plausibility.quaternion_norm_tolerance'],
-            history=v['plausibility.history']))
 
         self._imu_pub = self.create_publisher(Imu, _IMU_TOPIC, qos_for(contract.IMU_DATA))
         self._rpy_pub = self.create_publisher(Vector3Stamped, _RPY_TOPIC,
@@ -159,47 +172,45 @@ class Mti300DriverNode(Node):
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
-        # imu/rpy is for people and plots: skip the second publish while nobody listens
-        # (checked once per diagnostics period, not per sample).
-        self._rpy_wanted = True
 
     # -- parameters ------------------------------------------------------------------------
     def _apply(self, values: Dict[str, object]) -> None:
-        old = getattr(self, '_applied', None)
-        self._applied = dict(values)
-        self._templates: Dict[tuple, Imu] = {}     # frame_id or stddevs may have changed
-        if self._estimator is None or old is None:
-            self._estimator = xbus.StampEstimator(values['baudrate'],
-                                                  values['use_sample_time_fine'])
-        self._estimator.use_sample_time_fine = values['use_sample_time_fine']
-        if old is not None and (old['rate_hz'], old['precision']) != (
-                values['rate_hz'], values['precision']):
+        built = TABLE.build(values)
+        settings: DriverSettings = built['driver']
+        limits: PlausibilityLimits = built['plausibility']
+        self._settings = settings
+        self._templates.clear()                # frame_id or stddevs may have changed
+        self._rpy_msg = build_rpy(0.0, 0.0, 0.0, 0.0, settings.frame_id)
+        if self._estimator.baudrate != settings.baudrate:      # read-only: at start-up
+            self._estimator = StampEstimator(settings.baudrate, settings.use_sample_time_fine)
+        self._estimator.use_sample_time_fine = settings.use_sample_time_fine
+        if self._plausibility.limits != limits:                # read-only: at start-up
+            self._plausibility = ImuPlausibility(limits)
+        # A live rate_hz or precision change reconfigures the device (on the next poll).
+        if self._handshake is not None and \
+                self._handshake.output_configuration != self.output_configuration():
             self._reconfigure = True
 
-    @staticmethod
-    def _link_check(values: Dict[str, object]) -> Optional[str]:
-        if xbus.rate_error(values['rate_hz']) or not values['configure_device']:
-            return None
-        config = xbus.driver_output_configuration(values['rate_hz'],
-                                                  xbus.PRECISION_NAMES[values['precision']])
-        load = xbus.link_load(config, values['baudrate'])
-        if load > 0.9:
-            return (f'rate_hz = {values["rate_hz"]} with {values["precision"]} needs '
-                    f'{100 * load:.0f} % of a {values["baudrate"]} baud link (data overflow); '
-                    'lower rate_hz or raise the device baud rate')
-        return None
-
-    def output_configuration(self) -> xbus.OutputConfiguration:
+    def output_configuration(self) -> OutputConfiguration:
         """Return the output configuration the driver asks the device for."""
-        v = self.params.values
-        return xbus.driver_output_configuration(v['rate_hz'],
-                                                xbus.PRECISION_NAMES[v['precision']])
+        return driver_output_configuration(self._settings.rate_hz,
+                                           self._settings.precision_code)
 
     # -- the session -----------------------------------------------------------------------
     @property
-    def session(self) -> str:
-        """Return disconnected, configuring or measuring."""
+    def session(self) -> Session:
+        """Return the session state (disconnected, configuring or measuring)."""
         return self._session
+
+    @property
+    def settings(self) -> DriverSettings:
+        """Return the settings in force (the parameters, less the plausibility limits)."""
+        return self._settings
+
+    @property
+    def plausibility_counters(self) -> Dict[str, int]:
+        """Return a copy of the plausibility counters: each rule's rejections, accepted..."""
+        return dict(self._plausibility.counters)
 
     def poll(self) -> None:
         """Drain the port once and step the session (what the poll timer does)."""
@@ -223,39 +234,38 @@ class Mti300DriverNode(Node):
                     self._on_message(msg, receive_s, now)
                     if self._port is None:
                         return
-            if self._reconfigure and self._session == 'measuring' \
-                    and self.params.values['configure_device']:
+            if self._reconfigure and self._session is Session.MEASURING \
+                    and self._settings.configure_device:
                 self._start_handshake(now)
-            if self._session == 'configuring':
+            if self._session is Session.CONFIGURING:
                 self._send(self._handshake.poll(now), now)
-            elif now - self._last_frame_s > self.params.values['read_timeout_s']:
+            elif now - self._last_frame_s > self._settings.read_timeout_s:
                 self.counters['read_timeouts'] += 1
-                self._lost(f'no data for {self.params.values["read_timeout_s"]} s', now)
-        except xbus.XbusError as exc:
+                self._lost(f'no data for {self._settings.read_timeout_s} s', now)
+        except XbusError as exc:
             self.counters['configuration_failures'] += 1
             # A device that answers with an error or applies another configuration is a
             # fault (ERROR); a device that does not answer yet is waited for (WARN).
-            self._device_fault = isinstance(exc, (xbus.DeviceError,
-                                                  xbus.ConfigurationMismatchError))
+            self._device_fault = isinstance(exc, (DeviceError, ConfigurationMismatchError))
             if self._device_fault:
                 self.get_logger().error(f'device fault while configuring: {exc}',
                                         throttle_duration_sec=5.0)
             self._lost(f'configuration failed: {exc}', now)
 
     def _connect(self, now: float) -> None:
-        v = self.params.values
+        v = self._settings
         try:
             if self._given_port is not None:
                 port, self._given_port = self._given_port, None
             else:
-                port = self._factory(v['port'], v['baudrate'])
+                port = self._factory(v.port, v.baudrate)
         except _PORT_ERRORS as exc:
-            self._schedule_retry(f'cannot open {v["port"]}: {exc}', now)
+            self._schedule_retry(f'cannot open {v.port}: {exc}', now)
             return
         self._port = port
         if self._sessions:
             self.counters['reconnects'] += 1
-            self.get_logger().info(f'reconnected to {v["port"]}')
+            self.get_logger().info(f'reconnected to {v.port}')
         self._sessions += 1
         self._parser.reset()
         self._estimator.reset()
@@ -263,17 +273,16 @@ class Mti300DriverNode(Node):
         self._streaming = False
         self._last_counter = None
         self._last_frame_s = now
-        if v['configure_device']:
+        if v.configure_device:
             self._start_handshake(now)
         else:
-            self._session = 'measuring'
+            self._session = Session.MEASURING
 
     def _start_handshake(self, now: float) -> None:
         self._reconfigure = False
-        self._handshake = xbus.Handshake(self.output_configuration(), resend_s=0.1,
-                                         step_timeout_s=self.params.values[
-                                             'configure_timeout_s'])
-        self._session = 'configuring'
+        self._handshake = Handshake(self.output_configuration(), resend_s=_RESEND_S,
+                                    step_timeout_s=self._settings.configure_timeout_s)
+        self._session = Session.CONFIGURING
         self._send(self._handshake.start(now), now)
 
     def _send(self, data: bytes, now: float) -> None:
@@ -285,9 +294,9 @@ class Mti300DriverNode(Node):
             self._lost(f'write failed: {exc}', now)
 
     def _schedule_retry(self, reason: str, now: float) -> None:
-        v = self.params.values
-        self._backoff_s = min(v['reconnect_backoff_max_s'],
-                              max(v['reconnect_backoff_min_s'], 2.0 * self._backoff_s))
+        v = self._settings
+        self._backoff_s = min(v.reconnect_backoff_max_s,
+                              max(v.reconnect_backoff_min_s, 2.0 * self._backoff_s))
         self._next_connect_s = now + self._backoff_s
         self.last_error = reason
         self.get_logger().warning(f'{reason}; retrying in {self._backoff_s:.2f} s',
@@ -295,7 +304,7 @@ class Mti300DriverNode(Node):
 
     def _lost(self, reason: str, now: float) -> None:
         port, self._port = self._port, None
-        self._session = 'disconnected'
+        self._session = Session.DISCONNECTED
         self.orientation_valid = False
         if self._streaming:
             # Only a stream that was flowing is an ERROR; waiting for a device is not.
@@ -308,30 +317,30 @@ class Mti300DriverNode(Node):
                 pass
         self._schedule_retry(reason, now)
 
-    def _on_message(self, msg: xbus.Message, receive_s: float, now: float) -> None:
-        if msg.mid == xbus.MID_ERROR:
+    def _on_message(self, msg: Message, receive_s: float, now: float) -> None:
+        if msg.mid == MID_ERROR:
             code = msg.payload[0] if msg.payload else 0
             self.counters['device_errors'] += 1
-            self.last_device_error = f'0x{code:02X} {xbus.error_name(code)}'
+            self.last_device_error = f'0x{code:02X} {error_name(code)}'
             self.get_logger().warning(f'device error {self.last_device_error}',
                                       throttle_duration_sec=5.0)
-        if self._session == 'configuring':
+        if self._session is Session.CONFIGURING:
             self._send(self._handshake.handle(msg, now), now)
             if self._handshake.done:
                 self._configured(now)
             return
-        if msg.mid == xbus.MID_MTDATA2:
+        if msg.mid == MID_MTDATA2:
             self._last_frame_s = now
             self._publish(msg, receive_s, now)
-        elif msg.mid == xbus.MID_WAKEUP:
+        elif msg.mid == MID_WAKEUP:
             self._plausibility.reset()        # a restarted filter: confirm its first sample
-            if self.params.values['configure_device']:
+            if self._settings.configure_device:
                 self.get_logger().warning('device restarted (WakeUp): reconfiguring')
                 self._start_handshake(now)
 
     def _configured(self, now: float) -> None:
         hs = self._handshake
-        self._session = 'measuring'
+        self._session = Session.MEASURING
         self._device_fault = False
         self._last_frame_s = now
         self._backoff_s = 0.0
@@ -342,20 +351,19 @@ class Mti300DriverNode(Node):
             self.firmware = hs.firmware
         self.get_logger().info(
             f'MTi device 0x{self.device_id or 0:08X}, firmware {self.firmware}, '
-            f'streaming at {self.params.values["rate_hz"]} Hz')
+            f'streaming at {self._settings.rate_hz} Hz')
 
     # -- data ------------------------------------------------------------------------------
-    def _publish(self, msg: xbus.Message, receive_s: float, now: float) -> None:
-        baudrate = self.params.values['baudrate']
+    def _publish(self, msg: Message, receive_s: float, now: float) -> None:
         try:
-            packet = xbus.decode_mtdata2(msg.payload)
-        except xbus.XbusError as exc:
+            packet = decode_mtdata2(msg.payload)
+        except XbusError as exc:
             self.counters['decode_errors'] += 1
             self.get_logger().warning(f'bad MTData2: {exc}', throttle_duration_sec=5.0)
             return
         # The last byte we read arrived at receive_s; this frame ended earlier on the wire.
         trailing = self._parser.bytes_in - msg.end
-        end_s = receive_s - xbus.wire_time_s(trailing, baudrate)
+        end_s = receive_s - wire_time_s(trailing, self._settings.baudrate)
         if packet.quaternion is not None or packet.rotation_matrix is not None \
                 or packet.euler_deg is not None:
             if not packet.orientation_valid:
@@ -423,17 +431,15 @@ class Mti300DriverNode(Node):
         key = (orientation, rates, accel)
         imu = self._templates.get(key)
         if imu is None:
-            v = self.params.values
+            v = self._settings
             imu = build_imu(0.0, (1.0, 0.0, 0.0, 0.0) if orientation else None,
                             (0.0, 0.0, 0.0) if rates else None,
-                            (0.0, 0.0, 0.0) if accel else None, frame_id=v['frame_id'],
-                            orientation_stddev_rad=v['orientation_stddev_rad'],
-                            angular_velocity_stddev_rad_per_s=v[
-                                'angular_velocity_stddev_rad_per_s'],
-                            linear_acceleration_stddev_m_per_s2=v[
-                                'linear_acceleration_stddev_m_per_s2'])
+                            (0.0, 0.0, 0.0) if accel else None, frame_id=v.frame_id,
+                            orientation_stddev_rad=v.orientation_stddev_rad,
+                            angular_velocity_stddev_rad_per_s=v.angular_velocity_stddev_rad_per_s,
+                            linear_acceleration_stddev_m_per_s2=(
+                                v.linear_acceleration_stddev_m_per_s2))
             self._templates[key] = imu
-            self._rpy_msg = build_rpy(0.0, 0.0, 0.0, 0.0, v['frame_id'])
         return imu
 
     def _count_gap(self, counter: Optional[int]) -> None:
@@ -449,16 +455,16 @@ class Mti300DriverNode(Node):
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostics_values(self) -> Dict[str, object]:
         """Return the key/values this node publishes in /diagnostics."""
-        v = self.params.values
+        v = self._settings
         now = time.monotonic()
         start, count = self._rate_window
         if now > start:
             self.measured_rate_hz = (self.counters['imu_published'] - count) / (now - start)
         self._rate_window = (now, self.counters['imu_published'])
-        values = dict(
-            session=self._session, port=v['port'], baudrate=v['baudrate'],
+        values: Dict[str, object] = dict(
+            session=self._session.value, port=v.port, baudrate=v.baudrate,
             device_id='' if self.device_id is None else f'0x{self.device_id:08X}',
-            firmware=self.firmware or '', rate_hz=v['rate_hz'],
+            firmware=self.firmware or '', rate_hz=v.rate_hz,
             measured_rate_hz=f'{self.measured_rate_hz:.1f}',
             orientation_valid=self.orientation_valid, frames=self._parser.frames,
             checksum_failures=self._parser.checksum_failures, resyncs=self._parser.resyncs)
@@ -473,7 +479,35 @@ class Mti300DriverNode(Node):
     def rejections(self) -> int:
         """Return the samples rejected as implausible so far (every rule but ``start``)."""
         checks = self._plausibility.counters
-        return sum(checks[rule] for rule in RULES if rule not in ('start', 'no_valid_field'))
+        return sum(checks[rule] for rule in RULES if rule not in _NOT_IMPLAUSIBLE)
+
+    def _status(self, new: Dict[str, int], accepted: int, new_frames: bool
+                ) -> Tuple[bool, bool, str]:
+        """Return (fault, degraded, message) of this period for ``diagnostic_level``."""
+        rules = ', '.join(f'{rule} ({n})' for rule, n in sorted(new.items()))
+        v = self._settings
+        silent_s = max(v.read_timeout_s, 3.0 / v.rate_hz)
+        if self._session is Session.DISCONNECTED:
+            # A fault only for a stream that was flowing or a device that refused; before
+            # that we wait for the device.
+            if self._ever_streamed:
+                return True, False, f'IMU stream lost: {self.last_error}'
+            if self._device_fault:
+                return True, False, f'device fault: {self.last_error}'
+            return False, True, f'waiting for the device: {self.last_error}'
+        if self._session is Session.CONFIGURING:
+            return False, True, 'configuring the device'
+        if new and not accepted and new_frames:
+            return True, False, f'every sample implausible: {rules}'
+        if self._streaming and time.monotonic() - self._last_accepted_s > silent_s:
+            return True, False, f'no plausible IMU sample for {silent_s:.2f} s'
+        if not self._streaming:
+            return False, True, 'waiting for the first sample'
+        if new:
+            return False, True, f'implausible samples rejected: {rules}'
+        if not self.orientation_valid:
+            return False, True, 'orientation not valid (status bit 1 clear)'
+        return False, False, 'streaming'
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticStatus on /diagnostics."""
@@ -483,38 +517,15 @@ class Mti300DriverNode(Node):
         frames0, rejected0 = self._period_start
         frames = self._parser.frames
         new = {rule: checks[rule] - rejected0.get(rule, 0) for rule in RULES
-               if rule not in ('start', 'no_valid_field')}
+               if rule not in _NOT_IMPLAUSIBLE}
         new = {rule: n for rule, n in new.items() if n > 0}
         accepted = checks['accepted'] - rejected0.get('accepted', 0)
         self._period_start = (frames, dict(checks))
-        rules = ', '.join(f'{rule} ({n})' for rule, n in sorted(new.items()))
-        v = self.params.values
-        silent_s = max(v['read_timeout_s'], 3.0 / v['rate_hz'])
-        if self._session == 'disconnected':
-            # ERROR only for a stream that was flowing; before that we wait for the device.
-            if self._ever_streamed:
-                level, message = 'ERROR', f'IMU stream lost: {self.last_error}'
-            elif self._device_fault:
-                level, message = 'ERROR', f'device fault: {self.last_error}'
-            else:
-                level, message = 'WARN', f'waiting for the device: {self.last_error}'
-        elif self._session == 'configuring':
-            level, message = 'WARN', 'configuring the device'
-        elif new and not accepted and frames > frames0:
-            level, message = 'ERROR', f'every sample implausible: {rules}'
-        elif self._streaming and time.monotonic() - self._last_accepted_s > silent_s:
-            level, message = 'ERROR', f'no plausible IMU sample for {silent_s:.2f} s'
-        elif not self._streaming:
-            level, message = 'WARN', 'waiting for the first sample'
-        elif new:
-            level, message = 'WARN', f'implausible samples rejected: {rules}'
-        elif not self.orientation_valid:
-            level, message = 'WARN', 'orientation not valid (status bit 1 clear)'
-        else:
-            level, message = 'OK', 'streaming'
-        hardware = values['device_id'] or self.params.values['port']
+        fault, degraded, message = self._status(new, accepted, frames > frames0)
+        hardware = str(values['device_id'] or self._settings.port)
         self._diagnostics.publish([build_diagnostic_status(
-            f'{self.get_name()}: MTi-300 IMU', level, message, values, hardware_id=hardware)])
+            f'{self.get_name()}: MTi-300 IMU', diagnostic_level(fault, degraded), message,
+            values, hardware_id=hardware)])
 
     def destroy_node(self) -> None:
         """Close the port, then destroy the node."""
@@ -525,13 +536,8 @@ class Mti300DriverNode(Node):
             except _PORT_ERRORS:
                 pass
             else:
-                self.get_logger().info(f'closed {self.params.values["port"]}')
+                self.get_logger().info(f'closed {self._settings.port}')
         super().destroy_node()
-
-
-def _valid_frame_id(frame_id: str) -> bool:
-    return bool(frame_id) and not frame_id.startswith('/') and not any(
-        c.isspace() for c in frame_id)
 
 
 def main(args=None) -> int:

@@ -42,10 +42,10 @@ from dataclasses import dataclass
 import math
 from typing import Deque, Dict, List, Optional, Sequence, Tuple
 
+from bitnaza_drivers.imu.mtdata2 import MtData2
+from bitnaza_drivers.imu.xbus_framing import PayloadError
 from bitnaza_msgs_py.robot import (IMU_ACCELERATION_RANGE_M_PER_S2,
                                    IMU_ANGULAR_RATE_RANGE_RAD_PER_S)
-
-from bitnaza_drivers.imu import xbus
 
 STANDARD_GRAVITY_M_PER_S2 = 9.80665
 FREE_ACCELERATION_RANGE_M_PER_S2 = IMU_ACCELERATION_RANGE_M_PER_S2 + STANDARD_GRAVITY_M_PER_S2
@@ -143,7 +143,7 @@ class ImuPlausibility:
         self._last_counter = None
 
     # -- the checks ------------------------------------------------------------------------
-    def check(self, packet: xbus.MtData2, time_s: float) -> Verdict:
+    def check(self, packet: MtData2, time_s: float) -> Verdict:
         """
         Decide on one decoded packet.
 
@@ -163,7 +163,7 @@ class ImuPlausibility:
         self.last_rejection = f'{rule}: {detail}'
         return Verdict(False, rule, detail)
 
-    def _static_checks(self, p: xbus.MtData2, time_s: float
+    def _static_checks(self, p: MtData2, time_s: float
                        ) -> Tuple[Optional[str], str, Optional[ImuValues]]:
         lim = self.limits
         reals: List[float] = []
@@ -212,7 +212,7 @@ class ImuPlausibility:
                 return 'euler_range', f'{p.euler_deg!r} deg', None
         try:
             q = p.orientation_enu()
-        except xbus.PayloadError as exc:
+        except PayloadError as exc:
             return 'quaternion_norm', str(exc), None
         orientation = q if q is not None and p.orientation_valid else None
         if orientation is None and p.rate_of_turn_rad_per_s is None \

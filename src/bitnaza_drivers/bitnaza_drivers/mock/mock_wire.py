@@ -41,7 +41,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
-from bitnaza_drivers.imu import xbus
+from bitnaza_drivers.imu import mtdata2
 from bitnaza_drivers.legs.cia402 import State
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.mock_hardware_node import (begin_tick, CLOCK_QOS, CLOCK_TOPIC,
@@ -59,7 +59,7 @@ from bitnaza_msgs_py.qos import qos_for
 
 FAULT_KEYS = ('fault.force_silent_leg', 'fault.force_stuck_leg', 'fault.imu_silent',
               'fault.drive_fault_leg', 'fault.heartbeat_lost_leg')
-_IMU_STATUS_OK = xbus.STATUS_SELFTEST_OK | xbus.STATUS_ORIENTATION_VALID
+_IMU_STATUS_OK = mtdata2.STATUS_SELFTEST_OK | mtdata2.STATUS_ORIENTATION_VALID
 EMULATOR_LOG_LENGTH = 256      # frames the emulators keep for tests: bounded in a long run
 
 
@@ -120,8 +120,8 @@ class MockWireNode(Node):
             self._tmpdir = tempfile.mkdtemp(prefix='mock_wire_')
             imu_link_path = os.path.join(self._tmpdir, 'ttyMTi300')
         rate = int(round(v['imu_rate_hz']))
-        stored = xbus.driver_output_configuration(rate) if not xbus.rate_error(rate) \
-            else xbus.driver_output_configuration(20)
+        stored = mtdata2.driver_output_configuration(rate) if not mtdata2.rate_error(rate) \
+            else mtdata2.driver_output_configuration(20)
         self.imu_emulator = Mti300Emulator(imu_link_path, source=self._imu_source,
                                            configuration=stored)
         # The legs: drives as fast as the simulated cylinders, rods where the physics has them.

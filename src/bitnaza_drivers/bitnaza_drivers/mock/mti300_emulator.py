@@ -28,8 +28,9 @@ import tty
 from dataclasses import dataclass, replace
 from typing import Callable, List, Optional, Sequence, Tuple, Union
 
-from bitnaza_drivers.imu import xbus
-from bitnaza_msgs_py.geometry import rpy_to_quaternion
+from bitnaza_drivers.imu import mtdata2
+from bitnaza_drivers.imu import xbus_framing as framing
+from bitnaza_msgs_py.geometry import quaternion_to_matrix, quaternion_to_rpy, rpy_to_quaternion
 
 GRAVITY_M_PER_S2 = 9.80665
 
@@ -43,7 +44,7 @@ class ImuState:
     yaw_rad: float = 0.0
     rate_of_turn_rad_per_s: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     acceleration_m_per_s2: Tuple[float, float, float] = (0.0, 0.0, GRAVITY_M_PER_S2)
-    status_word: int = xbus.STATUS_SELFTEST_OK | xbus.STATUS_ORIENTATION_VALID
+    status_word: int = mtdata2.STATUS_SELFTEST_OK | mtdata2.STATUS_ORIENTATION_VALID
 
 
 StateSource = Callable[[], Union[ImuState, Sequence]]
@@ -58,7 +59,7 @@ def _as_state(value) -> ImuState:
 
 
 # Power-up output configuration (what the device has stored): 100 Hz, Float32, ENU.
-DEFAULT_CONFIGURATION = xbus.driver_output_configuration(100)
+DEFAULT_CONFIGURATION = mtdata2.driver_output_configuration(100)
 
 
 class Mti300Emulator:
@@ -107,7 +108,7 @@ class Mti300Emulator:
         self._lock = threading.RLock()
         self._master: Optional[int] = None
         self._slave: Optional[int] = None
-        self._parser = xbus.XbusParser()
+        self._parser = framing.XbusParser()
         self._thread: Optional[threading.Thread] = None
         self._running = False
         self._next_sample = 0.0
@@ -130,8 +131,8 @@ class Mti300Emulator:
     @property
     def rate_hz(self) -> int:
         """Return the streaming rate of the current output configuration."""
-        rates = [r for _, r in self.configuration if r != xbus.RATE_EVERY_PACKET]
-        return max(rates) if rates else xbus.DEVICE_RATE_HZ
+        rates = [r for _, r in self.configuration if r != mtdata2.RATE_EVERY_PACKET]
+        return max(rates) if rates else mtdata2.DEVICE_RATE_HZ
 
     # -- faults ----------------------------------------------------------------------------
     def inject_garbage(self, data: Union[bytes, int]) -> None:
@@ -206,7 +207,7 @@ class Mti300Emulator:
         self._parser.reset()
         self.measuring = self.start_in_measurement
         self._next_sample = time.monotonic()
-        self._write(xbus.encode_frame(xbus.MID_WAKEUP))
+        self._write(framing.encode_frame(framing.MID_WAKEUP))
 
     def _close_pty(self) -> None:
         if os.path.lexists(self.link_path):
@@ -264,55 +265,55 @@ class Mti300Emulator:
                         self._next_sample = now + period    # fell far behind: skip ahead
 
     def _reply(self, mid: int, payload: bytes = b'') -> None:
-        self._write(xbus.encode_frame(mid, payload))
+        self._write(framing.encode_frame(mid, payload))
 
-    def _handle(self, msg: xbus.Message) -> None:
+    def _handle(self, msg: framing.Message) -> None:
         self.received.append(msg.mid)
         mid = msg.mid
-        if mid == xbus.MID_GOTO_CONFIG:
+        if mid == framing.MID_GOTO_CONFIG:
             self.measuring = False
-            self._reply(xbus.MID_GOTO_CONFIG_ACK)
-        elif mid == xbus.MID_GOTO_MEASUREMENT:
-            self._reply(xbus.MID_GOTO_MEASUREMENT_ACK)
+            self._reply(framing.MID_GOTO_CONFIG_ACK)
+        elif mid == framing.MID_GOTO_MEASUREMENT:
+            self._reply(framing.MID_GOTO_MEASUREMENT_ACK)
             self.measuring = True
             self._next_sample = time.monotonic()
-        elif mid == xbus.MID_REQ_DID:
-            self._reply(xbus.MID_DEVICE_ID, self.device_id.to_bytes(4, 'big'))
-        elif mid == xbus.MID_WAKEUP_ACK:
+        elif mid == framing.MID_REQ_DID:
+            self._reply(framing.MID_DEVICE_ID, self.device_id.to_bytes(4, 'big'))
+        elif mid == framing.MID_WAKEUP_ACK:
             self.measuring = False
-        elif mid == xbus.MID_RESET:
-            self._reply(xbus.MID_RESET_ACK)
+        elif mid == framing.MID_RESET:
+            self._reply(framing.MID_RESET_ACK)
             self.measuring = self.start_in_measurement
-            self._reply(xbus.MID_WAKEUP)
+            self._reply(framing.MID_WAKEUP)
         elif self.measuring:
-            self._reply(xbus.MID_ERROR, b'\x04')     # config messages need Config state
-        elif mid == xbus.MID_REQ_FW_REV:
-            self._reply(xbus.MID_FIRMWARE_REV, bytes(self.firmware))
-        elif mid == xbus.MID_REQ_PRODUCT_CODE:
-            self._reply(xbus.MID_PRODUCT_CODE, b'MTi-300-2A8G4')
-        elif mid == xbus.MID_REQ_BAUDRATE and not msg.payload:
-            self._reply(xbus.MID_REQ_BAUDRATE_ACK, b'\x02')
-        elif mid == xbus.MID_SET_OUTPUT_CONFIGURATION:
+            self._reply(framing.MID_ERROR, b'\x04')     # config messages need Config state
+        elif mid == framing.MID_REQ_FW_REV:
+            self._reply(framing.MID_FIRMWARE_REV, bytes(self.firmware))
+        elif mid == framing.MID_REQ_PRODUCT_CODE:
+            self._reply(framing.MID_PRODUCT_CODE, b'MTi-300-2A8G4')
+        elif mid == framing.MID_REQ_BAUDRATE and not msg.payload:
+            self._reply(framing.MID_REQ_BAUDRATE_ACK, b'\x02')
+        elif mid == framing.MID_SET_OUTPUT_CONFIGURATION:
             self._set_output(msg.payload)
         else:
-            self._reply(xbus.MID_ERROR, b'\x04')
+            self._reply(framing.MID_ERROR, b'\x04')
 
     def _set_output(self, payload: bytes) -> None:
         try:
-            config = xbus.decode_output_configuration(payload)
-        except xbus.PayloadError:
-            self._reply(xbus.MID_ERROR, b'\x21')
+            config = mtdata2.decode_output_configuration(payload)
+        except framing.PayloadError:
+            self._reply(framing.MID_ERROR, b'\x21')
             return
         if not payload:            # a request: echo the current configuration
-            self._reply(xbus.MID_OUTPUT_CONFIGURATION,
-                        xbus.encode_output_configuration(self.configuration))
+            self._reply(framing.MID_OUTPUT_CONFIGURATION,
+                        mtdata2.encode_output_configuration(self.configuration))
             return
         for _, rate in config:
-            if rate != xbus.RATE_EVERY_PACKET and xbus.rate_error(rate):
-                self._reply(xbus.MID_ERROR, b'\x35')
+            if rate != mtdata2.RATE_EVERY_PACKET and mtdata2.rate_error(rate):
+                self._reply(framing.MID_ERROR, b'\x35')
                 return
         self.configuration = [tuple(c) for c in config]
-        self._reply(xbus.MID_OUTPUT_CONFIGURATION, payload)
+        self._reply(framing.MID_OUTPUT_CONFIGURATION, payload)
 
     def _sample(self) -> ImuState:
         if self.source is None:
@@ -328,7 +329,7 @@ class Mti300Emulator:
             self._skip = 0
         self.packet_counter = (self.packet_counter + 1) & 0xFFFF
         payload = self._encode(self._sample(), now)
-        frame = bytearray(xbus.encode_frame(xbus.MID_MTDATA2, payload))
+        frame = bytearray(framing.encode_frame(framing.MID_MTDATA2, payload))
         if self._corrupt:
             self._corrupt -= 1
             frame[-1] ^= 0x5A
@@ -341,39 +342,39 @@ class Mti300Emulator:
     def _encode(self, s: ImuState, now: float) -> bytes:
         items = bytearray()
         q_enu = rpy_to_quaternion(s.roll_rad, s.pitch_rad, s.yaw_rad)
-        ticks = int(round((now - self._t0) * xbus.SAMPLE_TIME_FINE_HZ))
+        ticks = int(round((now - self._t0) * mtdata2.SAMPLE_TIME_FINE_HZ))
         for xdi, _ in self.configuration:
-            kind = xdi & xbus.XDI_TYPE_MASK
-            precision = xdi & xbus.XDI_PRECISION_MASK if self.precision is None \
+            kind = xdi & mtdata2.XDI_TYPE_MASK
+            precision = xdi & mtdata2.XDI_PRECISION_MASK if self.precision is None \
                 else self.precision
-            frame = xdi & xbus.XDI_FRAME_MASK if self.frame is None else self.frame
-            if frame not in (xbus.FRAME_ENU, xbus.FRAME_NED, xbus.FRAME_NWU):
-                frame = xbus.FRAME_ENU
-            q = xbus.from_enu(q_enu, frame)
+            frame = xdi & mtdata2.XDI_FRAME_MASK if self.frame is None else self.frame
+            if frame not in (mtdata2.FRAME_ENU, mtdata2.FRAME_NED, mtdata2.FRAME_NWU):
+                frame = mtdata2.FRAME_ENU
+            q = mtdata2.from_enu(q_enu, frame)
             args = dict(precision=precision, frame=frame)
             try:
-                if kind == xbus.XDI_PACKET_COUNTER:
+                if kind == mtdata2.XDI_PACKET_COUNTER:
                     args['packet_counter'] = self.packet_counter
-                elif kind == xbus.XDI_SAMPLE_TIME_FINE:
+                elif kind == mtdata2.XDI_SAMPLE_TIME_FINE:
                     args['sample_time_fine'] = ticks
-                elif kind == xbus.XDI_QUATERNION:
+                elif kind == mtdata2.XDI_QUATERNION:
                     args['quaternion'] = q
-                elif kind == xbus.XDI_ROTATION_MATRIX:
-                    args['rotation_matrix'] = xbus.quaternion_to_matrix(q)
-                elif kind == xbus.XDI_EULER_ANGLES:
-                    args['euler_deg'] = xbus.quaternion_to_euler_deg(q)
-                elif kind == xbus.XDI_ACCELERATION:
+                elif kind == mtdata2.XDI_ROTATION_MATRIX:
+                    args['rotation_matrix'] = quaternion_to_matrix(q)
+                elif kind == mtdata2.XDI_EULER_ANGLES:
+                    args['euler_deg'] = quaternion_to_rpy(*q, degrees=True)
+                elif kind == mtdata2.XDI_ACCELERATION:
                     args['acceleration_m_per_s2'] = s.acceleration_m_per_s2
-                elif kind == xbus.XDI_RATE_OF_TURN:
+                elif kind == mtdata2.XDI_RATE_OF_TURN:
                     args['rate_of_turn_rad_per_s'] = s.rate_of_turn_rad_per_s
-                elif kind == xbus.XDI_STATUS_WORD:
+                elif kind == mtdata2.XDI_STATUS_WORD:
                     args['status_word'] = s.status_word
-                elif kind == xbus.XDI_TEMPERATURE:
+                elif kind == mtdata2.XDI_TEMPERATURE:
                     args['temperature_c'] = 25.0
                 else:
                     continue
-                items += xbus.encode_mtdata2(**args)
-            except xbus.PayloadError:
+                items += mtdata2.encode_mtdata2(**args)
+            except framing.PayloadError:
                 continue            # a value the precision cannot hold: item left out
         return bytes(items)
 
@@ -395,17 +396,17 @@ def main(args=None) -> int:
     parser.add_argument('--yaw-deg', type=float, default=0.0)
     parser.add_argument('--sway-deg', type=float, default=0.0,
                         help='amplitude of a 0.2 Hz roll/pitch sway added to the pose')
-    parser.add_argument('--precision', choices=sorted(xbus.PRECISION_NAMES), default=None,
+    parser.add_argument('--precision', choices=sorted(mtdata2.PRECISION_NAMES), default=None,
                         help='force a precision (default: as configured by the driver)')
-    parser.add_argument('--frame', choices=sorted(xbus.FRAME_NAMES), default=None,
+    parser.add_argument('--frame', choices=sorted(mtdata2.FRAME_NAMES), default=None,
                         help='force an orientation frame (default: as configured)')
     parser.add_argument('--rate-hz', type=int, default=100, help='stored output rate')
     parser.add_argument('--invalid', action='store_true', help='status bit 1 cleared')
     opts = parser.parse_args(args)
-    if xbus.rate_error(opts.rate_hz):
-        parser.error(xbus.rate_error(opts.rate_hz))
+    if mtdata2.rate_error(opts.rate_hz):
+        parser.error(mtdata2.rate_error(opts.rate_hz))
     t0 = time.monotonic()
-    status = xbus.STATUS_SELFTEST_OK | (0 if opts.invalid else xbus.STATUS_ORIENTATION_VALID)
+    status = mtdata2.STATUS_SELFTEST_OK | (0 if opts.invalid else mtdata2.STATUS_ORIENTATION_VALID)
 
     def source() -> ImuState:
         w = 2 * math.pi * 0.2
@@ -419,9 +420,9 @@ def main(args=None) -> int:
 
     emulator = Mti300Emulator(
         opts.link, source=source,
-        precision=None if opts.precision is None else xbus.PRECISION_NAMES[opts.precision],
-        frame=None if opts.frame is None else xbus.FRAME_NAMES[opts.frame],
-        configuration=xbus.driver_output_configuration(opts.rate_hz))
+        precision=None if opts.precision is None else mtdata2.PRECISION_NAMES[opts.precision],
+        frame=None if opts.frame is None else mtdata2.FRAME_NAMES[opts.frame],
+        configuration=mtdata2.driver_output_configuration(opts.rate_hz))
     stop = threading.Event()
     previous = {}
 
