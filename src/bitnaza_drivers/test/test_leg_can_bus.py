@@ -8,7 +8,8 @@ from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
 
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
-from bitnaza_drivers.legs.leg_can_bus import BusLink, frame_bits, LegCanError, LegCanMaster
+from bitnaza_drivers.legs.leg_can_bus import (BusLink, DriveInfo, frame_bits, GuardState,
+                                              LegCanError, LegCanMaster, LinkState)
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
@@ -180,7 +181,7 @@ def test_a_bus_that_cannot_open_starts_down_and_reopens_with_backoff(no_leaked_b
         return can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
     link = BusLink(None, (1, 2, 3), 'can0', factory=factory)     # no exception at start-up
     try:
-        assert not link.up and link.bus is None
+        assert not link.up and link.bus is None and link.state is LinkState.DOWN
         assert 'open failed' in link.stats.last_error
         config = MasterConfig(reopen_backoff_s=(0.05, 0.2))
         assert not link.send(0x080, b'', 0.01)                    # down: nothing is sent
@@ -191,6 +192,7 @@ def test_a_bus_that_cannot_open_starts_down_and_reopens_with_backoff(no_leaked_b
         assert len(attempts) == 2
         event = link.check(now + 0.06, config)                     # back-off over: opens
         assert event == 'bus can0 reopened' and link.up and len(attempts) == 3
+        assert link.state is LinkState.UP
         assert link.send(0x080, b'', 0.01)
     finally:
         link.close(shutdown=True)
@@ -263,6 +265,9 @@ def test_unconfigurable_drive_cannot_be_enabled(fault, no_leaked_buses):  # noqa
         assert rig.run(5.0, until=lambda r: rig.master.drives[4].config.error is not None
                        and all(math.isfinite(f) for f in r.forces_n))
         assert all(rig.master.drives[leg].configured for leg in LEGS if leg != 4)
+        assert [rig.master.drives[leg].guard_state for leg in LEGS] == \
+            [GuardState.CONFIGURED] * 3 + [GuardState.FAILED] + [GuardState.CONFIGURED] * 2
+        assert rig.master.drives[4].guard_detail.startswith('0x6007:0 (abort connection)')
         ok, message = rig.master.enable(True, time.monotonic())
         assert not ok
         expected = {'refused': 'leg_4: 0x6007:0 (abort connection): write refused (SDO abort '
@@ -385,3 +390,18 @@ def test_sensor_outside_rated_range_stops_the_legs(rig):
     assert rig.result.force_reasons[1].startswith('out of rated range (2000')
     rig.run(0.1, 0.02)
     assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
+
+
+def test_guard_state_follows_the_configuration():
+    writes = (cia402.SdoWrite(0x6007, 0, 2, 3, 'abort connection'),)
+    assert DriveInfo(1, cia402.DriveStateMachine(1)).guard_state is GuardState.OFF
+    drive = DriveInfo(1, cia402.DriveStateMachine(1),
+                      config=cia402.SdoConfigurator(1, writes, timeout_s=0.01, retries=0))
+    assert drive.guard_state is GuardState.NOT_CONFIGURED and not drive.configured
+    drive.config.restart()
+    assert drive.config.step(0.0) is not None
+    assert drive.guard_state is GuardState.CONFIGURING
+    assert drive.guard_detail == 'configuring 0x6007:0 (abort connection) (write)'
+    drive.config.step(0.02)                                # unanswered, no retry left
+    assert drive.guard_state is GuardState.FAILED and not drive.configured
+    assert 'no SDO answer (write)' in drive.guard_detail

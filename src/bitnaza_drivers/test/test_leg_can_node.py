@@ -151,8 +151,15 @@ def test_enable_track_publish(harness):
         h.emu.rod_extension_m(leg) < s - 0.003 for leg, s in zip(LEGS, high)), 5.0)
     diag = h.node.diagnostics()
     assert diag[0].name == 'leg_can_driver' and len(diag) == 1 + 6 + 1
+    assert [s.level for s in diag] == [b'\x00'] * 8, [(s.name, s.message) for s in diag]
     values = {kv.key: kv.value for kv in diag[-1].values}
     assert int(values['frames_sent']) > 0 and float(values['bus_load_estimate']) > 0.0
+    assert values['state'] == 'up' and diag[-1].message == 'up'
+    assert {kv.key: kv.value for kv in diag[0].values}['supervisor_state'] == 'enabled'
+    for status in diag[1:7]:
+        leg_values = {kv.key: kv.value for kv in status.values}
+        assert leg_values['configuration'] == 'configured', leg_values
+        assert leg_values['configuration_detail'] == 'configured'
 
 
 FAULTS = {
@@ -186,6 +193,9 @@ def test_every_fault_stops_all_legs(harness, fault):
     reasons = h.node.last_result.decision.reasons
     assert any(EXPECTED[fault] in r for r in reasons), reasons
     assert wait_for(h.executor, lambda: h.node.last_result.decision.quick_stop, 2.0)
+    overall = h.node.diagnostics()[0]
+    assert overall.level == b'\x02'                      # a stop withholds the output
+    assert {kv.key: kv.value for kv in overall.values}['supervisor_state'] == 'stopping'
     moving = [leg for leg in LEGS if h.emu.drive_state(leg) == cia402.State.OPERATION_ENABLED]
     assert wait_for(h.executor, lambda: not [
         leg for leg in LEGS
@@ -329,6 +339,11 @@ def test_drive_refusing_its_guards_cannot_be_enabled_reason_everywhere(ros_conte
             return False
         assert wait_for(h.executor, leg_4_error, 5.0), [
             (st.name, st.level, st.message) for a in diags[-1:] for st in a.status]
+        leg_4 = {kv.key: kv.value for kv in h.node.diagnostics()[4].values}
+        assert leg_4['configuration'] == 'failed'
+        assert leg_4['configuration_detail'].startswith('0x1016:1 (heartbeat consumer)')
+        overall = {kv.key: kv.value for kv in h.node.diagnostics()[0].values}
+        assert overall['supervisor_state'] == 'disabled'
         assert h.targets_zero()
         assert all(h.emu.drive_state(leg) != cia402.State.OPERATION_ENABLED for leg in LEGS)
     finally:
@@ -430,11 +445,12 @@ def test_config_file_values_are_valid(ros_context, config_dir, config,
     from bitnaza_drivers.legs.operator_interface import SAFETY_KEYS
     section = yaml.safe_load(open(os.path.join(config_dir, config)))
     params = next(iter(section.values()))['ros__parameters']
+    # The files hold only what differs from the defaults: whatever stop rule they set must
+    # still start the driver (the defaults themselves: test_stop_rule_defaults_are_...).
     keys = [k for k in params if k in SAFETY_KEYS or k in (
         'heartbeat_timeout_s', 'master_heartbeat_period_s', 'heartbeat_consumer_time_s',
         'abort_connection_option', 'drive_heartbeat_period_s', 'command_stamp_tolerance_s',
         'cycle_thread_priority', 'sdo_timeout_s', 'sdo_retries', 'cycle_rate_hz')]
-    assert 'max_velocity_m_per_s' in keys and 'command_timeout_s' in keys
     bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
     node = LegCanDriverNode(bus, context=ros_context, parameter_overrides=[
         Parameter(k, value=params[k]) for k in keys])
@@ -525,3 +541,90 @@ def test_parameter_fuzz_node_survives_and_never_commands_out_of_range(harness):
     assert h.node.stats['cycles'] > cycles + 50            # the cycle kept running
     assert h.node.supervisor.config.max_velocity_m_per_s == 0.3
     assert h.node.supervisor.config.command_timeout_s == 0.4
+
+
+# -- the parameter table ------------------------------------------------------------------
+def test_stop_rule_defaults_are_the_robots_limits():
+    from bitnaza_drivers.legs.leg_can_node import TABLE
+    defaults = TABLE.defaults()
+    assert defaults['max_velocity_m_per_s'] == robot.CYLINDER_TOP_SPEED_M_PER_S
+    assert (defaults['force_min_n'], defaults['force_max_n']) == robot.FORCE_SENSOR_RANGE_N
+    assert robot.STROKE_M[0] < defaults['stroke_min_m'] < defaults['stroke_max_m'] \
+        < robot.STROKE_M[1]
+    assert defaults['command_timeout_s'] <= 0.5 and defaults['force_timeout_s'] <= 0.5
+
+
+def test_table_defaults_come_from_the_core_dataclasses(ros_context,
+                                                       no_leaked_buses):  # noqa: F811
+    """Every row with a field takes MasterConfig's or SafetyConfig's value; the node has it."""
+    import dataclasses
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
+    from bitnaza_drivers.legs.leg_can_node import TABLE
+    from bitnaza_drivers.legs.leg_safety import SafetyConfig
+    from bitnaza_drivers.legs.operator_interface import STOP_RULE_PARAMS
+    cores = {'master': MasterConfig(), 'safety': SafetyConfig()}
+    fields = [row for row in TABLE if row.param.field]
+    assert len(fields) >= 23
+    for row in fields:
+        source, attribute = row.param.field.split('.')
+        assert row.default == getattr(cores[source], attribute), row.name
+    assert {p.name for p in STOP_RULE_PARAMS} <= set(TABLE.names)
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    node = LegCanDriverNode(bus, context=ros_context, parameter_overrides=[
+        Parameter('master_node_id', value=100), Parameter('sdo_retries', value=5),
+        Parameter('drive_sdo_writes', Parameter.Type.STRING_ARRAY, ['0x2010,0,2,20'])])
+    try:
+        for name, default in TABLE.defaults().items():
+            if name in ('master_node_id', 'sdo_retries', 'drive_sdo_writes'):
+                continue
+            value = node.get_parameter(name).value
+            assert (list(value) if isinstance(default, list) else value) == default, name
+        # The values map back onto the cores the master and the supervisor run with.
+        assert (node.config.master_node_id, node.config.sdo_retries) == (100, 5)
+        assert node.config.extra_sdo_writes == (cia402.SdoWrite(0x2010, 0, 2, 20, 'extra'),)
+        assert dataclasses.replace(node.config, master_node_id=127, sdo_retries=3,
+                                   extra_sdo_writes=()) == MasterConfig()
+        assert node.supervisor.config == SafetyConfig()
+    finally:
+        node.destroy_node()
+        bus.shutdown()
+
+
+def test_live_stroke_limits_reach_the_supervisor_and_are_checked(harness):
+    h = harness
+    result = h.node.set_parameters([Parameter('stroke_max_m', value=0.1)])[0]
+    assert result.successful, result.reason
+    assert h.node.supervisor.config.stroke_max_m == 0.1
+    result = h.node.set_parameters([Parameter('stroke_min_m', value=0.12)])[0]
+    assert not result.successful
+    assert result.reason == 'stroke_min_m must be < stroke_max_m'
+    assert h.node.supervisor.config.stroke_min_m == robot.STROKE_M[0] + 0.002
+
+
+def test_mock_declares_the_same_stop_rules(ros_context, no_leaked_buses):  # noqa: F811
+    """mock_hardware and leg_can_driver: one set of stop-rule rows (names, ranges, flags)."""
+    from bitnaza_drivers.legs.operator_interface import STOP_RULE_PARAMS
+    from bitnaza_drivers.mock.mock_hardware_node import MockHardwareNode
+    bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
+    driver = LegCanDriverNode(bus, context=ros_context)
+    mock = MockHardwareNode(context=ros_context)
+    try:
+        names = [p.name for p in STOP_RULE_PARAMS]
+        for a, b in zip(driver.describe_parameters(names), mock.describe_parameters(names)):
+            assert (a.type, a.read_only, a.description, list(a.floating_point_range)) == \
+                (b.type, b.read_only, b.description, list(b.floating_point_range)), a.name
+        assert [driver.get_parameter(n).value for n in names] == \
+            [mock.get_parameter(n).value for n in names]
+    finally:
+        mock.destroy_node()
+        driver.destroy_node()
+        bus.shutdown()
+
+
+def test_docs_hold_the_parameter_table():
+    from bitnaza_drivers.legs.leg_can_node import TABLE
+    path = os.path.join(os.path.dirname(__file__), '..', '..', '..', 'docs',
+                        'leg_can_driver.md')
+    with open(path, encoding='utf-8') as handle:
+        text = handle.read()
+    assert TABLE.markdown() in text, 'docs/leg_can_driver.md: paste TABLE.markdown() again'

@@ -4,7 +4,7 @@ import math
 import pytest
 
 from bitnaza_drivers.legs.leg_safety import (LEGS, LegSafetySupervisor, SafetyConfig,
-                                             SafetyInputError)
+                                             SafetyInputError, SupervisorState)
 
 CFG = SafetyConfig(command_timeout_s=0.1, force_timeout_s=0.05, stroke_min_m=0.01,
                    stroke_max_m=0.15, max_velocity_m_per_s=0.05, quick_stop_delay_s=0.0)
@@ -289,3 +289,28 @@ def test_force_config_validation():
         SafetyConfig(force_stuck_time_s=0.0)
     with pytest.raises(SafetyInputError):
         SafetyConfig(force_stuck_noise_n=math.nan)
+
+
+def test_state_disabled_enabled_stopping_and_back():
+    sup = LegSafetySupervisor(CFG)
+    assert sup.state is SupervisorState.DISABLED
+    _feed(sup, 0.0)
+    assert sup.set_enabled(True, 0.0)[0]
+    assert sup.state is SupervisorState.ENABLED and sup.enabled
+    sup.drive_fault(2, 'EMCY 0x2310')
+    assert sup.evaluate(0.004).stop_all
+    assert sup.state is SupervisorState.STOPPING and not sup.enabled
+    assert not sup.set_enabled(True, 0.008)[0]            # the fault is latched
+    assert sup.state is SupervisorState.STOPPING
+    sup.recover(0.01)
+    assert sup.state is SupervisorState.DISABLED
+    sup.quick_stop(0.02)
+    assert sup.state is SupervisorState.STOPPING
+
+
+def test_default_config_is_the_robots_limits():
+    from bitnaza_msgs_py import robot
+    cfg = SafetyConfig()
+    assert cfg.max_velocity_m_per_s == robot.CYLINDER_TOP_SPEED_M_PER_S
+    assert (cfg.force_min_n, cfg.force_max_n) == robot.FORCE_SENSOR_RANGE_N
+    assert robot.STROKE_M[0] < cfg.stroke_min_m < cfg.stroke_max_m < robot.STROKE_M[1]

@@ -59,8 +59,10 @@ class SupervisorState(enum.Enum):
 @dataclass(frozen=True)
 class SafetyConfig:
     """
-    Limits of the supervisor; the defaults are the robot's (the stop-rule parameters of
-    :mod:`bitnaza_drivers.legs.operator_interface` take them from here).
+    Limits of the supervisor.
+
+    The defaults are the robot's; the stop-rule parameters of
+    :mod:`bitnaza_drivers.legs.operator_interface` take theirs from here.
 
     :param command_timeout_s: a received command older than this trips the supervisor
     :param force_timeout_s: a force sensor without a valid sample for this long is stale
