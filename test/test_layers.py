@@ -1,7 +1,8 @@
 """
 The layers, read from every module's imports (AST, imports inside functions included).
 
-* ``bitnaza_drivers.imu`` and ``bitnaza_drivers.legs`` (the robot's drivers) never import
+* ``bitnaza_drivers.imu``, ``bitnaza_drivers.legs`` (the robot's drivers) and
+  ``bitnaza_drivers.commissioning`` (the hardware check, run on the robot) never import
   ``bitnaza_drivers.mock`` (the test doubles);
 * the control modules of ``bitnaza_posture`` (everything outside ``bitnaza_posture.system``)
   import nothing from ``bitnaza_drivers``;
@@ -65,8 +66,9 @@ def imported_modules(module: str, path: str) -> Iterator[Tuple[int, str]]:
 def rule_broken(importer: str, imported: str) -> Optional[str]:
     """Return the layering rule ``importer`` breaks by importing ``imported``, else None."""
     if _within(imported, MOCK):
-        if _within(importer, 'bitnaza_drivers.imu') or _within(importer, 'bitnaza_drivers.legs'):
-            return 'a robot driver (imu/, legs/) imports the mock'
+        if any(_within(importer, f'bitnaza_drivers.{sub}')
+               for sub in ('imu', 'legs', 'commissioning')):
+            return 'a robot driver (imu/, legs/, commissioning/) imports the mock'
         if not (_within(importer, MOCK) or _within(importer, 'bitnaza_posture.system')):
             return 'only system/ and mock/ may import the mock'
     if (_within(importer, 'bitnaza_posture') and not _within(importer, 'bitnaza_posture.system')
@@ -108,7 +110,7 @@ def _tree(tmp_path, files):
     for package in PACKAGES:
         (tmp_path / package / package).mkdir(parents=True, exist_ok=True)
         (tmp_path / package / package / '__init__.py').touch()
-    for sub in ('imu', 'legs', 'mock'):
+    for sub in ('imu', 'legs', 'mock', 'commissioning'):
         (tmp_path / 'bitnaza_drivers' / 'bitnaza_drivers' / sub).mkdir(exist_ok=True)
         (tmp_path / 'bitnaza_drivers' / 'bitnaza_drivers' / sub / '__init__.py').touch()
     (tmp_path / 'bitnaza_posture' / 'bitnaza_posture' / 'system').mkdir(exist_ok=True)
@@ -124,6 +126,10 @@ BAD_IMPORTS = {
     'imu imports the mock (relative, inside a function)': (
         'bitnaza_drivers/bitnaza_drivers/imu/mti300_node.py',
         'def main():\n    from ..mock import mti300_emulator\n',
+        'a robot driver'),
+    'the hardware check imports the mock': (
+        'bitnaza_drivers/bitnaza_drivers/commissioning/hardware_check.py',
+        'from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus\n',
         'a robot driver'),
     'a control module imports the drivers': (
         'bitnaza_posture/bitnaza_posture/funnel.py',

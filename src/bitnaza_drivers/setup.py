@@ -56,7 +56,8 @@ setup(
             'mock_hardware = bitnaza_drivers.mock.mock_hardware_node:main',
             'mock_wire = bitnaza_drivers.mock.mock_wire:main',
             'mti300_emulator = bitnaza_drivers.mock.mti300_emulator:main',
-            'leg_can_emulator = bitnaza_drivers.mock.can_emulator:main'
+            'leg_can_emulator = bitnaza_drivers.mock.can_emulator:main',
+            'hardware_check = bitnaza_drivers.commissioning.hardware_check_cli:main'
         ],
     },
 )

@@ -288,6 +288,7 @@ class EmulatedForceSensor:
         self.counter = 0
         self.frozen = False
         self.silent = False
+        self.stuck_n: Optional[float] = None    # a dead bridge: one value, counter moving
         self.nmt = cia402.HB_PRE_OPERATIONAL
         self.noise = random.Random(node)
 
@@ -368,6 +369,10 @@ class LegCanEmulator:
     def freeze_counter(self, leg: int, frozen: bool = True) -> None:
         """Freeze (or unfreeze) a sensor's rolling counter."""
         self.sensors[leg].frozen = frozen
+
+    def stick_sensor(self, leg: int, force_n: Optional[float]) -> None:
+        """Make a sensor repeat ``force_n`` exactly, counter still moving (None: live again)."""
+        self.sensors[leg].stuck_n = None if force_n is None else float(force_n)
 
     def silence_sensor(self, leg: int, silent: bool = True) -> None:
         """Stop (or resume) a sensor's frames."""
@@ -686,7 +691,9 @@ class LegCanEmulator:
                     status = dict(sensor.status, status_adc_fault=1)
                 else:
                     status = sensor.status
-                if self.force_noise_n > 0:
+                if sensor.stuck_n is not None:
+                    force = sensor.stuck_n
+                elif self.force_noise_n > 0:
                     force += sensor.noise.gauss(0.0, self.force_noise_n)
                 force = max(-2e7, min(2e7, force))
                 data = self.sensors_dbc.encode(leg, force, sensor.counter, **status)

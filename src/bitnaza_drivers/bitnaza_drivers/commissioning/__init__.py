@@ -1,0 +1,1 @@
+"""Commissioning tools: the first day with the robot (hardware check)."""
