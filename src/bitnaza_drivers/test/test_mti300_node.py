@@ -16,7 +16,9 @@ import yaml
 
 from bitnaza_drivers.imu import mtdata2
 from bitnaza_drivers.imu import xbus_framing as framing
-from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
+from bitnaza_drivers.imu.mti300_node import Mti300DriverNode, TABLE
+from bitnaza_drivers.imu.mti300_plausibility import PlausibilityLimits
+from bitnaza_drivers.imu.mti300_settings import DriverSettings, Session
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.messages import parse_imu, seconds_from_time
 from bitnaza_msgs_py.node_tools import make_executor
@@ -88,7 +90,7 @@ def test_configures_and_publishes_orientation_at_20_hz(rig_factory):
         roll_rad=0.1, pitch_rad=-0.2, yaw_rad=0.5, rate_of_turn_rad_per_s=(0.01, 0.02, 0.03),
         acceleration_m_per_s2=(0.1, -0.2, 9.8))))
     assert rig.wait(lambda: len(rig.imu) >= 3), 'no imu/data'
-    assert rig.node.session == 'measuring'
+    assert rig.node.session is Session.MEASURING
     # The emulator was streaming at 100 Hz; the driver reconfigured it to 20 Hz.
     assert rig.emulator.rate_hz == 20
     # In this order; a loaded machine may make the driver resend a request (0.1 s).
@@ -139,7 +141,7 @@ def test_unplug_and_replug_recovers(rig_factory):
     rig = rig_factory()
     assert rig.wait(lambda: len(rig.imu) >= 3)
     rig.emulator.unplug()
-    assert rig.wait(lambda: rig.node.session == 'disconnected', 5.0)
+    assert rig.wait(lambda: rig.node.session is Session.DISCONNECTED, 5.0)
     assert rig.wait(lambda: rig.diag and rig.last_status().level == DiagnosticStatus.ERROR,
                     5.0)
     rig.spin_for(0.5)                       # a few failed re-opens with back-off
@@ -168,7 +170,7 @@ def test_garbage_corrupt_checksums_and_gaps_are_counted(rig_factory):
         return (int(v.get('checksum_failures', 0)) >= 4 and int(v.get('resyncs', 0)) >= 300
                 and int(v.get('packet_gaps', 0)) >= 1 and int(v.get('packets_lost', 0)) >= 7)
     assert rig.wait(counted, 5.0), rig.last_values()
-    assert rig.node.session == 'measuring'
+    assert rig.node.session is Session.MEASURING
     assert parse_imu(rig.imu[-1][1]).pitch_rad == pytest.approx(0.25, abs=1e-5)
 
 
@@ -192,7 +194,8 @@ def test_rate_parameter_validation_and_live_change(rig_factory):
     assert not result.successful and 'divisor of 400' in result.reason
     (result,) = rig.node.set_parameters([Parameter('rate_hz', value=50)])
     assert result.successful
-    assert rig.wait(lambda: rig.emulator.rate_hz == 50 and rig.node.session == 'measuring')
+    assert rig.wait(lambda: rig.emulator.rate_hz == 50
+                    and rig.node.session is Session.MEASURING)
     for frame_id in ('', '/imu_link', 'imu link'):
         (result,) = rig.node.set_parameters([Parameter('frame_id', value=frame_id)])
         assert not result.successful and 'frame_id' in result.reason
@@ -204,6 +207,24 @@ def test_rate_parameter_validation_and_live_change(rig_factory):
     t0 = time.monotonic()
     rig.spin_for(1.0)
     assert 35.0 <= (len(rig.imu) - start) / (time.monotonic() - t0) <= 65.0
+
+
+def test_a_live_frame_id_change_applies_to_the_next_sample_without_reconfiguring(rig_factory):
+    rig = rig_factory(Mti300Emulator(state=ImuState(roll_rad=0.2)), rate_hz=50)
+    assert rig.wait(lambda: len(rig.imu) >= 3 and rig.rpy)
+    requests = len(rig.emulator.received)
+    results = rig.node.set_parameters([Parameter('frame_id', value='imu_top'),
+                                       Parameter('orientation_stddev_rad', value=0.01)])
+    assert all(r.successful for r in results)
+    count = len(rig.imu)
+    assert rig.wait(lambda: len(rig.imu) >= count + 5 and rig.rpy[-1].header.frame_id
+                    == 'imu_top', 5.0)
+    msg = rig.imu[-1][1]
+    assert msg.header.frame_id == 'imu_top'
+    assert msg.orientation_covariance[0] == pytest.approx(0.01 ** 2)
+    assert rig.node.settings.frame_id == 'imu_top'
+    assert rig.emulator.received[requests:] == [], 'a frame_id change reconfigured the device'
+    assert rig.node.session is Session.MEASURING
 
 
 def test_without_configuration_it_reads_the_stored_output(rig_factory):
@@ -241,7 +262,12 @@ def test_rate_too_high_for_the_baud_rate_is_refused(ros_context):
     node.destroy_node()
 
 
-def test_config_file_keys_are_declared(ros_context, config_dir):
+# The keys a user edits per robot or adapter; any other key in the file must differ from its
+# default (the file holds nothing that merely repeats the parameter table).
+USER_KEYS = {'port', 'baudrate', 'rate_hz', 'frame_id'}
+
+
+def _file_parameters(config_dir):
     with open(os.path.join(config_dir, 'mti300_driver.yaml')) as f:
         tree = yaml.safe_load(f)['mti300_driver']['ros__parameters']
     params = {}
@@ -250,7 +276,12 @@ def test_config_file_keys_are_declared(ros_context, config_dir):
             params.update({f'{key}.{k}': v for k, v in value.items()})
         else:
             params[key] = value
-    assert 'plausibility.spike_acceleration_m_per_s2' in params
+    return params
+
+
+def test_config_file_keys_are_declared(ros_context, config_dir):
+    params = _file_parameters(config_dir)
+    assert USER_KEYS <= set(params)
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     node = Mti300DriverNode(context=ros_context, parameter_overrides=overrides,
                             port_factory=_no_port)
@@ -259,9 +290,29 @@ def test_config_file_keys_are_declared(ros_context, config_dir):
             assert node.has_parameter(key), key
             got = node.get_parameter(key).value
             assert got == value or (isinstance(value, float) and math.isclose(got, value))
-        assert node.get_parameter('rate_hz').value == 20
+        assert node.settings.rate_hz == params['rate_hz']
+        assert node.settings.frame_id == params['frame_id']
     finally:
         node.destroy_node()
+
+
+def test_config_file_holds_only_user_keys_or_changed_defaults(config_dir):
+    defaults = TABLE.defaults()
+    repeated = [k for k, v in _file_parameters(config_dir).items()
+                if k not in USER_KEYS and defaults[k] == v]
+    assert repeated == [], f'keys that only repeat their default: {repeated}'
+
+
+def test_parameter_table_defaults_come_from_the_core_dataclasses():
+    defaults = TABLE.defaults()
+    assert defaults['rate_hz'] == DriverSettings().rate_hz
+    assert defaults['frame_id'] == DriverSettings().frame_id == 'imu_link'
+    limits = PlausibilityLimits()
+    assert defaults['plausibility.history'] == limits.history
+    assert defaults['plausibility.spike_rate_rad_per_s'] == limits.spike_rate_rad_per_s
+    built = TABLE.build(dict(defaults, rate_hz=50, **{'plausibility.history': 5}))
+    assert built['driver'] == DriverSettings(rate_hz=50)
+    assert built['plausibility'] == PlausibilityLimits(history=5)
 
 
 def _no_port(path, baudrate):
@@ -441,7 +492,7 @@ class _RefusingEmulator(Mti300Emulator):
 def test_device_fault_at_start_up_is_an_error_but_a_silent_port_is_not(rig_factory):
     rig = rig_factory(_RefusingEmulator())
     assert rig.wait(lambda: rig.node.counters['configuration_failures'] >= 1, 10.0)
-    assert rig.wait(lambda: rig.diag and rig.node.session == 'disconnected'
+    assert rig.wait(lambda: rig.diag and rig.node.session is Session.DISCONNECTED
                     and rig.last_status().level == DiagnosticStatus.ERROR, 5.0)
     assert 'device fault' in rig.last_status().message
     assert '0x28' in rig.last_status().message
@@ -458,7 +509,7 @@ def test_a_flowing_stream_that_turns_empty_is_an_error(rig_factory):
     assert rig.wait(lambda: rig.last_status().level == DiagnosticStatus.ERROR
                     and 'no plausible IMU sample' in rig.last_status().message, 5.0), \
         rig.last_status()
-    assert rig.node.session == 'measuring'          # frames still flow: no reconnect
+    assert rig.node.session is Session.MEASURING          # frames still flow: no reconnect
     count = len(rig.imu)
     rig.spin_for(0.3)
     assert len(rig.imu) == count
