@@ -24,13 +24,13 @@ at most ``max_substep_s``, the rod lag discretised exactly (zero-order hold).
 """
 import math
 from dataclasses import dataclass, field, replace
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from bitnaza_drivers.mock.courses import Course, flat_course
 from bitnaza_drivers.mock.sensor_models import (ForceSensorModel, ImuModel, ImuNoiseParameters,
-                                                ImuReading)
+                                                ImuReading, SensorFault)
 from bitnaza_msgs_py import robot
 from bitnaza_msgs_py.contract import LEG_COUNT
 
@@ -228,8 +228,8 @@ class RobotSimulator:
         """Return which cylinders are frozen by a drive fault (bool[6])."""
         return self._frozen.copy()
 
-    def set_force_sensor_fault(self, leg: int, mode: str) -> None:
-        """Set ``leg``'s force sensor to ``none``, ``silent`` or ``stuck``."""
+    def set_force_sensor_fault(self, leg: int, mode: Union[SensorFault, str]) -> None:
+        """Set ``leg``'s force sensor fault: ``none``, ``silent`` or ``stuck`` (SensorFault)."""
         self.force_model.set_fault(leg, mode)
 
     # -- stepping ------------------------------------------------------------------------

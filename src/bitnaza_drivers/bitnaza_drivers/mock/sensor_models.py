@@ -24,9 +24,10 @@ gauge load cell of a few kN range behind a 250 Hz filter) plus an optional per-s
 Faults: a *silent* sensor delivers no samples (NaN here; the node publishes NaN effort and
 the safety supervisor sees no fresh sample); a *stuck* sensor repeats its last value.
 """
+import enum
 import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import numpy as np
 
@@ -34,6 +35,14 @@ from bitnaza_msgs_py.contract import LEG_COUNT
 from bitnaza_msgs_py.robot import GRAVITY_M_PER_S2
 
 DEG = math.pi / 180.0
+
+
+class SensorFault(str, enum.Enum):
+    """The fault of one simulated force sensor (a ``str``: ``'silent'`` still works)."""
+
+    NONE = 'none'
+    SILENT = 'silent'    # delivers no samples
+    STUCK = 'stuck'      # repeats its last value
 
 
 @dataclass(frozen=True)
@@ -61,6 +70,19 @@ class ImuNoiseParameters:
         if self.rate_hz <= 0.0 or self.angle_markov_time_constant_s <= 0.0 \
                 or self.yaw_markov_time_constant_s <= 0.0:
             raise ValueError('rate and Gauss-Markov time constants must be > 0')
+
+    def orientation_stddev_rad(self) -> float:
+        """Return the rms error of roll and pitch [rad] (bias, Gauss-Markov and white)."""
+        return math.sqrt(self.angle_white_stddev_rad ** 2 + self.angle_bias_stddev_rad ** 2
+                         + self.angle_markov_stddev_rad ** 2)
+
+    def gyro_stddev_rad_per_s(self) -> float:
+        """Return the gyroscope's white noise per sample [rad/s rms] at ``rate_hz``."""
+        return self.gyro_noise_density_rad_per_s_sqrt_hz * math.sqrt(self.rate_hz / 2.0)
+
+    def accel_stddev_m_per_s2(self) -> float:
+        """Return the accelerometer's white noise per sample [m/s^2 rms] at ``rate_hz``."""
+        return self.accel_noise_density_m_per_s2_sqrt_hz * math.sqrt(self.rate_hz / 2.0)
 
     @classmethod
     def noiseless(cls, rate_hz: float = 20.0) -> 'ImuNoiseParameters':
@@ -163,7 +185,7 @@ class ForceSensorModel:
         self.silent = np.zeros(LEG_COUNT, dtype=bool)
         self.stuck = np.zeros(LEG_COUNT, dtype=bool)
 
-    def set_fault(self, leg: int, mode: str) -> None:
+    def set_fault(self, leg: int, mode: Union[SensorFault, str]) -> None:
         """
         Set the fault of ``leg`` (1..6): ``none``, ``silent`` or ``stuck``.
 
@@ -172,10 +194,13 @@ class ForceSensorModel:
         if isinstance(leg, bool) or not isinstance(leg, (int, np.integer)) \
                 or not 1 <= leg <= LEG_COUNT:
             raise ValueError(f'leg must be in 1..{LEG_COUNT}, got {leg!r}')
-        if mode not in ('none', 'silent', 'stuck'):
-            raise ValueError(f'force sensor fault must be none, silent or stuck, got {mode!r}')
-        self.silent[leg - 1] = mode == 'silent'
-        self.stuck[leg - 1] = mode == 'stuck'
+        try:
+            fault = SensorFault(mode)
+        except ValueError:
+            raise ValueError(f'force sensor fault must be none, silent or stuck, '
+                             f'got {mode!r}') from None
+        self.silent[leg - 1] = fault is SensorFault.SILENT
+        self.stuck[leg - 1] = fault is SensorFault.STUCK
 
     def clear_faults(self) -> None:
         """Clear every sensor fault."""
