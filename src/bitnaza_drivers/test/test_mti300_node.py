@@ -315,6 +315,16 @@ def test_parameter_table_defaults_come_from_the_core_dataclasses():
     assert built['plausibility'] == PlausibilityLimits(history=5)
 
 
+def test_the_docs_page_holds_the_parameter_table():
+    path = os.path.join(os.path.dirname(__file__), '..', '..', '..', 'docs', 'mti300_driver.md')
+    with open(path, encoding='utf-8') as handle:
+        text = handle.read()
+    begin, end = '<!-- TABLE.markdown() begin -->\n', '\n<!-- TABLE.markdown() end -->'
+    assert begin in text and end in text
+    pasted = text[text.index(begin) + len(begin):text.index(end)]
+    assert pasted == TABLE.markdown(), 'docs/mti300_driver.md: paste TABLE.markdown() again'
+
+
 def _no_port(path, baudrate):
     raise OSError('no port in this test')
 

@@ -84,8 +84,9 @@ TABLE = ParameterTable({'driver': DriverSettings(), 'plausibility': Plausibility
     Param('plausibility.spike_rate_rad_per_s', 'largest jump of any rate-of-turn axis from the '
           'median of the last samples', 'rad/s', 0.05, 15.7,
           field='plausibility.spike_rate_rad_per_s', read_only=True),
-    Param('plausibility.spike_orientation_rad', 'orientation jump allowed on top of 1.5 |w| dt',
-          'rad', 0.001, 3.1416, field='plausibility.spike_orientation_rad', read_only=True),
+    Param('plausibility.spike_orientation_rad', 'orientation jump allowed on top of 1.5 x the '
+          'rate of turn x the time between samples', 'rad', 0.001, 3.1416,
+          field='plausibility.spike_orientation_rad', read_only=True),
     Param('plausibility.quaternion_norm_tolerance', 'largest deviation of the quaternion norm '
           'from 1 (also the orthonormality of a rotation matrix)', '1', 1e-6, 0.5,
           field='plausibility.quaternion_norm_tolerance', read_only=True),
