@@ -27,9 +27,10 @@ from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for
 from bitnaza_posture.system import bringup
-from bitnaza_posture.system.bringup import (auto_enable_allowed, BringupNode, DecimatedRecord,
-                                            PARAMETERS, PostureMonitor, progress_line,
-                                            RunningStats, usage, wants_help)
+from bitnaza_posture.system.bringup import (auto_enable_allowed, BringupNode, progress_line,
+                                            TABLE, usage, wants_help)
+from bitnaza_posture.system.posture_report import (DecimatedRecord, PostureMonitor,
+                                                   RunningStats)
 
 TOP = os.path.abspath(os.path.join(os.path.dirname(__file__), '..', '..', '..'))
 
@@ -159,7 +160,7 @@ def test_usage_lists_every_declared_parameter(ros_context):
     try:
         declared = set(node.list_parameters([], 0).names) - {
             'use_sim_time', 'start_type_description_service'}
-        assert declared == {name for name, *_ in PARAMETERS}
+        assert declared == set(TABLE.names)
         text = usage()
         for name in declared:
             assert f'  {name} (' in text
@@ -375,7 +376,7 @@ def test_help_prints_usage_and_starts_nothing(flag, ros_domain):
     elapsed = time.monotonic() - start
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith('usage: ros2 run bitnaza_posture bringup')
-    for name, *_ in PARAMETERS:
+    for name in TABLE.names:
         assert f'  {name} (' in done.stdout
     # No node was built: neither the start line, nor a log line, nor the report.
     assert '[bringup] ' not in done.stdout and '[INFO]' not in done.stderr + done.stdout

@@ -6,24 +6,24 @@ import pytest
 
 from bitnaza_msgs_py import contract
 from bitnaza_posture.system import experiments
-from bitnaza_posture.system.closed_loop import run_posture
+from bitnaza_posture.system.closed_loop import run_robot_fast
 
 
 @pytest.fixture(scope='module')
 def short_runs():
     """Three seconds of the parallel course for each controller."""
     return {
-        'funnel': run_posture('parallel', 'funnel', (750.0, 7.20, 250.0), duration_s=3.0),
-        'impedance': run_posture('parallel', 'impedance', duration_s=3.0),
+        'funnel': run_robot_fast('parallel', 'funnel', (750.0, 7.20, 250.0), duration_s=3.0),
+        'impedance': run_robot_fast('parallel', 'impedance', duration_s=3.0),
     }
 
 
 def test_fast_path_is_deterministic():
-    a = run_posture('rough', 'funnel', duration_s=1.0, seed=5)
-    b = run_posture('rough', 'funnel', duration_s=1.0, seed=5)
+    a = run_robot_fast('rough', 'funnel', duration_s=1.0, seed=5)
+    b = run_robot_fast('rough', 'funnel', duration_s=1.0, seed=5)
     np.testing.assert_array_equal(a.force_measured_n, b.force_measured_n)
     np.testing.assert_array_equal(a.imu_roll_rad, b.imu_roll_rad)
-    c = run_posture('rough', 'funnel', duration_s=1.0, seed=6)
+    c = run_robot_fast('rough', 'funnel', duration_s=1.0, seed=6)
     assert not np.array_equal(a.force_measured_n, c.force_measured_n)
 
 
@@ -43,17 +43,17 @@ def test_fast_path_samples_and_stands_level(short_runs):
 
 def test_unknown_controller_is_refused():
     with pytest.raises(ValueError, match='funnel or impedance'):
-        run_posture('flat', 'pid', duration_s=0.1)
+        run_robot_fast('flat', 'pid', duration_s=0.1)
 
 
 def test_tables_and_findings_use_the_papers_numbers():
     runs = {}
     for test in experiments.FUNNEL_SETS:
-        runs[test] = run_posture('rough', 'funnel', experiments.FUNNEL_SETS[test],
-                                 duration_s=1.5)
+        runs[test] = run_robot_fast('rough', 'funnel', experiments.FUNNEL_SETS[test],
+                                    duration_s=1.5)
     for test, (controller, course, funnel) in experiments.POSTURE_TESTS.items():
-        runs[test] = run_posture(course, controller, funnel or (750.0, 7.2, 250.0),
-                                 duration_s=1.0)
+        runs[test] = run_robot_fast(course, controller, funnel or (750.0, 7.2, 250.0),
+                                    duration_s=1.0)
     text = experiments.tables_markdown(runs, {})
     assert '| 1 | [750, 7.20, 250] | -281.2 ~ 446.3 | 727.5 |' in text
     assert '| 6 | FC [750, 7.2, 250] | parallel | -0.30 ~ 0.39 | 0.69 |' in text

@@ -9,7 +9,7 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from bitnaza_posture.funnel import (feasibility, funnel_boundary, make_parameters,
                                     PAPER_FUNNEL_SETS)
 from bitnaza_posture.system.leg_demo import write_leg_demo_figure
-from bitnaza_posture.system.simulated_leg import (pulse_disturbance, run_closed_loop, SimulatedLeg,
+from bitnaza_posture.system.simulated_leg import (pulse_disturbance, run_single_leg, SimulatedLeg,
                                                   step_profile)
 
 STEP_N = 1200.0          # larger than psi(0) = 1000 N of every paper set
@@ -42,8 +42,8 @@ def test_simulated_leg_integrates_kp_u_and_disturbance():
 def test_printed_sign_fails_where_the_corrected_sign_tracks(rate_hz):
     """Erratum 1: the same run with u = -sat(U_k) leaves the funnel; u = +sat(U_k) does not."""
     params = make_parameters(750.0, 7.2, 250.0)
-    runs = {sign: run_closed_loop(params, rate_hz, 2.0, _sine(), noise_std_n=5.0,
-                                  law_sign=sign) for sign in (1.0, -1.0)}
+    runs = {sign: run_single_leg(params, rate_hz, 2.0, _sine(), noise_std_n=5.0,
+                                 law_sign=sign) for sign in (1.0, -1.0)}
     good, printed = runs[1.0], runs[-1.0]
     assert good.violation.sum() == 0 and good.breach.sum() == 0
     assert np.abs(good.error_n).max() < 250.0
@@ -57,8 +57,8 @@ def test_printed_sign_fails_where_the_corrected_sign_tracks(rate_hz):
 def test_closed_loop_with_force_steps_larger_than_psi0(funnel, rate_hz):
     params = make_parameters(*funnel, disturbance_rate_bound_n_per_s=DISTURBANCE_N_PER_S)
     assert feasibility(params).feasible
-    r = run_closed_loop(params, rate_hz, 4.0, step_profile(step_n=STEP_N),
-                        pulse_disturbance(DISTURBANCE_N_PER_S), noise_std_n=10.0, seed=7)
+    r = run_single_leg(params, rate_hz, 4.0, step_profile(step_n=STEP_N),
+                       pulse_disturbance(DISTURBANCE_N_PER_S), noise_std_n=10.0, seed=7)
     psi0 = params.psi0_n
     dt = 1.0 / rate_hz
     # A step of 1200 N (+ sine + noise) leaves at most ~450 N to remove at
@@ -103,8 +103,8 @@ def test_property_no_breach_for_bounded_force_rate(
     """sup|dF*/dt| = 2 pi f A <= 1885 N/s < 2000 N/s: the corrected Theorem 1 applies."""
     params = make_parameters(*funnel)
     profile = _sine(amplitude_n, frequency_hz)
-    r = run_closed_loop(params, rate_hz, 1.5, profile, noise_std_n=noise_std_n, seed=seed,
-                        initial_force_n=profile(0.0) - initial_error_n, substeps=2)
+    r = run_single_leg(params, rate_hz, 1.5, profile, noise_std_n=noise_std_n, seed=seed,
+                       initial_force_n=profile(0.0) - initial_error_n, substeps=2)
     assert not r.violation.any()
     assert not r.breach.any()
     assert np.all(np.abs(r.error_n) < params.psi0_n)

@@ -136,7 +136,7 @@ def test_no_false_rejection_over_the_mock_courses(course, monkeypatch):
         return reading
 
     monkeypatch.setattr(closed_loop.RobotSimulator, 'imu_sample', checked)
-    closed_loop.run_posture(course=course, controller='funnel')
+    closed_loop.run_robot_fast(course=course, controller='funnel')
     assert len(verdicts) > 200
     assert [v for v in verdicts if not v.accepted] == []
     angles = [v.gravity_angle_rad for v in verdicts if math.isfinite(v.gravity_angle_rad)]

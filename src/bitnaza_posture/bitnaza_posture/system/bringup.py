@@ -21,68 +21,68 @@ import math
 import sys
 import time
 import traceback
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.config import config_file
+from bitnaza_msgs_py.config import config_file  # noqa: F401 (scripts/demo.py imports it here)
 from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_state,
                                       parse_imu)
 from bitnaza_msgs_py.node_tools import (init_process, make_executor, ParameterSet,
                                         StopSignals)
+from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_posture.funnel import DEFAULT_A_N, DEFAULT_B_PER_S, DEFAULT_XI_N
+from bitnaza_posture.system.graph import build_nodes, CONTROLLERS, GraphSpec, HARDWARE
+from bitnaza_posture.system.posture_report import (  # noqa: F401 (bringup's public names)
+    DecimatedRecord, format_report, PostureMonitor, RunningStats)
 
-HARDWARE = ('mock', 'mock_wire', 'robot')
 ENABLE_TIMEOUT_S = 30.0
-CONTROLLERS = ('funnel', 'impedance')
-RO = dict(read_only=True)
-# Bringup's parameters: (name, kind, default, description, declaration options); the node
-# declares them from this table and ``bringup --help`` prints it.
-PARAMETERS = [
-    ('hardware', 'string', 'mock', 'what stands for the robot',
-     dict(choices=list(HARDWARE), **RO)),
-    ('controller', 'string', 'funnel', 'leg force controller',
-     dict(choices=list(CONTROLLERS), **RO)),
-    ('course', 'string', 'parallel', 'mock robot course (flat, parallel, separated, rough '
-     'or a YAML path)', RO),
-    ('funnel.a', 'float', DEFAULT_A_N, 'funnel a of all six legs',
-     dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
-    ('funnel.b', 'float', DEFAULT_B_PER_S, 'funnel b of all six legs',
-     dict(unit='1/s', low=0.0, high=1e3, open_low=True, **RO)),
-    ('funnel.xi', 'float', DEFAULT_XI_N, 'funnel xi of all six legs',
-     dict(unit='N', low=0.0, high=1e5, open_low=True, **RO)),
-    ('duration_s', 'float', 0.0, 'run time; 0: the mock course duration plus settle time, '
-     'or until Ctrl-C on the robot', dict(unit='s', low=0.0, high=3600.0, **RO)),
-    ('start_delay_s', 'float', 3.0, 'mock robot stands this long before driving',
-     dict(unit='s', low=0.0, high=60.0, **RO)),
-    ('speed_m_per_s', 'float', 0.3, 'mock robot forward speed',
-     dict(unit='m/s', low=0.0, high=3.0, **RO)),
-    ('seed', 'int', 1, 'mock robot noise seed', dict(low=0, high=2 ** 31 - 1, **RO)),
-    ('enable_legs', 'bool', True, 'call /legs/enable once every force sensor reports (mock '
-     'hardware; with hardware robot only if auto_enable_on_robot is also set)', {}),
-    ('auto_enable_on_robot', 'bool', False, 'with hardware robot: let enable_legs enable '
-     'the real legs by itself, once per start of bringup (false: the legs move only after '
-     'an operator calls /legs/enable)', RO),
-    ('sim_time', 'bool', False, 'mock hardware only: the mock is the clock of the graph '
-     '(publishes /clock, one fixed physics step per tick) and every node runs with '
-     'use_sim_time, so a starved process slows simulated time instead of starving the '
-     'controllers; duration_s then counts simulated time', RO),
-    ('progress_period_s', 'float', 1.0, 'progress line period (0: none)',
-     dict(unit='s', low=0.0, high=60.0)),
-    ('executor', 'string', 'auto', 'rclpy executor (auto: the EventsExecutor)',
-     dict(choices=['auto', 'events', 'single'], **RO)),
-    ('report_json', 'string', '', 'write the posture report here (empty: no file)', {}),
-]
+EXECUTORS = ('auto', 'events', 'single')
+# Bringup's parameters: the graph's from system.graph.GraphSpec, the rest bringup's own;
+# the node declares them from this table and ``bringup --help`` prints it.
+TABLE = ParameterTable({'graph': GraphSpec()}, [
+    Param('hardware', 'what stands for the robot', field='graph.hardware', choices=HARDWARE,
+          read_only=True),
+    Param('controller', 'leg force controller', field='graph.controller',
+          choices=CONTROLLERS, read_only=True),
+    Param('course', 'mock robot course (flat, parallel, separated, rough or a YAML path)',
+          field='graph.course', read_only=True),
+    Param('funnel.a', 'funnel a of all six legs', 'N', 0.0, 1e5, open_low=True,
+          field='graph.funnel_a_n', read_only=True),
+    Param('funnel.b', 'funnel b of all six legs', '1/s', 0.0, 1e3, open_low=True,
+          field='graph.funnel_b_per_s', read_only=True),
+    Param('funnel.xi', 'funnel xi of all six legs', 'N', 0.0, 1e5, open_low=True,
+          field='graph.funnel_xi_n', read_only=True),
+    Param('duration_s', 'run time; 0: the mock course duration plus settle time, or until '
+          'Ctrl-C on the robot', 's', 0.0, 3600.0, default=0.0, read_only=True),
+    Param('start_delay_s', 'mock robot stands this long before driving', 's', 0.0, 60.0,
+          field='graph.start_delay_s', read_only=True),
+    Param('speed_m_per_s', 'mock robot forward speed', 'm/s', 0.0, 3.0,
+          field='graph.speed_m_per_s', read_only=True),
+    Param('seed', 'mock robot noise seed', '', 0, 2 ** 31 - 1, field='graph.seed',
+          read_only=True),
+    Param('enable_legs', 'call /legs/enable once every force sensor reports (mock hardware; '
+          'with hardware robot only if auto_enable_on_robot is also set)', default=True),
+    Param('auto_enable_on_robot', 'with hardware robot: let enable_legs enable the real legs '
+          'by itself, once per start of bringup (false: the legs move only after an operator '
+          'calls /legs/enable)', default=False, read_only=True),
+    Param('sim_time', 'mock hardware only: the mock is the clock of the graph (publishes '
+          '/clock, one fixed physics step per tick) and every node runs with use_sim_time, '
+          'so a starved process slows simulated time instead of starving the controllers; '
+          'duration_s then counts simulated time', field='graph.sim_time', read_only=True),
+    Param('progress_period_s', 'progress line period (0: none)', 's', 0.0, 60.0,
+          default=1.0),
+    Param('executor', 'rclpy executor (auto: the EventsExecutor)', default='auto',
+          choices=EXECUTORS, read_only=True),
+    Param('report_json', 'write the posture report here (empty: no file)', default=''),
+])
 
 
 def usage() -> str:
@@ -98,11 +98,13 @@ def usage() -> str:
         'SIGQUIT) stops the legs and ends the run.',
         '',
         'parameters (default):']
-    for name, kind, default, description, options in PARAMETERS:
-        unit = f" [{options['unit']}]" if 'unit' in options else ''
-        extra = f", one of {options['choices']}" if 'choices' in options else ''
-        ro = ', read-only' if options.get('read_only') else ''
-        lines.append(f'  {name} ({kind}, {default!r}){unit}: {description}{extra}{ro}')
+    for row in TABLE:
+        p = row.param
+        unit = f' [{p.unit}]' if p.unit else ''
+        extra = f', one of {list(p.choices)}' if p.choices else ''
+        ro = ', read-only' if p.read_only else ''
+        lines.append(f'  {p.name} ({row.kind}, {row.default!r}){unit}: {p.description}'
+                     f'{extra}{ro}')
     return '\n'.join(lines)
 
 
@@ -114,226 +116,6 @@ def wants_help(args: Sequence[str]) -> bool:
     return '-h' in own or '--help' in own
 
 
-class RunningStats:
-    """Streaming statistics of one signal: count, min, max, mean and variance (Welford)."""
-
-    __slots__ = ('count', 'min', 'max', 'mean', '_m2')
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.min = math.inf
-        self.max = -math.inf
-        self.mean = 0.0
-        self._m2 = 0.0
-
-    def add(self, value: float) -> None:
-        """Add one finite sample."""
-        self.count += 1
-        if value < self.min:
-            self.min = value
-        if value > self.max:
-            self.max = value
-        delta = value - self.mean
-        self.mean += delta / self.count
-        self._m2 += delta * (value - self.mean)
-
-    @property
-    def range(self) -> float:
-        """Return max - min (nan without samples)."""
-        return self.max - self.min if self.count else math.nan
-
-    @property
-    def std(self) -> float:
-        """Return the population standard deviation (nan without samples)."""
-        return math.sqrt(self._m2 / self.count) if self.count else math.nan
-
-
-class DecimatedRecord:
-    """
-    A bounded record of a whole run for figures: at most ``capacity`` rows, evenly decimated.
-
-    Rows are kept every ``stride``-th sample; when the record fills up every second row is
-    dropped and the stride doubles, so the record always spans the run from its start with
-    between ``capacity / 2`` and ``capacity`` rows. A column named in ``sticky`` keeps the
-    maximum of the samples a kept row stands for (an event between two kept rows is not lost).
-    Memory is allocated once (numpy), nothing grows with the run's length.
-    """
-
-    def __init__(self, columns: int, capacity: int = 4096, sticky: Optional[int] = None):
-        if capacity < 2 or capacity % 2:
-            raise ValueError(f'capacity must be even and >= 2, got {capacity}')
-        self._rows = np.zeros((capacity, columns))
-        self._capacity = capacity
-        self._sticky = sticky
-        self._length = 0
-        self._stride = 1
-        self._seen = 0
-        self._pending = 0.0
-
-    def __len__(self) -> int:
-        """Return the number of rows kept."""
-        return self._length
-
-    @property
-    def stride(self) -> int:
-        """Return how many samples one kept row stands for."""
-        return self._stride
-
-    def append(self, *row: float) -> None:
-        """Offer one sample; it is kept when it falls on the stride."""
-        sticky = self._sticky
-        if sticky is not None:
-            self._pending = max(self._pending, row[sticky])
-        self._seen += 1
-        if (self._seen - 1) % self._stride:
-            return
-        if self._length == self._capacity:
-            rows = self._rows
-            if sticky is not None:
-                np.maximum(rows[0::2, sticky], rows[1::2, sticky], out=rows[0::2, sticky])
-            half = self._capacity // 2
-            rows[:half] = rows[0::2]
-            self._length = half
-            self._stride *= 2
-            # The sample seen now lies on the old stride; keep it only on the new one.
-            if (self._seen - 1) % self._stride:
-                return
-        self._rows[self._length] = row
-        if sticky is not None:
-            self._rows[self._length, sticky] = self._pending
-            self._pending = 0.0
-        self._length += 1
-
-    def array(self) -> np.ndarray:
-        """Return the kept rows (a copy), one row per kept sample."""
-        return self._rows[:self._length].copy()
-
-
-class PostureMonitor:
-    """
-    Collects the posture report from the graph's topics (ROS-free bookkeeping).
-
-    Every buffer is bounded, so bringup can run for hours: the report's figures are streaming
-    statistics (min, max, mean and variance of roll and pitch; force-error min and max; counts)
-    and the figures' samples a :class:`DecimatedRecord` per stream.
-    """
-
-    def __init__(self, skip_s: Sequence[float] = (0.0, 1.0), record_rows: int = 4096) -> None:
-        """
-        Create an empty monitor.
-
-        :param skip_s: the windows the angle statistics are kept for, each starting this
-            long after the first IMU sample [s]; :meth:`summary` accepts these
-        :param record_rows: rows of each bounded record for figures
-        """
-        self.imu_t0_s: Optional[float] = None
-        self.last_roll_rad: Optional[float] = None
-        self.last_pitch_rad: Optional[float] = None
-        self._angle_stats: Dict[float, Tuple[RunningStats, RunningStats]] = {
-            float(s): (RunningStats(), RunningStats()) for s in skip_s}
-        self.error_min_n = [math.inf] * contract.LEG_COUNT
-        self.error_max_n = [-math.inf] * contract.LEG_COUNT
-        self.events = [0] * contract.LEG_COUNT
-        self.violations = [0] * contract.LEG_COUNT
-        self.funnel_ticks = [0] * contract.LEG_COUNT
-        # (time_s, roll_rad, pitch_rad) and per leg (time_s, error_n, funnel_n, event)
-        self.imu_record = DecimatedRecord(3, record_rows)
-        self.funnel_records = [DecimatedRecord(4, record_rows, sticky=3)
-                               for _ in contract.LEG_NUMBERS]
-        self.watchdog_stops: Dict[str, str] = {}
-        self.hardware_stops: Dict[str, str] = {}     # drivers' or mock's ERROR, first one
-        self.hardware_overruns = 0
-        self.force_samples = 0
-        self.nonzero_commands_after_stop = 0
-        self.commands = 0
-        self.first_force_wall_s: Optional[float] = None
-
-    def add_imu(self, t_s: float, roll_rad: float, pitch_rad: float) -> None:
-        """Record one IMU sample."""
-        if self.imu_t0_s is None:
-            self.imu_t0_s = t_s
-        self.last_roll_rad, self.last_pitch_rad = roll_rad, pitch_rad
-        roll_deg, pitch_deg = math.degrees(roll_rad), math.degrees(pitch_rad)
-        for skip, (roll, pitch) in self._angle_stats.items():
-            if t_s >= self.imu_t0_s + skip:
-                roll.add(roll_deg)
-                pitch.add(pitch_deg)
-        self.imu_record.append(t_s, roll_rad, pitch_rad)
-
-    def add_funnel_state(self, leg: int, record: Dict[str, float], count_errors: bool) -> None:
-        """Record one funnel-state message of ``leg``."""
-        i = leg - 1
-        self.funnel_ticks[i] += 1
-        self.events[i] = max(self.events[i], int(record['event_count']))
-        if record['violation'] > 0.5:
-            self.violations[i] += 1
-        e = record['error_n']
-        self.funnel_records[i].append(record['time_s'], e, record['funnel_n'],
-                                      1.0 if record['event'] > 0.5 else 0.0)
-        if count_errors and math.isfinite(e):
-            self.error_min_n[i] = min(self.error_min_n[i], e)
-            self.error_max_n[i] = max(self.error_max_n[i], e)
-
-    def worst_error_n(self) -> Optional[float]:
-        """Return the largest |force error| counted so far [N] (None before any)."""
-        return max((max(abs(lo), abs(hi)) for lo, hi in zip(self.error_min_n, self.error_max_n)
-                    if math.isfinite(lo)), default=None)
-
-    def summary(self, skip_s: float = 0.0) -> Dict[str, object]:
-        """Return the posture report; angles from IMU samples later than ``skip_s``."""
-        try:
-            roll, pitch = self._angle_stats[float(skip_s)]
-        except KeyError:
-            raise ValueError(f'skip_s {skip_s} is not one of the kept windows '
-                             f'{sorted(self._angle_stats)}') from None
-        out: Dict[str, object] = {'imu_samples': roll.count, 'force_samples':
-                                  self.force_samples}
-        if roll.count:
-            out.update(roll_min_deg=roll.min, roll_max_deg=roll.max,
-                       roll_range_deg=roll.max - roll.min, pitch_min_deg=pitch.min,
-                       pitch_max_deg=pitch.max, pitch_range_deg=pitch.max - pitch.min)
-            which = 'roll' if out['roll_range_deg'] >= out['pitch_range_deg'] else 'pitch'
-            out.update(angle=which, angle_range_deg=out[f'{which}_range_deg'],
-                       roll_mean_deg=roll.mean, roll_std_deg=roll.std,
-                       pitch_mean_deg=pitch.mean, pitch_std_deg=pitch.std)
-        out.update(force_error_min_n=[None if math.isinf(v) else v for v in self.error_min_n],
-                   force_error_max_n=[None if math.isinf(v) else v for v in self.error_max_n],
-                   events=list(self.events), violations=list(self.violations),
-                   funnel_ticks=list(self.funnel_ticks),
-                   watchdog_stops=dict(self.watchdog_stops),
-                   hardware_stops=dict(self.hardware_stops),
-                   hardware_overruns=self.hardware_overruns)
-        return out
-
-
-def format_report(summary: Dict[str, object], title: str) -> str:
-    """Return the posture report as text."""
-    lines = [f'== {title}']
-    if 'roll_range_deg' in summary:
-        lines.append(f"roll  {summary['roll_min_deg']:+.3f} .. {summary['roll_max_deg']:+.3f} "
-                     f"deg  (range {summary['roll_range_deg']:.3f} deg)")
-        lines.append(f"pitch {summary['pitch_min_deg']:+.3f} .. "
-                     f"{summary['pitch_max_deg']:+.3f} deg  "
-                     f"(range {summary['pitch_range_deg']:.3f} deg)")
-    else:
-        lines.append('no IMU samples received')
-    lines.append('leg  E-force min .. max [N]   range [N]  events  violations')
-    for i in range(contract.LEG_COUNT):
-        lo, hi = summary['force_error_min_n'][i], summary['force_error_max_n'][i]
-        if lo is None:
-            lines.append(f'  {i + 1}  (no funnel state)')
-            continue
-        lines.append(f'  {i + 1}  {lo:+8.1f} .. {hi:+8.1f}   {hi - lo:8.1f}  '
-                     f"{summary['events'][i]:6d}  {summary['violations'][i]:10d}")
-    stops = summary['watchdog_stops']
-    lines.append('watchdog stops: ' + (', '.join(f'{k}: {v}' for k, v in stops.items())
-                                       if stops else 'none'))
-    hardware = summary.get('hardware_stops') or {}
-    lines.append('hardware stops: ' + (', '.join(f'{k}: {v}' for k, v in hardware.items())
-                                       if hardware else 'none'))
-    return '\n'.join(lines)
-
-
 class BringupNode(Node):
     """The bringup's own node: parameters, legs enable, progress and the posture report."""
 
@@ -341,13 +123,11 @@ class BringupNode(Node):
         super().__init__('bringup', **kwargs)
         p = ParameterSet(self)
         self.params = p
-        declarers = {'float': p.declare_float, 'int': p.declare_int, 'bool': p.declare_bool,
-                     'string': p.declare_string}
-        for name, kind, default, description, options in PARAMETERS:
-            declarers[kind](name, default, description, **options)
-        p.add_check(lambda v: 'sim_time needs mock hardware (mock or mock_wire)'
-                    if v['sim_time'] and v['hardware'] == 'robot' else None)
+        p.declare_table(TABLE)
+        p.add_check(lambda values: TABLE.build(values)['graph'].problem())
         p.finish()
+        # Every parameter the graph depends on is read-only: the graph is fixed from here.
+        self.graph: GraphSpec = TABLE.build(p.values)['graph']
         self.monitor = PostureMonitor()
         self.enabled = False
         self._enable_future = None
@@ -507,59 +287,8 @@ def progress_line(t_s: float, enabled: bool, roll_rad: Optional[float],
 
 
 def build_graph(bringup: BringupNode, context=None) -> List[Node]:
-    """Create the hardware, planner and controller nodes bringup's parameters ask for."""
-    from bitnaza_posture.funnel_controller_node import FunnelControllerNode
-    from bitnaza_posture.impedance_controller_node import ImpedanceControllerNode
-    from bitnaza_posture.posture_planner_node import PosturePlannerNode
-    v = bringup.value
-    nodes: List[Node] = []
-
-    def params_file(package, name):
-        return ['--ros-args', '--params-file', config_file(package, name)]
-
-    mock_overrides = [Parameter('course', value=v['course']),
-                      Parameter('drive_after_enable', value=True),
-                      Parameter('start_delay_s', value=v['start_delay_s']),
-                      Parameter('speed_m_per_s', value=v['speed_m_per_s']),
-                      Parameter('seed', value=v['seed'])]
-    # With sim_time the mock publishes /clock and every other node follows it.
-    clock = [Parameter('use_sim_time', value=True)] if v['sim_time'] else []
-    if v['sim_time']:
-        mock_overrides.append(Parameter('sim_time', value=True))
-    if v['hardware'] == 'mock':
-        from bitnaza_drivers.mock.mock_hardware_node import MockHardwareNode
-        nodes.append(MockHardwareNode(context=context,
-                                      cli_args=params_file('bitnaza_drivers',
-                                                           'mock_hardware.yaml'),
-                                      parameter_overrides=mock_overrides))
-    elif v['hardware'] == 'mock_wire':
-        from bitnaza_drivers.mock.mock_wire import build_mock_wire_graph
-        nodes += build_mock_wire_graph(context=context, mock_overrides=mock_overrides)
-    else:
-        from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
-        from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
-        nodes.append(Mti300DriverNode(context=context, cli_args=params_file(
-            'bitnaza_drivers', 'mti300_driver.yaml')))
-        nodes.append(LegCanDriverNode(context=context, cli_args=params_file(
-            'bitnaza_drivers', 'leg_can_driver.yaml')))
-    nodes.append(PosturePlannerNode(context=context, cli_args=params_file(
-        'bitnaza_posture', 'posture_planner.yaml'), parameter_overrides=list(clock)))
-    for leg in contract.LEG_NUMBERS:
-        if v['controller'] == 'funnel':
-            nodes.append(FunnelControllerNode(
-                context=context, namespace=contract.leg_namespace(leg),
-                cli_args=params_file('bitnaza_posture', 'funnel_controller.yaml'),
-                parameter_overrides=[Parameter('leg', value=leg),
-                                     Parameter('funnel.a', value=v['funnel.a']),
-                                     Parameter('funnel.b', value=v['funnel.b']),
-                                     Parameter('funnel.xi', value=v['funnel.xi'])]
-                + clock))
-        else:
-            nodes.append(ImpedanceControllerNode(
-                context=context, namespace=contract.leg_namespace(leg),
-                cli_args=params_file('bitnaza_posture', 'impedance_controller.yaml'),
-                parameter_overrides=[Parameter('leg', value=leg)] + clock))
-    return nodes
+    """Create the hardware, planner and controller nodes of bringup's graph."""
+    return build_nodes(bringup.graph, context)
 
 
 def run_duration_s(bringup: BringupNode) -> float:
@@ -567,13 +296,14 @@ def run_duration_s(bringup: BringupNode) -> float:
     v = bringup.value
     if v['duration_s'] > 0.0:
         return v['duration_s']
-    if v['hardware'] == 'robot':
+    graph = bringup.graph
+    if not graph.mock:
         return math.inf
     from bitnaza_drivers.mock.courses import load_course
-    course = load_course(v['course'], seed=v['seed'])
+    course = load_course(graph.course, seed=graph.seed)
     # From the legs' enable (the mock waits for it): the stand-still delay, the crossing and
     # a second to come to rest.
-    return 1.0 + course.duration_s(v['speed_m_per_s'], v['start_delay_s'])
+    return 1.0 + course.duration_s(graph.speed_m_per_s, graph.start_delay_s)
 
 
 class BringupSession:

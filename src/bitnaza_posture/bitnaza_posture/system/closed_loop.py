@@ -1,5 +1,6 @@
 """
-The fast deterministic path: planner and leg controllers stepped against the mock physics.
+The fast deterministic path of the whole robot: planner and six leg controllers stepped
+against the mock physics (:func:`run_robot_fast`).
 
 The same classes the nodes wrap (``PosturePlanner``, ``FunnelController``,
 ``ImpedanceLegController``) run against ``RobotSimulator`` in one loop at the force-loop
@@ -9,7 +10,7 @@ posture report uses those samples, as the paper's tables do. Plain Python and nu
 import math
 import operator
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -17,10 +18,11 @@ from bitnaza_drivers.mock.courses import Course, load_course
 from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_msgs_py import contract, robot
 from bitnaza_msgs_py.contract import LEG_COUNT
-from bitnaza_posture.funnel import (FunnelController, FunnelParameters, make_parameters,
-                                    PAPER_FUNNEL_SETS)
+from bitnaza_posture.funnel import FunnelController, FunnelParameters, PAPER_FUNNEL_SETS
 from bitnaza_posture.impedance import ImpedanceConfig, ImpedanceLegController
 from bitnaza_posture.planner import euler_rates, PlannerConfig, PosturePlanner
+from bitnaza_posture.system.graph import GraphSpec
+from bitnaza_posture.system.posture_report import posture_report
 
 PAPER_BEST_FUNNEL: Tuple[float, float, float] = PAPER_FUNNEL_SETS[0]
 
@@ -57,7 +59,7 @@ class PostureRun:
         return self.force_desired_n - self.force_measured_n
 
     def summary(self) -> Dict[str, object]:
-        """Return the posture report: angle variation and range [deg], force errors [N]."""
+        """Return the posture report (``posture_report``) with the run's name and timing."""
         roll = np.degrees(self.imu_roll_rad)
         pitch = np.degrees(self.imu_pitch_rad)
         err = self.force_error_n
@@ -67,42 +69,39 @@ class PostureRun:
             'name': self.name, 'controller': self.controller, 'course': self.course,
             'funnel': list(self.funnel) if self.funnel else None,
             'duration_s': float(self.time_s[-1] - self.time_s[0]) if len(self.time_s) else 0.0,
-            'roll_min_deg': float(roll.min()), 'roll_max_deg': float(roll.max()),
-            'roll_range_deg': float(np.ptp(roll)),
-            'pitch_min_deg': float(pitch.min()), 'pitch_max_deg': float(pitch.max()),
-            'pitch_range_deg': float(np.ptp(pitch)),
-            'force_error_min_n': [float(v) for v in err_s.min(axis=0)],
-            'force_error_max_n': [float(v) for v in err_s.max(axis=0)],
-            'events': [int(v) for v in self.events],
-            'violations': [int(v) for v in self.violations],
-            'real_time_factor': (float(self.time_s[-1]) / self.wall_time_s
-                                 if self.wall_time_s > 0 else math.inf),
+            'imu_samples': int(len(self.imu_time_s)),
         }
-        # One angle figure per run as in the paper's tables: the larger of roll and pitch.
-        which = 'roll' if out['roll_range_deg'] >= out['pitch_range_deg'] else 'pitch'
-        out['angle'] = which
-        out['angle_min_deg'] = out[f'{which}_min_deg']
-        out['angle_max_deg'] = out[f'{which}_max_deg']
-        out['angle_range_deg'] = out[f'{which}_range_deg']
+        out.update(posture_report(
+            float(roll.min()), float(roll.max()), float(pitch.min()), float(pitch.max()),
+            err_s.min(axis=0), err_s.max(axis=0), self.events, self.violations))
+        out['real_time_factor'] = (float(self.time_s[-1]) / self.wall_time_s
+                                   if self.wall_time_s > 0 else math.inf)
         return out
 
 
 def funnel_parameters(funnel: Sequence[float], **kwargs) -> FunnelParameters:
     """Return the controller parameters of a funnel set [a, b, xi] (the rest default)."""
     a_n, b_per_s, xi_n = (float(v) for v in funnel)
-    return make_parameters(a_n, b_per_s, xi_n, **kwargs)
+    return GraphSpec(funnel_a_n=a_n, funnel_b_per_s=b_per_s,
+                     funnel_xi_n=xi_n).funnel_parameters(**kwargs)
 
 
-def run_posture(course: str = 'parallel', controller: str = 'funnel',
-                funnel: Sequence[float] = PAPER_BEST_FUNNEL, rate_hz: float = 250.0,
-                imu_rate_hz: float = 20.0, seed: int = 1, duration_s: Optional[float] = None,
-                speed_m_per_s: float = 0.3, planner_config: Optional[PlannerConfig] = None,
-                impedance_config: Optional[ImpedanceConfig] = None,
-                sim_params: Optional[SimulationParameters] = None,
-                force_reference: str = 'static', name: str = '',
-                funnel_options: Optional[Dict[str, float]] = None) -> PostureRun:
+def run_robot_fast(course: Union[str, Course] = 'parallel', controller: str = 'funnel',
+                   funnel: Sequence[float] = PAPER_BEST_FUNNEL, rate_hz: float = 250.0,
+                   imu_rate_hz: float = 20.0, seed: int = 1,
+                   duration_s: Optional[float] = None, speed_m_per_s: float = 0.3,
+                   planner_config: Optional[PlannerConfig] = None,
+                   impedance_config: Optional[ImpedanceConfig] = None,
+                   sim_params: Optional[SimulationParameters] = None,
+                   force_reference: str = 'static', name: str = '',
+                   funnel_options: Optional[Dict[str, float]] = None) -> PostureRun:
     """
-    Cross a course with the planner and six leg controllers; return the time series.
+    Cross a course with the whole robot (planner, six leg controllers); return the time series.
+
+    The graph is the real-time one's description (``system.graph.GraphSpec``: the same
+    controller choice, course, seed, speed and funnel set, checked the same way), stepped
+    in one loop without DDS. For one leg against a force profile see
+    ``simulated_leg.run_single_leg``.
 
     :param course: course name (config/courses), path, or a ``Course`` (e.g. with its map
         error changed)
@@ -116,8 +115,12 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
         the assumed stiffness, ...) for every leg
     """
     import time as _time
-    if controller not in ('funnel', 'impedance'):
-        raise ValueError(f'controller must be funnel or impedance, got {controller!r}')
+    a_n, b_per_s, xi_n = (float(v) for v in funnel)
+    graph = GraphSpec(controller=controller,
+                      course=course.name if isinstance(course, Course) else course,
+                      funnel_a_n=a_n, funnel_b_per_s=b_per_s, funnel_xi_n=xi_n, seed=seed,
+                      speed_m_per_s=speed_m_per_s)
+    graph.validate()
     params = sim_params or SimulationParameters()
     params = params.with_(speed_m_per_s=speed_m_per_s)
     terrain = course if isinstance(course, Course) else load_course(course, seed=seed)
@@ -127,7 +130,7 @@ def run_posture(course: str = 'parallel', controller: str = 'funnel',
     imu_period = 1.0 / imu_rate_hz
     end_s = duration_s if duration_s is not None else sim.course_duration_s()
     n = int(round(end_s * rate_hz))
-    fparams = funnel_parameters(funnel, **(funnel_options or {})) \
+    fparams = graph.funnel_parameters(**(funnel_options or {})) \
         if controller == 'funnel' else None
     funnels = [FunnelController(fparams) for _ in range(LEG_COUNT)] if fparams else []
     impedances = [ImpedanceLegController(impedance_config or ImpedanceConfig())

@@ -8,7 +8,7 @@ crossing seeded rough ground with the planner and six funnel controllers. Tests 
 impedance baseline with the preset foot trajectory, funnel [600, 7.20, 400] and funnel
 [750, 7.20, 250], each on the parallel and the separated slopes.
 
-Two paths: the fast deterministic one (``closed_loop.run_posture``: the same controller and
+Two paths: the fast deterministic one (``closed_loop.run_robot_fast``: the same controller and
 planner classes stepped against the physics, no DDS), and the real-time one (``bringup`` on
 the mock robot, the nodes over ROS topics) for Tests 4-9. Output in the results folder:
 ``tables.md`` (the paper's format, the paper's hardware numbers beside ours),
@@ -26,7 +26,7 @@ import numpy as np
 
 from bitnaza_msgs_py import contract
 from bitnaza_posture.funnel import PAPER_FUNNEL_SETS
-from bitnaza_posture.system.closed_loop import PostureRun, run_posture
+from bitnaza_posture.system.closed_loop import PostureRun, run_robot_fast
 
 FUNNEL_SETS = dict(enumerate(PAPER_FUNNEL_SETS, start=1))
 PAPER_FORCE = {1: (-281.2, 446.3, 727.5), 2: (-853.7, 882.6, 1736.3),
@@ -67,11 +67,11 @@ def run_fast(seed: int = 1) -> Dict[int, PostureRun]:
     """Run all nine tests on the fast path; return the runs by test number."""
     runs: Dict[int, PostureRun] = {}
     for test, funnel in FUNNEL_SETS.items():
-        runs[test] = run_posture(FORCE_TEST_COURSE, 'funnel', funnel, seed=seed,
-                                 name=f'test{test}')
+        runs[test] = run_robot_fast(FORCE_TEST_COURSE, 'funnel', funnel, seed=seed,
+                                    name=f'test{test}')
     for test, (controller, course, funnel) in POSTURE_TESTS.items():
-        runs[test] = run_posture(course, controller, funnel or FUNNEL_SETS[1], seed=seed,
-                                 name=f'test{test}')
+        runs[test] = run_robot_fast(course, controller, funnel or FUNNEL_SETS[1], seed=seed,
+                                    name=f'test{test}')
     return runs
 
 

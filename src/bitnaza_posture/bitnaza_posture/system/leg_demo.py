@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from bitnaza_posture.funnel import (  # noqa: E402
     feasibility, make_parameters, PAPER_FUNNEL_SETS)
 from bitnaza_posture.system.simulated_leg import (  # noqa: E402
-    pulse_disturbance, run_closed_loop, step_profile)
+    pulse_disturbance, run_single_leg, step_profile)
 
 DEMO_RATE_HZ = 250.0
 DEMO_DURATION_S = 4.0
@@ -35,9 +35,9 @@ def run_demo_sets(rate_hz: float = DEMO_RATE_HZ, duration_s: float = DEMO_DURATI
     for a_n, b_per_s, xi_n in PAPER_FUNNEL_SETS:
         params = make_parameters(a_n, b_per_s, xi_n,
                                  disturbance_rate_bound_n_per_s=DEMO_DISTURBANCE_N_PER_S)
-        result = run_closed_loop(params, rate_hz, duration_s, step_profile(),
-                                 pulse_disturbance(DEMO_DISTURBANCE_N_PER_S),
-                                 noise_std_n=noise_std_n, seed=seed)
+        result = run_single_leg(params, rate_hz, duration_s, step_profile(),
+                                pulse_disturbance(DEMO_DISTURBANCE_N_PER_S),
+                                noise_std_n=noise_std_n, seed=seed)
         runs.append({'set': (a_n, b_per_s, xi_n), 'result': result,
                      'feasibility': feasibility(params)})
     return runs

@@ -102,12 +102,12 @@ class ClosedLoopResult:
         }
 
 
-def run_closed_loop(params: FunnelParameters, rate_hz: float, duration_s: float,
-                    force_desired: Profile, disturbance_rate: Profile = _zero,
-                    noise_std_n: float = 0.0, seed: int = 0,
-                    initial_force_n: Optional[float] = None, law_sign: float = 1.0,
-                    plant_kp_n_per_s: Optional[float] = None,
-                    substeps: int = 10) -> ClosedLoopResult:
+def run_single_leg(params: FunnelParameters, rate_hz: float, duration_s: float,
+                   force_desired: Profile, disturbance_rate: Profile = _zero,
+                   noise_std_n: float = 0.0, seed: int = 0,
+                   initial_force_n: Optional[float] = None, law_sign: float = 1.0,
+                   plant_kp_n_per_s: Optional[float] = None,
+                   substeps: int = 10) -> ClosedLoopResult:
     """
     Run the funnel controller against a :class:`SimulatedLeg`.
 
