@@ -1,0 +1,124 @@
+"""
+The analysis of benchmarks/bench_wire_latency.py on synthetic records with a known answer.
+
+A perfect schedule (every frame, command and RPDO in its cycle) must give a same-cycle ratio
+of 1 and the wire-to-wire latency the schedule implies; each way a cycle can go wrong (a
+frame after the tick that should take it, a command after the tick that should send it, an
+RPDO whose value is not the command's) must be counted as such, exactly once.
+"""
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'benchmarks'))
+
+import bench_wire_latency as bench  # noqa: E402
+
+PERIOD_S = 0.004
+CYCLES = 200
+LEGS = (1, 2, 3, 4, 5, 6)
+SYNC_AFTER_S = 0.0003       # tick start -> SYNC at the drives
+FRAME_AFTER_S = 0.0005      # tick start -> force frames sent by the sensors
+PUBLISH_AFTER_S = 0.0002    # tick start -> /legs/force published
+COMMAND_AFTER_S = 0.0012    # publish -> command in the driver's intake
+RPDO_AFTER_S = 0.0001       # tick start -> RPDO at the drive
+
+
+def schedule(late_frame=None, late_command=None, wrong_rpdo=None):
+    """
+    Return (driver, bus) records of a run in which every step is on time except as asked.
+
+    :param late_frame: (sync, leg): that frame reaches the driver only after the next tick
+    :param late_command: (tick, leg): the command computed from that tick's publish arrives
+        after the next tick started
+    :param wrong_rpdo: (tick, leg): that RPDO carries another value than the command
+    """
+    ticks = [(1.0 + n * PERIOD_S, 1.0 + n * PERIOD_S + 0.0004) for n in range(CYCLES)]
+    frames, rpdos, syncs, forces, commands = [], [], [], [], []
+
+    def value(n, leg):
+        return 70000 + 37 * n + 11 * leg          # 0.01 N, distinct per SYNC and leg
+
+    def velocity(n, leg):
+        return (n * 6 + leg) * 1e-5               # m/s, distinct per sample and leg
+
+    for n, (start, _end) in enumerate(ticks):
+        syncs.append(start + SYNC_AFTER_S)
+        for leg in LEGS:
+            sent = start + FRAME_AFTER_S
+            if late_frame == (n, leg):
+                sent = start + PERIOD_S + 0.0001      # after tick n + 1 started
+            frames.append((n + 1, leg, value(n, leg), sent))
+    for n in range(1, CYCLES):
+        start = ticks[n][0]
+        t_pub = start + PUBLISH_AFTER_S
+        # What the driver has at tick n: the newest frame sent before it started.
+        efforts = []
+        for leg in LEGS:
+            newest = max((f for f in frames if f[1] == leg and f[3] < start),
+                         key=lambda f: f[3])
+            efforts.append(newest[2] / 100.0)
+        stamp = 10_000_000_000 + n
+        forces.append((stamp, t_pub, tuple(efforts)))
+        for leg in LEGS:
+            t_cmd = t_pub + COMMAND_AFTER_S
+            if late_command == (n, leg):
+                t_cmd = start + PERIOD_S + 0.0008
+            commands.append((leg, stamp, velocity(n, leg), t_cmd))
+    commands.sort(key=lambda c: c[3])
+    for k in range(2, CYCLES):
+        start = ticks[k][0]
+        for leg in LEGS:
+            latest = max((c for c in commands if c[0] == leg and c[3] < start),
+                         key=lambda c: c[3])
+            target = int(round(latest[2] * 1e6))
+            if wrong_rpdo == (k, leg):
+                target += 50
+            rpdos.append((k, leg, 0x0F, target, start + RPDO_AFTER_S))
+    driver = {'ticks': ticks, 'forces': forces, 'commands': commands}
+    bus = {'syncs': syncs, 'frames': frames, 'rpdos': rpdos}
+    return driver, bus
+
+
+def analyse(driver, bus):
+    """Run the benchmark's analysis over the middle of the synthetic run."""
+    window = (1.0 + 10 * PERIOD_S, 1.0 + (CYCLES - 20) * PERIOD_S)
+    return bench.analyse(driver, [bus], [LEGS], 1.0 / PERIOD_S, 1e6, window)
+
+
+def test_perfect_schedule_is_all_same_cycle_with_the_implied_latency():
+    r = analyse(*schedule())
+    assert r['cycles'] > 150
+    assert r['same_cycle'] == 1.0
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
+    # Frame at tick n - 1 + 0.5 ms, carried by the RPDO of tick n + 1 at + 0.1 ms.
+    expected_ms = (2 * PERIOD_S - FRAME_AFTER_S + RPDO_AFTER_S) * 1e3
+    for figure in r['wire_ms'] + r['wire_all6_ms']:
+        assert figure == pytest.approx(expected_ms, abs=1e-6)
+    assert r['loop_ms'][1] == pytest.approx(COMMAND_AFTER_S * 1e3, abs=1e-6)
+    assert r['slack_ms'][0] == pytest.approx(
+        (PERIOD_S - PUBLISH_AFTER_S - COMMAND_AFTER_S) * 1e3, abs=1e-6)
+    assert r['value_checked'] > 900 and r['value_mismatch'] == 0
+    assert r['syncs_lost'] == 0
+
+
+def test_a_late_command_costs_its_cycle():
+    r = analyse(*schedule(late_command=(100, 3)))
+    assert r['cycles'] - round(r['same_cycle'] * r['cycles']) == 1
+    # Tick 101 sends leg 3's older command again (reused); by tick 102 the command of the
+    # next sample has arrived, so the late one never goes out (lost).
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 1, 1)
+
+
+def test_a_frame_after_its_tick_is_an_input_miss():
+    r = analyse(*schedule(late_frame=(100, 2)))
+    # Tick 101 republishes leg 2's older frame (input late); tick 102 publishes it.
+    assert r['input_late'] == 1
+    assert r['cycles'] - round(r['same_cycle'] * r['cycles']) == 1
+    assert r['late'] == 0
+
+
+def test_an_rpdo_with_another_value_than_its_command_is_counted():
+    r = analyse(*schedule(wrong_rpdo=(120, 5)))
+    assert r['value_mismatch'] == 1
