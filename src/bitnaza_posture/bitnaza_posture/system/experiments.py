@@ -109,7 +109,7 @@ def ordering(ranges: Dict[int, float], tests: Sequence[int]) -> List[int]:
 
 
 def tables_markdown(runs: Dict[int, PostureRun],
-                    realtime: Dict[int, Dict[str, object]]) -> str:
+                    realtime: Dict[int, Dict[str, object]], seed: int = 1) -> str:
     """Return the result tables in the paper's format, the paper's numbers beside ours."""
     lines = ["# The paper's Tests 1-9 in simulation", '',
              'Simulation: `bitnaza_posture.system.closed_loop` (fast path; planner and '
@@ -145,7 +145,43 @@ def tables_markdown(runs: Dict[int, PostureRun],
                      f'{p[2]:.2f} | {s["angle_min_deg"]:.2f} ~ {s["angle_max_deg"]:.2f} | '
                      f'{s["angle_range_deg"]:.2f} | {s["roll_range_deg"]:.2f} / '
                      f'{s["pitch_range_deg"]:.2f} | {rt_range} |')
+    lines += ['', 'The impedance baseline (IC) is one configuration on both paths, the '
+              "paper's: force reference m g / 6 (`force_reference: static`, no posture "
+              'feedback) and the preset foot trajectory from the terrain map.', '']
+    lines += theorem1_lines(seed)
     return '\n'.join(lines) + '\n'
+
+
+def theorem1_per_test(seed: int = 1) -> Dict[int, Dict[str, object]]:
+    """Return per funnel test the terrain's disturbance budget and the Theorem 1 verdict."""
+    from bitnaza_drivers.mock.courses import load_course
+    from bitnaza_posture.system.study import course_disturbance, theorem1
+    courses = {course: course_disturbance(load_course(course, seed=seed))
+               for course in {FORCE_TEST_COURSE} | {c for _, c, _ in POSTURE_TESTS.values()}}
+    out = {}
+    for test, funnel in FUNNEL_SETS.items():
+        out[test] = theorem1(funnel, courses[FORCE_TEST_COURSE])
+    for test, (controller, course, funnel) in POSTURE_TESTS.items():
+        if controller == 'funnel':
+            out[test] = theorem1(funnel, courses[course])
+    return out
+
+
+def theorem1_lines(seed: int = 1) -> List[str]:
+    """Return the Markdown of the per-test Theorem 1 check with the terrain."""
+    lines = ['## Theorem 1 with the terrain', '',
+             "sup|d| = K v sup|dh/dx| of the worst leg's path (`funnel.terrain_disturbance`), "
+             'kink step B v |change of dh/dx|; inside = the corrected Theorem 1 holds with '
+             'that budget and every kink step is below varpi (`funnel.check_terrain`).', '',
+             '| test | sup\\|d\\| (N/s) | kink step (N) | Omega (N/s) | rho5 bound | '
+             'varpi (N) | with d = 0 | with the terrain |', '|---|---|---|---|---|---|---|---|']
+    for test, v in theorem1_per_test(seed).items():
+        lines.append(f'| {test} | {v["rate_n_per_s"]:.0f} | {v["jump_n"]:.0f} | '
+                     f'{v["omega_n_per_s"]:.0f} | {v["rho5_bound"]:.3f} | '
+                     f'{v["varpi_n"]:.1f} | '
+                     f'{"inside" if v["inside_without_terrain"] else "outside"} | '
+                     f'{"inside" if v["inside"] else "outside"} |')
+    return lines
 
 
 def findings(runs: Dict[int, PostureRun], realtime: Dict[int, Dict[str, object]]
@@ -321,7 +357,7 @@ def main(argv=None) -> int:
     print(f'[experiments] fast path: 9 runs, {simulated:.0f} s simulated in {fast_wall:.1f} s '
           f'({simulated / fast_wall:.1f}x real time)', flush=True)
     realtime = {} if args.no_realtime else run_realtime(args.seed)
-    tables = tables_markdown(runs, realtime)
+    tables = tables_markdown(runs, realtime, args.seed)
     verdict = findings(runs, realtime)
     figures = write_figures(runs, args.out)
     bags = []
@@ -337,6 +373,7 @@ def main(argv=None) -> int:
     summary = {'fast': {t: r.summary() for t, r in runs.items()},
                'force_tests': {t: force_test_numbers(runs[t]) for t in FUNNEL_SETS},
                'realtime': realtime, 'findings': verdict, 'figures': figures, 'bags': bags,
+               'theorem1': theorem1_per_test(args.seed),
                'fast_path_wall_s': fast_wall, 'fast_path_real_time_factor':
                simulated / fast_wall}
     with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
