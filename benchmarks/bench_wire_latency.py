@@ -104,8 +104,9 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     n - 1 (sent by the sensors after tick n - 1 started) and the commands computed from them
     go out in the RPDOs of tick n + 1. A published value is traced back to its frame by value
     (0.01 N; the sensors' noise makes them distinct) among the frames sent before tick n
-    started; the RPDO of tick k for a leg is the first one the drive received after tick k
-    started. Every time is ``time.monotonic`` (one clock for every process).
+    started; the RPDO of tick k for a leg is the first one sent after tick k started (python-
+    can's stamp: the send on the virtual bus, the adapter's parse on slcan). Every time is
+    ``time.monotonic`` (one clock for every process).
     """
     period_s = 1.0 / rate_hz
     ticks = [t[0] for t in driver['ticks']]
@@ -116,8 +117,8 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     for bus in buses:
         for _tag, leg, value, t in bus['frames']:
             frames[leg].append((t, value))
-        for _tag, leg, cw, target, t in bus['rpdos']:
-            rpdos[leg].append((t, cw, target))
+        for _tag, leg, cw, target, _t_rx, t_sent in bus['rpdos']:
+            rpdos[leg].append((t_sent, cw, target))
         syncs += bus['syncs'] if bus is buses[0] else []
     for leg in frames:
         frames[leg].sort()
@@ -468,7 +469,7 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
     with open(record) as handle:
         data = json.load(handle)
     bus = data['buses'][0]
-    enabled_t = [t for _tag, _leg, cw, _target, t in bus['rpdos']
+    enabled_t = [t for _tag, _leg, cw, _target, t, _sent in bus['rpdos']
                  if cw & 0x0F == CW_ENABLE_OPERATION]
     enabled = bool(enabled_t)
     t0 = (enabled_t[0] if enabled else data['driver']['ticks'][0][0]) + opts.warmup_s

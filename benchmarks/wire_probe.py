@@ -48,7 +48,7 @@ class RecordingBus:
         self.sync_count = 0
         self.syncs: List[float] = []
         self.frames: List[tuple] = []     # (sync tag, leg, force [0.01 N], t)
-        self.rpdos: List[tuple] = []      # (sync tag, leg, controlword, target, t)
+        self.rpdos: List[tuple] = []      # (sync tag, leg, controlword, target, t, t sent)
 
     def __getattr__(self, name):
         """Forward everything not recorded to the wrapped bus."""
@@ -64,10 +64,15 @@ class RecordingBus:
                 self.syncs.append(time.monotonic())
             elif RPDO1_BASE < cob <= RPDO1_BASE + 6 and len(msg.data) >= 6:
                 data = bytes(msg.data)
+                now = time.monotonic()
+                # python-can stamps a frame (wall clock) when the sender's bus takes it
+                # (virtual) or when the adapter end parses it (slcan pty): on the monotonic
+                # clock, the instant the frame left the master (at the latest).
+                sent = msg.timestamp - (time.time() - now) if msg.timestamp else now
                 self.rpdos.append((self.sync_count, cob - RPDO1_BASE,
                                    int.from_bytes(data[0:2], 'little'),
                                    int.from_bytes(data[2:6], 'little', signed=True),
-                                   time.monotonic()))
+                                   now, min(now, sent)))
         return msg
 
     def send(self, msg, timeout=None):

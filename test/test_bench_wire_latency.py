@@ -75,7 +75,7 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None):
             target = int(round(latest[2] * 1e6))
             if wrong_rpdo == (k, leg):
                 target += 50
-            rpdos.append((k, leg, 0x0F, target, start + RPDO_AFTER_S))
+            rpdos.append((k, leg, 0x0F, target, start + RPDO_AFTER_S + 1e-5, start + RPDO_AFTER_S))
     driver = {'ticks': ticks, 'forces': forces, 'commands': commands}
     bus = {'syncs': syncs, 'frames': frames, 'rpdos': rpdos}
     return driver, bus
