@@ -248,7 +248,7 @@ class Checker:
     """Checks published Imu messages against the ranges and the truth."""
 
     def __init__(self, node):
-        limits = node._plausibility.limits
+        limits = node.plausibility_limits
         self.acc_limit = limits.spike_acceleration_m_per_s2
         self.rate_limit = limits.spike_rate_rad_per_s
         self.orientation_limit = limits.spike_orientation_rad
@@ -362,6 +362,8 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
     node.get_logger().set_level(50)
     checker = Checker(node)
     remote = Checker(node)
+    # Every message is checked against the truth of its case as it is published (DDS may
+    # drop some on the way to the probe): the one private hook of the run.
     publish = node._imu_pub.publish
 
     def spy(msg) -> None:
@@ -384,7 +386,7 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
         probe_node.create_subscription(Imu, '/imu/data', on_imu, qos)
         executor.add_node(probe_node)
         deadline = time.monotonic() + 10.0
-        while node._imu_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        while node.count_subscribers('/imu/data') == 0 and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
     previous = b''
     try:
@@ -416,13 +418,14 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
             deadline = time.monotonic() + 2.0
             while remote.count < checker.count and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.01)
-        checks = node._plausibility.counters
+        checks = node.plausibility_counters
+        parser = node.diagnostics_values()
         report = dict(
             cases=cases, exceptions=len(exceptions),
             out_of_range=checker.out_of_range + remote.out_of_range,
             spikes=checker.spikes, bad_stamps=checker.bad_stamps + remote.bad_stamps,
             published=checker.count, received=remote.count,
-            frames=node._parser.frames, checksum_failures=node._parser.checksum_failures,
+            frames=parser['frames'], checksum_failures=parser['checksum_failures'],
             decode_errors=node.counters['decode_errors'],
             rejected={rule: n for rule, n in checks.items() if rule != 'accepted'},
             reconnects=node.counters['reconnects'],

@@ -209,6 +209,11 @@ class Mti300DriverNode(Node):
         return self._settings
 
     @property
+    def plausibility_limits(self) -> PlausibilityLimits:
+        """Return the plausibility limits in force (read-only parameters)."""
+        return self._plausibility.limits
+
+    @property
     def plausibility_counters(self) -> Dict[str, int]:
         """Return a copy of the plausibility counters: each rule's rejections, accepted..."""
         return dict(self._plausibility.counters)
