@@ -204,6 +204,8 @@ class ParameterTable:
         for row in self.rows:
             p = row.param
             flags = ' (read-only)' if p.read_only else ''
+            # A '|' in a description (sup|dF*/dt|) would end the Markdown cell.
+            text = p.description.replace('|', '\\|')
             lines.append(f'| `{p.name}` | {row.kind} | `{row.default!r}` | '
-                         f'{row.range_text()} | {p.unit} | {p.description}{flags} |')
+                         f'{row.range_text()} | {p.unit} | {text}{flags} |')
         return '\n'.join(lines)

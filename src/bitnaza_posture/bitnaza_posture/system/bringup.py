@@ -361,7 +361,7 @@ class BringupSession:
                       flush=True)
                 return
         if self.bringup.value['sim_time'] and not math.isinf(self.duration_s):
-            # (helper D) duration_s is simulated time: a starved run lasts longer in wall
+            # With sim_time duration_s is simulated time: a starved run lasts longer in wall
             # time but crosses the whole course. The mock's clock is the simulated one.
             clock = self.nodes[0].get_clock()
             end_ns = clock.now().nanoseconds + int(self.duration_s * 1e9)
