@@ -49,6 +49,7 @@ PROBE = os.path.join(HERE, 'wire_probe.py')
 CONFIG = os.path.join(TOP, 'config')
 CLOCK_TICK = os.sysconf('SC_CLK_TCK')
 CW_ENABLE_OPERATION = 0x0F
+EARLY_PUBLISH_S = 0.0002    # what-if layout: frames in -> /legs/force published
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
@@ -158,8 +159,15 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if i >= 0:
                 t, stamp, velocity = per_leg[leg][i]
                 in_force[(n, leg)] = (pub_tick.get(stamp, -1), velocity, t)
+    # The command each publish produced per leg: its arrival in the driver's intake.
+    produced: Dict[Tuple[int, int], float] = {}
+    for leg, stamp, _velocity, t in driver['commands']:
+        n = pub_tick.get(stamp)
+        if n is not None and (n, leg) not in produced:
+            produced[(n, leg)] = t
     lo, hi = window
-    wire, wire_all6, loop, slack = [], [], [], []
+    wire, wire_all6, loop, slack, early_wire = [], [], [], [], []
+    early_same = early_counted = 0
     same = late = reused = input_late = lost = counted = 0
     value_checked = value_mismatch = 0
     for n, start in enumerate(ticks):
@@ -205,6 +213,22 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             same += 1
         if worst > -math.inf:
             wire_all6.append(worst)
+        # Early publish (what-if): /legs/force as soon as the six frames answering the SYNC
+        # of tick n - 1 are in, the commands the same loop time later; in the cycle if they
+        # are in before tick n starts (its RPDOs, applied at the SYNC of tick n: one period
+        # from sample to actuation instead of two).
+        sent = []
+        for leg in range(1, 7):
+            i = bisect.bisect_left(frame_t[leg], ticks[n - 1])
+            sent.append(frame_t[leg][i] if i < len(frame_t[leg]) else None)
+        took = [produced.get((n, leg)) for leg in range(1, 7)]
+        if all(t is not None for t in sent + took) and n in force_time:
+            early_counted += 1
+            ready = max(sent) + EARLY_PUBLISH_S + max(took) - force_time[n]
+            out = start if ready < start else ticks[n + 1]
+            early_same += ready < start
+            early_wire.extend(out - t for t in sent)
+
     window_rpdos = [r for leg in rpdos for r in rpdos[leg] if lo <= r[0] <= hi]
     enabled_share = sum(1 for r in window_rpdos if r[1] & 0x0F == CW_ENABLE_OPERATION) \
         / max(1, len(window_rpdos))
@@ -224,6 +248,8 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'period_max_ms': 1e3 * max(intervals) if intervals else math.nan,
         'value_checked': value_checked, 'value_mismatch': value_mismatch,
         'period_s': period_s,
+        'early_same_cycle': early_same / early_counted if early_counted else math.nan,
+        'early_wire_ms': [1e3 * percentile(early_wire, q) for q in (50, 99, 100)],
     }
 
 
@@ -513,8 +539,8 @@ def main(argv=None) -> int:
           flush=True)
     header = ('| case | buses | cycles (Hz) | legs enabled | same-cycle | wire-to-wire p50 / p99 '
               '/ max [ms] | all six p50 / p99 / max | loop force->intake p50 / p99 / max | '
-              'slack p1 / p50 | input late / late / reused / lost | '
-              'CPU per process (% of a core) |')
+              'slack p1 / p50 | input late / late / reused / lost | early publish (what-if): '
+              'same-cycle, wire p50 / p99 | CPU per process (% of a core) |')
     rows, results = [], {}
     by_name = {c.name: c for c in CASES}
     for i, name in enumerate(opts.cases):
@@ -532,13 +558,14 @@ def main(argv=None) -> int:
                     f'{100 * r["same_cycle"]:.2f} % | {fmt(r["wire_ms"])} | '
                     f'{fmt(r["wire_all6_ms"])} | {fmt(r["loop_ms"])} | {fmt(r["slack_ms"])} | '
                     f'{r["input_late"]} / {r["late"]} / {r["reused"]} / {r["lost"]} | '
+                    f'{100 * r["early_same_cycle"]:.2f} %, {fmt(r["early_wire_ms"][:2])} | '
                     f'graph {100 * total:.0f}: {per} |')
         print(f'{name}: done (tick p50/p99 {fmt(r["tick_ms"])} ms, tick interval p99 / max '
               f'{r["period_p99_ms"]:.2f} / {r["period_max_ms"]:.2f} ms, SYNCs lost '
               f'{r["syncs_lost"]}, RPDO values checked {r["value_checked"]}, mismatched '
               f'{r["value_mismatch"]})', flush=True)
     print(header)
-    print('|' + '---|' * 11)
+    print('|' + '---|' * 12)
     for row in rows:
         print(row)
     if opts.json:

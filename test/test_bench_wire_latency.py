@@ -101,6 +101,9 @@ def test_perfect_schedule_is_all_same_cycle_with_the_implied_latency():
         (PERIOD_S - PUBLISH_AFTER_S - COMMAND_AFTER_S) * 1e3, abs=1e-6)
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
     assert r['syncs_lost'] == 0
+    # What-if early publish: ready 1.9 ms after tick n - 1, out with tick n's RPDOs.
+    assert r['early_same_cycle'] == 1.0
+    assert r['early_wire_ms'][1] == pytest.approx((PERIOD_S - FRAME_AFTER_S) * 1e3, abs=1e-6)
 
 
 def test_a_late_command_costs_its_cycle():
@@ -109,6 +112,8 @@ def test_a_late_command_costs_its_cycle():
     # Tick 101 sends leg 3's older command again (reused); by tick 102 the command of the
     # next sample has arrived, so the late one never goes out (lost).
     assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 1, 1)
+    # Early publish would have missed tick 101 with it too (2.3 ms loop after 0.5 + 0.2 ms).
+    assert r['early_same_cycle'] < 1.0
 
 
 def test_a_frame_after_its_tick_is_an_input_miss():
