@@ -1,6 +1,7 @@
 """
-The fast deterministic path of the whole robot: planner and six leg controllers stepped
-against the mock physics (:func:`run_robot_fast`).
+The whole robot's fast deterministic path: planner and leg controllers against the physics.
+
+:func:`run_robot_fast` steps the planner and six leg controllers against the mock physics.
 
 The same classes the nodes wrap (``PosturePlanner``, ``FunnelController``,
 ``ImpedanceLegController``) run against ``RobotSimulator`` in one loop at the force-loop

@@ -1,6 +1,7 @@
 """
-The posture report, one for both paths: roll and pitch ranges, force errors, events,
-violations and stops.
+The posture report, one for both paths: angle ranges, force errors, events, stops.
+
+Roll and pitch ranges, force errors, events, violations and stops.
 
 :func:`posture_report` builds the report from its figures; the fast path
 (``closed_loop.PostureRun.summary``, from whole time series) and bringup
