@@ -319,7 +319,10 @@ def test_the_docs_page_holds_the_parameter_table():
     path = os.path.join(os.path.dirname(__file__), '..', '..', '..', 'docs', 'mti300_driver.md')
     with open(path, encoding='utf-8') as handle:
         text = handle.read()
-    begin, end = '<!-- TABLE.markdown() begin -->\n', '\n<!-- TABLE.markdown() end -->'
+    # The block format of the posture pages (src/bitnaza_posture/test/test_parameter_docs.py).
+    begin = ('<!-- parameter table: TABLE.markdown() of bitnaza_drivers.imu.mti300_node; '
+             'test_parameter_docs checks it -->\n\n')
+    end = '\n\n<!-- end of the parameter table -->'
     assert begin in text and end in text
     pasted = text[text.index(begin) + len(begin):text.index(end)]
     assert pasted == TABLE.markdown(), 'docs/mti300_driver.md: paste TABLE.markdown() again'
