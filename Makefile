@@ -3,7 +3,7 @@ SHELL := /bin/bash
 ENV := source scripts/env.sh
 PYTEST_ARGS ?=
 
-.PHONY: all setup demo test experiments bench lint docs clean fuzz
+.PHONY: all setup demo test experiments study bench lint docs clean fuzz
 
 all: test
 
@@ -18,6 +18,13 @@ test: setup
 
 experiments: setup
 	@$(ENV) && export ROS_DOMAIN_ID=62 && python -m bitnaza_posture.system.experiments --out results
+	@$(MAKE) --no-print-directory study
+
+# The study of issue 10 (every sweep and seed on the fast path, all cores; results/study/).
+# STUDY_ARGS=--quick for a few points; STUDY_REALTIME_SEEDS=2 adds Tests 4-9 in real time.
+study: setup
+	@$(ENV) && export ROS_DOMAIN_ID=$${STUDY_DOMAIN_ID:-62} && python -m bitnaza_posture.system.study \
+		--out results/study --realtime-seeds $${STUDY_REALTIME_SEEDS:-0} $(STUDY_ARGS)
 
 bench: setup
 	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done
