@@ -18,7 +18,7 @@ from bitnaza_msgs_py.messages import (build_leg_forces, parse_funnel_state,
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for, wait_for_matched
-from bitnaza_posture.funnel_controller_node import FunnelControllerNode
+from bitnaza_posture.funnel_controller_node import FunnelControllerNode, StopKind
 
 pytestmark = pytest.mark.ros
 
@@ -313,6 +313,7 @@ def test_future_stamp_is_rejected_counted_and_does_not_freeze_the_funnel(harness
     diag_count = len(h.diagnostics)
     assert _velocity(h.send_rejected(800.0, _offset(h, 1000.0), 'stamp_future')) == 0.0
     assert 'future' in h.node.stop_reason and h.node.rejected['stamp_future'] == 1
+    assert h.node.stop_kind is StopKind.STAMP_FUTURE and not h.node.stop_kind.waiting
     assert wait_for(h.executor, lambda: any(
         s.level == DiagnosticStatus.ERROR and 'stamp_future' in s.message
         and _diag_value(s, 'rejected.stamp_future') == '1'
@@ -420,6 +421,7 @@ def test_invalid_force_before_any_valid_sample_is_waiting_after_one_a_fault(ros_
             h.spin_for(0.02)
         assert h.node.stops == 0 and h.node.rejected['force_invalid'] == 0
         assert 'waiting for a valid force sample' in h.node.stop_reason
+        assert h.node.stop_kind is StopKind.WAITING_FORCE and h.node.stop_kind.waiting
         assert all(s.level == DiagnosticStatus.WARN for s in h.statuses()), \
             [(s.level, s.message) for s in h.statuses()]
         h.send_force(800.0)                              # a valid sample: control starts

@@ -16,7 +16,7 @@ from bitnaza_msgs_py import contract, messages, robot
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for, wait_for_matched
-from bitnaza_posture.posture_planner_node import PosturePlannerNode
+from bitnaza_posture.posture_planner_node import ImuState, PosturePlannerNode
 
 pytestmark = pytest.mark.ros
 SHARE = robot.STATIC_LEG_FORCE_N
@@ -158,6 +158,8 @@ def test_stale_imu_holds_static_share_with_error_diagnostic(ros_context):
         status = [s for a in rig.diagnostics for s in a.status
                   if s.level == DiagnosticStatus.ERROR][-1]
         assert 'stale' in status.message
+        assert _value(status, 'imu_state') == 'stale'
+        assert rig.node.imu_state is ImuState.STALE
     finally:
         rig.close()
 
@@ -173,6 +175,7 @@ def test_bad_messages_are_ignored_without_crash(ros_context):
         rig.force.publish(wrong)
         rig.spin(0.5)
         assert not rig.node.planner.status(0.0).imu_received
+        assert rig.node.imu_state is ImuState.WAITING
         before = len(rig.received)
         for k in range(5):
             rig.force.publish(wrong)
@@ -253,7 +256,8 @@ def test_roll_bias_against_gravity_is_an_error_and_not_levelled(ros_context):
         assert rig.node.imu_rejected['gravity_mismatch'] > 0
         assert wait_for(rig.executor, lambda: any(
             s.level == DiagnosticStatus.ERROR and 'gravity_mismatch' in s.message
-            for s in _statuses(rig)), 5.0)
+            and _value(s, 'imu_state') == 'implausible' for s in _statuses(rig)), 5.0)
+        assert rig.node.imu_state is ImuState.IMPLAUSIBLE
         forces = rig.last_forces()
         # Not "levelled" into a real roll: no left/right moment, the static share.
         assert forces.max() - forces.min() < 1.0, forces
