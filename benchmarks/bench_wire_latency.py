@@ -34,6 +34,7 @@ import bisect
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -370,12 +371,16 @@ def enable_legs(domain: int, timeout_s: float) -> bool:
         rclpy.try_shutdown(context=context)
 
 
-def keep(opts, case: Case, records: dict) -> None:
-    """Write the raw records of a case to ``--keep`` DIR (for a later look)."""
+def keep(opts, case: Case, records: dict, tmp: str) -> None:
+    """Write the raw records and the processes' logs of a case to ``--keep`` DIR."""
     if opts.keep:
         os.makedirs(opts.keep, exist_ok=True)
         with open(os.path.join(opts.keep, f'{case.name}.json'), 'w') as handle:
             json.dump(records, handle)
+        for name in os.listdir(tmp):
+            if name.endswith('.log'):
+                target = os.path.join(opts.keep, f'{case.name}-{name}')
+                shutil.copy(os.path.join(tmp, name), target)
 
 
 def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
@@ -464,7 +469,7 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
         data = json.load(handle)
     buses = [r.records() for r in recorders]
     keep(opts, case, {'driver': data['driver'], 'buses': buses, 'window': window,
-                      'groups': groups})
+                      'groups': groups}, tmp)
     result = analyse(data['driver'], buses, groups, case.rate_hz, 1e6, window)
     result.update(enabled=enabled, cpu=sampler.share(window))
     return result
@@ -500,7 +505,7 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
     enabled = bool(enabled_t)
     t0 = (enabled_t[0] if enabled else data['driver']['ticks'][0][0]) + opts.warmup_s
     window = (t0, t0 + opts.duration_s)
-    keep(opts, case, dict(data, window=window, groups=[(1, 2, 3, 4, 5, 6)]))
+    keep(opts, case, dict(data, window=window, groups=[(1, 2, 3, 4, 5, 6)]), tmp)
     result = analyse(data['driver'], [bus], [(1, 2, 3, 4, 5, 6)], case.rate_hz, 1e6, window)
     result.update(enabled=enabled, cpu=sampler.share(window))
     return result
