@@ -136,3 +136,35 @@ def test_report_picks_the_larger_angle_and_leaves_out_missing_angles():
     text = format_report(empty, 't')
     assert 'no IMU samples received' in text and '(no funnel state)' in text
     assert np.all([v is None for v in empty['force_error_min_n']])
+
+
+def _file_values(table, name):
+    import yaml
+    with open(os.path.join(TOP, 'config', name), encoding='utf-8') as handle:
+        (block,) = yaml.safe_load(handle).values()
+    return dict(table.defaults(), **block['ros__parameters'])
+
+
+def test_the_fast_path_runs_the_configuration_the_real_time_graph_loads():
+    # run_robot_fast uses the cores' defaults; the nodes load config/*.yaml plus bringup's
+    # overrides (describe()): both must give the same dataclasses.
+    from dataclasses import asdict
+
+    from bitnaza_posture import (funnel_controller_node, impedance_controller_node,
+                                 posture_planner_node)
+    from bitnaza_posture.impedance import ImpedanceConfig
+    from bitnaza_posture.planner import PlannerConfig
+    spec = GraphSpec()
+    planner = posture_planner_node.TABLE
+    assert planner.build(_file_values(planner, 'posture_planner.yaml'))['planner'] == \
+        PlannerConfig()
+    funnel = funnel_controller_node.TABLE
+    row = next(r for r in describe(spec) if r.role == 'controller')
+    values = dict(_file_values(funnel, 'funnel_controller.yaml'), **dict(row.overrides))
+    assert asdict(funnel.build(values)['funnel']) == asdict(spec.funnel_parameters())
+    impedance = impedance_controller_node.TABLE
+    values = _file_values(impedance, 'impedance_controller.yaml')
+    assert impedance.build(values)['impedance'] == ImpedanceConfig()
+    import inspect
+    fast_reference = inspect.signature(run_robot_fast).parameters['force_reference'].default
+    assert values['force_reference'] == fast_reference == 'static'
