@@ -58,9 +58,24 @@ def test_tables_and_findings_use_the_papers_numbers():
     assert '| 1 | [750, 7.20, 250] | -281.2 ~ 446.3 | 727.5 |' in text
     assert '| 6 | FC [750, 7.2, 250] | parallel | -0.30 ~ 0.39 | 0.69 |' in text
     assert text.count('not run') == 6
+    # Theorem 1 with the terrain, per funnel test: the 110 mm ramp (3960 N/s, 110 N steps)
+    # puts the paper's best set outside; [750, 1.25, 250] on rough ground is inside.
+    assert '## Theorem 1 with the terrain' in text
+    assert '| 6 | 3960 | 110 | 11360 | -0.136 | 44.0 | inside | outside |' in text
+    assert 'force_reference: static' in text
     verdict = experiments.findings(runs, {})
     assert set(verdict['parallel_fast_order']) == {4, 5, 6}
     assert isinstance(verdict['separated_funnel_below_impedance'], bool)
+
+
+def test_theorem1_per_test_uses_the_terrain_of_each_course():
+    table = experiments.theorem1_per_test(seed=1)
+    assert set(table) == {1, 2, 3, 5, 6, 8, 9}          # the funnel tests
+    assert table[2]['inside'] and not table[1]['inside']
+    assert table[6]['rate_n_per_s'] == pytest.approx(3960.0, rel=1e-3)
+    assert table[9]['rate_n_per_s'] == table[6]['rate_n_per_s']   # the same 110 mm ramp
+    assert all(v['inside_without_terrain'] for v in table.values())
+    assert table[1]['rate_n_per_s'] < table[6]['rate_n_per_s']
 
 
 def test_bag_opens_with_the_contract_topics(short_runs, tmp_path):
