@@ -6,12 +6,15 @@ time: its ``spin(duration)`` lasts ``duration`` of the mock's clock, so the stop
 windows are exact however loaded the machine is. The wall-time tests say so.
 """
 import math
+import os
 import time
 import tracemalloc
+from dataclasses import fields
 
 import numpy as np
 import pytest
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.parameter import Parameter
@@ -19,9 +22,12 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool, Trigger
 
+from bitnaza_drivers.legs.leg_safety import SafetyConfig
 from bitnaza_drivers.mock.courses import load_course
-from bitnaza_drivers.mock.mock_hardware_node import clock_message, MockHardwareNode, SimClock
-from bitnaza_drivers.mock.physics import RobotSimulator
+from bitnaza_drivers.mock.mock_hardware_node import (clock_message, MockHardwareNode, SimClock,
+                                                     TABLE)
+from bitnaza_drivers.mock.mock_robot import FaultInjection, MockRobotSettings
+from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_command, parse_imu, parse_leg_forces,
                                       seconds_from_time)
@@ -31,6 +37,8 @@ from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for, wait_for_matched
 
 pytestmark = pytest.mark.ros
+
+TOP = os.path.abspath(os.path.join(os.path.dirname(__file__), '..', '..', '..'))
 
 
 class Harness:
@@ -382,35 +390,39 @@ def test_sim_clock_is_exact_and_refuses_a_zero_step():
 
 
 # -- diagnostics: waiting is not an error -----------------------------------------------------
-def test_diagnostics_waiting_is_warn_or_ok_and_a_stop_is_error(harness):
-    h = harness
-    node = h.node
+def test_diagnostics_waiting_is_warn_or_ok_and_a_stop_is_error(ros_context):
+    h = Harness(ros_context, overrides=[('diagnostics_period_s', 0.05)])
     levels = {b'\x00': 'OK', b'\x01': 'WARN', b'\x02': 'ERROR'}
 
-    def published():
-        """Publish the diagnostics now; return (level, message) as received on the topic."""
+    def published(velocity_m_per_s=None):
+        """Return (level, message) of the next /diagnostics, commanding while waiting."""
         h.got['diag'].clear()
-        node._publish_diag()
-        assert wait_for(h.executor, lambda: h.got['diag'], 3.0)
+        deadline = time.monotonic() + 5.0
+        while not h.got['diag'] and time.monotonic() < deadline:
+            h.spin(0.01, velocity_m_per_s)
+        assert h.got['diag'], 'no diagnostics'
         status = h.got['diag'][-1].status[0]
         return levels[status.level], status.message
 
-    h.spin(0.3)
-    assert published() == ('WARN', 'waiting for /legs/enable')
-    assert h.call(h.enable, SetBool.Request(data=True)).success
-    h.spin(0.2)
-    assert published() == ('OK', 'enabled: waiting for the first command')
-    h.spin(0.3, velocity_m_per_s=0.01)
-    assert published() == ('OK', 'moving')
-    h.spin(0.4)                     # the commands stop: a flowing stream stopped
-    level, message = published()
-    assert level == 'ERROR' and 'command stale' in message, message
-    # Disabled on purpose after recovering: WARN again, not ERROR.
-    assert h.call(h.recover, Trigger.Request()).success
-    assert h.call(h.enable, SetBool.Request(data=True)).success
-    assert h.call(h.enable, SetBool.Request(data=False)).success
-    h.spin(0.1)
-    assert published() == ('WARN', 'disabled')
+    try:
+        h.spin(0.3)
+        assert published() == ('WARN', 'waiting for /legs/enable')
+        assert h.call(h.enable, SetBool.Request(data=True)).success
+        h.spin(0.2)
+        assert published() == ('OK', 'enabled: waiting for the first command')
+        h.spin(0.3, velocity_m_per_s=0.01)
+        assert published(velocity_m_per_s=0.01) == ('OK', 'moving')
+        h.spin(0.4)                     # the commands stop: a flowing stream stopped
+        level, message = published()
+        assert level == 'ERROR' and 'command stale' in message, message
+        # Disabled on purpose after recovering: WARN again, not ERROR.
+        assert h.call(h.recover, Trigger.Request()).success
+        assert h.call(h.enable, SetBool.Request(data=True)).success
+        assert h.call(h.enable, SetBool.Request(data=False)).success
+        h.spin(0.1)
+        assert published() == ('WARN', 'disabled')
+    finally:
+        h.close()
 
 
 def test_diagnostics_before_the_first_tick_are_a_warning(ros_context):
@@ -428,25 +440,26 @@ def test_nothing_grows_per_tick(ros_context):
     node = MockHardwareNode(context=ros_context, parameter_overrides=[
         Parameter('sim_time', value=True), Parameter('course', value='rough'),
         Parameter('drive_after_enable', value=True)])
+    robot = node.robot
     try:
         def run(ticks):
             for i in range(ticks):
                 for leg in contract.LEG_NUMBERS:
-                    node._on_command(leg, 0.01 if (i // 500) % 2 else -0.01, 0.0)
-                node._tick()
+                    robot.command(leg, 0.01 if (i // 500) % 2 else -0.01)
+                node.tick()
                 if i % 250 == 0:
                     node.diagnostics()
         for _ in range(3):
-            node._tick()
-        assert node._enable(True)[0]
+            node.tick()
+        assert robot.set_enabled(True)[0]
         run(2000)
         node.set_parameters([Parameter('fault.force_stuck_leg', value=2)])
         run(500)                    # 2 s: the stuck rule stops the legs
         assert any('force stuck' in r for r in node.last_decision.reasons)
         node.set_parameters([Parameter('fault.force_stuck_leg', value=0)])
         run(5)
-        node._recover()
-        assert node._enable(True)[0]
+        robot.recover()
+        assert robot.set_enabled(True)[0]
         # A leak of one float per tick would be ~190 kB over the 8 000 measured ticks;
         # caches and free lists settle in the first 3 000 traced ticks and do not grow after.
         tracemalloc.start()
@@ -583,3 +596,75 @@ def test_parameter_fuzz_survives_answers_and_publishes_only_finite_values(
         assert h.got['force'], 'no force samples after the fuzz'
     finally:
         h.close()
+
+
+# -- one parameter table: defaults from the core, in the docs, the file trimmed ---------------
+def _comparable(settings):
+    """Return the settings as plain values (the leg geometry's numpy arrays left out)."""
+    physics = {f.name: getattr(settings.physics, f.name) for f in fields(settings.physics)
+               if f.name != 'geometry'}
+    return {**{f.name: getattr(settings, f.name) for f in fields(settings)}, 'physics': physics}
+
+
+def test_parameter_defaults_come_from_the_core_dataclasses():
+    defaults = TABLE.defaults()
+    physics = SimulationParameters()
+    core = MockRobotSettings()
+    assert defaults['speed_m_per_s'] == physics.speed_m_per_s
+    assert defaults['start_delay_s'] == physics.start_delay_s
+    assert defaults['imu_rate_hz'] == physics.imu.rate_hz
+    assert defaults['imu.angle_bias_stddev_rad'] == physics.imu.angle_bias_stddev_rad
+    assert defaults['force_noise_stddev_n'] == physics.force_noise_stddev_n
+    assert defaults['max_substep_s'] == physics.max_substep_s
+    assert defaults['force_rate_hz'] == core.force_rate_hz
+    assert defaults['course'] == core.course and defaults['seed'] == core.seed
+    assert defaults['fault.force_stuck_leg'] == 0 and defaults['fault.imu_silent'] is False
+    assert defaults['command_timeout_s'] == SafetyConfig().command_timeout_s
+    # The values map back onto the core's (nested) dataclasses.
+    built = TABLE.build(defaults)
+    assert _comparable(built['mock']) == _comparable(core)
+    assert built['safety'] == SafetyConfig()
+    changed = TABLE.build({**defaults, 'imu_rate_hz': 100.0, 'fault.drive_fault_leg': 3,
+                           'cylinder_time_constant_s': 0.05})['mock']
+    assert changed.physics.imu.rate_hz == 100.0
+    assert changed.physics.cylinder_time_constant_s == 0.05
+    assert changed.faults == FaultInjection(drive_fault_leg=3)
+
+
+def test_the_node_declares_every_row_of_the_table(ros_context):
+    node = MockHardwareNode(context=ros_context)
+    try:
+        names = set(node.list_parameters([], 0).names)
+        assert names - set(TABLE.names) == {'use_sim_time', 'start_type_description_service'}
+        for row in TABLE:
+            assert node.get_parameter(row.name).value == row.default, row.name
+            descriptor = node.describe_parameters([row.name])[0]
+            assert descriptor.read_only == row.param.read_only, row.name
+    finally:
+        node.destroy_node()
+
+
+def test_docs_show_the_parameter_table():
+    with open(os.path.join(TOP, 'docs', 'mock_robot.md'), encoding='utf-8') as handle:
+        doc = handle.read()
+    assert TABLE.markdown() in doc, 'docs/mock_robot.md: paste TABLE.markdown() again'
+
+
+# What a run is expected to choose: kept in the file even where it equals the default.
+RUN_CHOICES = ('course', 'speed_m_per_s', 'start_delay_s', 'drive_after_enable', 'seed',
+               'sim_time', 'auto_enable')
+
+
+def test_the_parameter_file_holds_only_run_choices_and_changed_values():
+    with open(os.path.join(TOP, 'config', 'mock_hardware.yaml'), encoding='utf-8') as handle:
+        values = yaml.safe_load(handle)['mock_hardware']['ros__parameters']
+    flat = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update({f'{key}.{k}': v for k, v in value.items()})
+        else:
+            flat[key] = value
+    copies = [k for k, v in flat.items() if k in TABLE and v == TABLE.row(k).default
+              and k not in RUN_CHOICES and not k.startswith('fault.')]
+    assert copies == [], f'mock_hardware.yaml repeats defaults: {copies}'
+    assert set(flat) <= set(TABLE.names)

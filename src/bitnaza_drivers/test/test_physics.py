@@ -239,9 +239,12 @@ def test_imu_truth_at_rest_and_noise_level():
 def test_tilted_body_reads_gravity_in_the_imu_frame():
     sim = RobotSimulator(SimulationParameters(imu=ImuNoiseParameters.noiseless()))
     sim.set_state(roll_rad=0.1)
-    sim._zdd = 0.0       # the acceleration of the state, not of the transient
+    # The vertical specific force of the state, m (z'' + g) = cos(roll) sum F (whatever the
+    # transient of the tilted start makes the forces), seen in the tilted imu_link.
+    a = math.cos(0.1) * float(np.sum(sim.leg_forces_n())) / sim.params.mass_kg
+    assert a > 1.0
     fx, fy, fz = sim.specific_force_m_per_s2()
-    assert (fx, fy, fz) == pytest.approx((0.0, 9.81 * math.sin(0.1), 9.81 * math.cos(0.1)))
+    assert (fx, fy, fz) == pytest.approx((0.0, a * math.sin(0.1), a * math.cos(0.1)))
 
 
 def test_start_delay_holds_the_robot_still():
