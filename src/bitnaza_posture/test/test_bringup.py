@@ -27,8 +27,8 @@ from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for
 from bitnaza_posture.system import bringup
-from bitnaza_posture.system.bringup import (auto_enable_allowed, BringupNode, progress_line,
-                                            TABLE, usage, wants_help)
+from bitnaza_posture.system.bringup import (auto_enable_allowed, BringupNode, EnableState,
+                                            progress_line, TABLE, usage, wants_help)
 from bitnaza_posture.system.posture_report import (DecimatedRecord, PostureMonitor,
                                                    RunningStats)
 
@@ -104,7 +104,7 @@ def test_mock_legs_are_enabled_by_bringup(ros_context):
     executor, node, legs = _rig(ros_context, hardware='mock', progress_period_s=0.0)
     try:
         assert wait_for(executor, lambda: node.enabled, 15.0)
-        assert legs.requests == [True]
+        assert legs.requests == [True] and node.enable_state is EnableState.ENABLED
     finally:
         _close(executor, node, legs)
 
@@ -118,7 +118,7 @@ def test_auto_enable_on_robot_enables_once_and_never_again(ros_context):
         # bringup never asks again.
         samples = node.monitor.force_samples
         assert wait_for(executor, lambda: node.monitor.force_samples >= samples + 100, 15.0)
-        assert legs.requests == [True]
+        assert legs.requests == [True] and node.enable_state is EnableState.ENABLED
     finally:
         _close(executor, node, legs)
 
@@ -144,6 +144,7 @@ def test_refused_enable_on_robot_gives_up(ros_context, monkeypatch):
                                 auto_enable_on_robot=True, progress_period_s=0.0)
     try:
         assert wait_for(executor, lambda: node.enable_given_up, 15.0)
+        assert node.enable_state is EnableState.GIVEN_UP and not node.enabled
         attempts = len(legs.requests)
         assert attempts >= 1
         # Drives that become ready later are not enabled by bringup.

@@ -15,6 +15,7 @@ while running and the posture report at the end (roll and pitch variation and ra
 errors per leg, events, violations, watchdog stops). Every buffer it keeps is bounded
 (streaming statistics, decimated records for figures). ``bringup --help`` prints the usage.
 """
+import enum
 import gc
 import json
 import math
@@ -116,6 +117,15 @@ def wants_help(args: Sequence[str]) -> bool:
     return '-h' in own or '--help' in own
 
 
+class EnableState(str, enum.Enum):
+    """Bringup's own enable of the legs (it enables at most once per process)."""
+
+    WAITING = 'waiting'           # not asked yet (or not bringup's to ask: see auto_enables)
+    REQUESTED = 'requested'       # /legs/enable called, no answer yet
+    ENABLED = 'enabled'
+    GIVEN_UP = 'given_up'         # on the robot: refused for ENABLE_TIMEOUT_S, never again
+
+
 class BringupNode(Node):
     """The bringup's own node: parameters, legs enable, progress and the posture report."""
 
@@ -129,11 +139,12 @@ class BringupNode(Node):
         # Every parameter the graph depends on is read-only: the graph is fixed from here.
         self.graph: GraphSpec = TABLE.build(p.values)['graph']
         self.monitor = PostureMonitor()
-        self.enabled = False
-        self._enable_future = None
+        self.enable_state = EnableState.WAITING
         self._start_wall_s = time.monotonic()
-        self._enable_wall_s: Optional[float] = None
         self.enabled_wall_s: Optional[float] = None
+        self._last_force = None
+        self._enable_attempts = 0
+        self._first_attempt_wall_s: Optional[float] = None
         self._enable_client = self.create_client(SetBool, contract.LEGS_ENABLE.name)
         self.create_subscription(Imu, contract.IMU_DATA.name, self._on_imu,
                                  qos_for(contract.IMU_DATA))
@@ -146,11 +157,7 @@ class BringupNode(Node):
                 Float64MultiArray, contract.funnel_state_topic(leg),
                 lambda msg, leg=leg: self._on_funnel_state(leg, msg),
                 qos_for(contract.FUNNEL_STATE))
-        self._last_force = None
-        self._enable_attempts = 0
-        self._first_attempt_wall_s: Optional[float] = None
-        self.enable_given_up = False
-        if p.values['hardware'] == 'robot':
+        if not self.graph.mock:
             self.get_logger().info(
                 'legs stay disabled until an operator enables them: ros2 service call '
                 f'{contract.LEGS_ENABLE.name} std_srvs/srv/SetBool "{{data: true}}"'
@@ -165,6 +172,16 @@ class BringupNode(Node):
     def value(self):
         """Return the parameter values."""
         return self.params.values
+
+    @property
+    def enabled(self) -> bool:
+        """Return whether bringup has enabled the legs."""
+        return self.enable_state is EnableState.ENABLED
+
+    @property
+    def enable_given_up(self) -> bool:
+        """Return whether bringup stopped asking (on the robot, after ENABLE_TIMEOUT_S)."""
+        return self.enable_state is EnableState.GIVEN_UP
 
     @property
     def auto_enables(self) -> bool:
@@ -187,37 +204,36 @@ class BringupNode(Node):
         self._last_force = forces
         # Bringup enables the legs at most once per process: never again after a stop,
         # recover or bus return (the drivers keep the legs disabled until enabled again).
-        if self.enabled or self.enable_given_up or self._enable_future is not None \
-                or not self.auto_enables or not all(math.isfinite(f) for f in forces):
+        if self.enable_state is not EnableState.WAITING or not self.auto_enables \
+                or not all(math.isfinite(f) for f in forces):
             return
         now = time.monotonic()
         if self._first_attempt_wall_s is None:
             self._first_attempt_wall_s = now
-        elif self.value['hardware'] == 'robot' \
-                and now - self._first_attempt_wall_s > ENABLE_TIMEOUT_S:
+        elif not self.graph.mock and now - self._first_attempt_wall_s > ENABLE_TIMEOUT_S:
             # On the robot a refused enable is not retried for ever: a drive that becomes
             # ready much later must not start moving without an operator.
-            self.enable_given_up = True
+            self.enable_state = EnableState.GIVEN_UP
             self.get_logger().warning(
                 f'legs not enabled after {ENABLE_TIMEOUT_S:.0f} s of attempts: bringup stops '
                 'trying; enable them by hand')
             return
         if self._enable_client.service_is_ready():
             self._enable_attempts += 1
-            self._enable_future = self._enable_client.call_async(SetBool.Request(data=True))
-            self._enable_future.add_done_callback(self._on_enabled)
+            self.enable_state = EnableState.REQUESTED
+            future = self._enable_client.call_async(SetBool.Request(data=True))
+            future.add_done_callback(self._on_enabled)
 
     def _on_enabled(self, future) -> None:
         result = future.result()
         if result is not None and result.success:
-            self.enabled = True
-            self._enable_wall_s = time.monotonic()
-            self.enabled_wall_s = self._enable_wall_s
+            self.enable_state = EnableState.ENABLED
+            self.enabled_wall_s = time.monotonic()
             self.get_logger().info(f'legs enabled: {result.message}')
         else:
             if result is not None and self._enable_attempts == 1:
                 self.get_logger().warning(f'legs enable refused: {result.message}; retrying')
-            self._enable_future = None     # try again on the next force sample
+            self.enable_state = EnableState.WAITING     # try again on the next force sample
 
     def _on_funnel_state(self, leg: int, msg: Float64MultiArray) -> None:
         try:
@@ -229,7 +245,7 @@ class BringupNode(Node):
     def _settled(self) -> bool:
         # Force errors and stops count once the legs are enabled and a second has passed
         # (start-up: reliable topics still matching, controllers taking their first F*).
-        return self._enable_wall_s is not None and time.monotonic() - self._enable_wall_s > 1.0
+        return self.enabled_wall_s is not None and time.monotonic() - self.enabled_wall_s > 1.0
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         error = int.from_bytes(DiagnosticStatus.ERROR, 'little')
