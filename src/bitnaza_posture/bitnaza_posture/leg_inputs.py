@@ -11,7 +11,7 @@ counters, what it does with a verdict).
 import enum
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Tuple
+from typing import Any, List, Mapping, Optional, Tuple
 
 from bitnaza_msgs_py import robot
 from bitnaza_msgs_py.parameter_table import Param
@@ -92,9 +92,9 @@ def limit_rows(source: str = 'limits',
     return rows
 
 
-def desired_range_reason(values: Dict[str, object]) -> Optional[str]:
+def desired_range_reason(values: Mapping[str, Any]) -> Optional[str]:
     """Return why the accepted desired-force range of ``values`` is empty (None: it is not)."""
-    low, high = values['force_desired_min_n'], values['force_desired_max_n']
+    low, high = float(values['force_desired_min_n']), float(values['force_desired_max_n'])
     if not low < high:
         return f'force_desired_min_n = {low} must be < force_desired_max_n = {high}'
     return None

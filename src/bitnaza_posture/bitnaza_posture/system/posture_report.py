@@ -10,7 +10,7 @@ Roll and pitch ranges, force errors, events, violations and stops.
 of the roll and pitch ranges (``angle``). ROS-free.
 """
 import math
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -37,11 +37,12 @@ def posture_report(roll_min_deg: float, roll_max_deg: float, pitch_min_deg: floa
     """
     out: Dict[str, object] = {}
     if not math.isnan(roll_min_deg):
+        roll_range, pitch_range = roll_max_deg - roll_min_deg, pitch_max_deg - pitch_min_deg
         out.update(roll_min_deg=roll_min_deg, roll_max_deg=roll_max_deg,
-                   roll_range_deg=roll_max_deg - roll_min_deg, pitch_min_deg=pitch_min_deg,
-                   pitch_max_deg=pitch_max_deg, pitch_range_deg=pitch_max_deg - pitch_min_deg)
+                   roll_range_deg=roll_range, pitch_min_deg=pitch_min_deg,
+                   pitch_max_deg=pitch_max_deg, pitch_range_deg=pitch_range)
         # One angle figure per run as in the paper's tables: the larger of roll and pitch.
-        which = 'roll' if out['roll_range_deg'] >= out['pitch_range_deg'] else 'pitch'
+        which = 'roll' if roll_range >= pitch_range else 'pitch'
         out.update(angle=which, angle_min_deg=out[f'{which}_min_deg'],
                    angle_max_deg=out[f'{which}_max_deg'],
                    angle_range_deg=out[f'{which}_range_deg'])
@@ -242,7 +243,7 @@ class PostureMonitor:
         return out
 
 
-def format_report(summary: Dict[str, object], title: str) -> str:
+def format_report(summary: Mapping[str, Any], title: str) -> str:
     """Return the posture report as text."""
     lines = [f'== {title}']
     if 'roll_range_deg' in summary:
