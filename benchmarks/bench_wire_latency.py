@@ -383,6 +383,38 @@ def keep(opts, case: Case, records: dict, tmp: str) -> None:
                 shutil.copy(os.path.join(tmp, name), target)
 
 
+def whole_line_pty():
+    """
+    Return an SlcanPtyBus whose writes never cut a line.
+
+    ``SlcanPtyBus`` writes each line with one non-blocking ``os.write`` and ignores a short
+    count: when the driver's reader falls behind and the pty's buffer is nearly full, the
+    line is cut and the next one glued to it (``'1z\\r'``), python-can's slcan parser raises and
+    the driver takes the bus down (a stop). A real adapter drops whole frames, never halves:
+    here the rest of a cut line waits up to 50 ms for room (as a USB adapter's buffer would
+    stall its sender), after which it is dropped.
+    """
+    import select as _select
+    from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
+
+    class WholeLinePty(SlcanPtyBus):
+        def _write(self, data: bytes) -> None:
+            with self._lock:
+                view = memoryview(data)
+                deadline = time.monotonic() + 0.05
+                while view:
+                    try:
+                        view = view[os.write(self._master_fd, view):]
+                    except BlockingIOError:
+                        pass
+                    except OSError:
+                        return
+                    if view and not _select.select([], [self._master_fd], [],
+                                                   max(0.0, deadline - time.monotonic()))[1]:
+                        return
+    return WholeLinePty()
+
+
 def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     """Run one process per node against the emulators in this process."""
     import can  # noqa: F401 - python-can is what the emulators speak
@@ -394,7 +426,7 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     groups = [(1, 2, 3, 4, 5, 6)] if case.buses == 1 else [(1, 2, 3), (4, 5, 6)]
     recorders, emulators, ptys = [], [], []
     for legs in groups:
-        pty = SlcanPtyBus()
+        pty = whole_line_pty() if opts.whole_lines else SlcanPtyBus()
         rec = RecordingBus(pty)
         holder = {}
 
@@ -532,6 +564,8 @@ def main(argv=None) -> int:
     parser.add_argument('--profile', default='', help='cProfile every process into this dir')
     parser.add_argument('--domain', type=int, default=int(os.environ.get(
         'BENCH_WIRE_DOMAIN_ID', '55')))
+    parser.add_argument('--cut-lines', dest='whole_lines', action='store_false',
+                        help='the plain SlcanPtyBus (cuts lines when the pty is full)')
     parser.add_argument('--keep', default='', help='write the raw records into this dir')
     parser.add_argument('--json', default='', help='also write the results here')
     opts = parser.parse_args(argv)
