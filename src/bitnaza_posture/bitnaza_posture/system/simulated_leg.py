@@ -109,7 +109,10 @@ def run_single_leg(params: FunnelParameters, rate_hz: float, duration_s: float,
                    plant_kp_n_per_s: Optional[float] = None,
                    substeps: int = 10) -> ClosedLoopResult:
     """
-    Run the funnel controller against a :class:`SimulatedLeg`.
+    Run one leg's funnel controller against a :class:`SimulatedLeg` (no planner, no body).
+
+    The whole robot (planner, six legs, the body on a course) is
+    ``closed_loop.run_robot_fast``.
 
     :param params: controller parameters (the plant uses ``params.kp_n_per_s`` unless
         ``plant_kp_n_per_s`` is given, to study a model mismatch)
