@@ -54,7 +54,8 @@ setup(
             'impedance_controller = bitnaza_posture.impedance_controller_node:main',
             'posture_planner = bitnaza_posture.posture_planner_node:main',
             'bringup = bitnaza_posture.system.bringup:main',
-            'experiments = bitnaza_posture.system.experiments:main'
+            'experiments = bitnaza_posture.system.experiments:main',
+            'leg_identify = bitnaza_posture.system.leg_identify:main'
         ],
     },
 )

@@ -28,7 +28,7 @@ From the record (rod extension, rod velocity and force of all six legs, the comm
 """
 import enum
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -239,7 +239,7 @@ class LegRecord:
         self.phase.append(phase)
 
     def arrays(self) -> Dict[str, np.ndarray]:
-        """Return the record as numpy arrays (t, x, v, f, u, settle mask)."""
+        """Return the record as numpy arrays: t, x, v, f, u and the hold mask."""
         return dict(t=np.asarray(self.t_s), x=np.asarray(self.extension_m),
                     v=np.asarray(self.velocity_m_per_s), f=np.asarray(self.force_n),
                     u=np.asarray(self.command_m_per_s),
@@ -428,8 +428,10 @@ class PlantPair:
     :param kp_n_per_s: plant.kp = K v_per_u [N/s per unit u]
     :param stiffness_n_per_m: plant.stiffness = the identified spring K [N/m]
     :param velocity_per_u_m_per_s: v = kp u / K per unit u [m/s]
-    :param kp_body_free_n_per_s: the slowest leg's force rate per unit u with the body free
-        (K_eff v_per_u), the gain Theorem 1 is checked with (conservative)
+    :param kp_body_free_n_per_s: the slowest leg's force rate per unit u when the body is
+        free to move (K_eff v_per_u): what one leg moving alone gets; with every leg
+        force-controlled the body is held and a leg sees the spring's K (kp); the report
+        gives both
     """
 
     kp_n_per_s: float
@@ -504,12 +506,12 @@ def feasible_region(plant: PlantPair, budget: Budget,
                     u_max_values: Sequence[float] = (1.0, 1.5, 2.0, 2.5, 3.0),
                     rho5_values: Sequence[float] = (0.1, 0.2, 0.3)) -> List[RegionRow]:
     """
-    Return the region of Theorem 1 on a grid of (U-hat, rho5), with the conservative gain.
+    Return the region of Theorem 1 on a grid of (U-hat, rho5), with the plant's kp.
 
     Rows whose rod speed kp U-hat / K exceeds the drives' top speed are left out.
     """
     rows = []
-    kp = plant.kp_body_free_n_per_s
+    kp = plant.kp_n_per_s
     for u_max in u_max_values:
         speed = plant.kp_n_per_s * u_max / plant.stiffness_n_per_m
         if speed > budget.max_rod_speed_m_per_s:
@@ -551,23 +553,24 @@ def closest_feasible_set(plant: PlantPair, budget: Budget,
     """
     Return the funnel [a, b, xi] closest to ``target`` (relative distance) that is feasible.
 
-    Feasible: the corrected Theorem 1 with the conservative gain and the budget (checked
-    again with :func:`bitnaza_posture.funnel.feasibility`), varpi above the kink jumps, xi
-    at least six noise rms, b times the actuator lag at most 0.2. U-hat is the default 2 when
+    Feasible: the corrected Theorem 1 with the plant's kp and the budget (checked again
+    with :func:`bitnaza_posture.funnel.feasibility`, as funnel_controller checks it),
+    varpi above the kink jumps, xi at least six noise rms, b times the actuator lag at most
+    0.2. U-hat is the default 2 when
     that suffices, else the smallest of 2.5 and 3 the drives' speed allows; varrho keeps
     varrho U-hat at ``varrho_u``.
 
     :raises IdentificationError: no feasible set on the search grid
     """
     a0, b0, xi0 = target
-    kp = plant.kp_body_free_n_per_s
+    kp = plant.kp_n_per_s
     best: Optional[Tuple[float, float, float, float, float]] = None
     for u_max in (funnel.DEFAULT_U_MAX, 2.5, 3.0):
         if plant.kp_n_per_s * u_max / plant.stiffness_n_per_m > budget.max_rod_speed_m_per_s:
             continue
         varrho = varrho_u / u_max
-        for a in np.linspace(0.4 * a0, 1.2 * a0, 17):
-            for b in np.linspace(0.1 * b0, 1.2 * b0, 45):
+        for a in np.linspace(0.2 * a0, 1.2 * a0, 21):
+            for b in np.linspace(0.05 * b0, 1.2 * b0, 47):
                 for xi in np.linspace(0.6 * xi0, 2.0 * xi0, 15):
                     if not _candidate_ok(a, b, xi, u_max, rho5, varrho, kp, budget):
                         continue
@@ -581,9 +584,11 @@ def closest_feasible_set(plant: PlantPair, budget: Budget,
         raise IdentificationError('no funnel set satisfies the corrected Theorem 1 with the '
                                   'identified plant and budget on the search grid')
     d, a, b, xi, u_max = best
+    if d < 1e-9:        # the grid's copy of the target: keep the target's exact values
+        d, a, b, xi = 0.0, float(a0), float(b0), float(xi0)
     params = funnel.FunnelParameters(
         a_n=a, b_per_s=b, xi_n=xi, rho5=rho5, varrho=varrho_u / u_max, u_max=u_max,
-        kp_n_per_s=kp, stiffness_n_per_m=plant.stiffness_n_per_m * kp / plant.kp_n_per_s,
+        kp_n_per_s=kp, stiffness_n_per_m=plant.stiffness_n_per_m,
         force_rate_bound_n_per_s=budget.force_rate_bound_n_per_s,
         disturbance_rate_bound_n_per_s=budget.disturbance_rate_n_per_s)
     report = funnel.feasibility(params)
@@ -591,10 +596,8 @@ def closest_feasible_set(plant: PlantPair, budget: Budget,
     if budget.disturbance_jump_n and not report.varpi_n > budget.disturbance_jump_n:
         reasons.append(f'the kink jump {budget.disturbance_jump_n:.1f} N is not below varpi '
                        f'= {report.varpi_n:.1f} N (Theorem 1 does not cover that step)')
-    nominal = replace(params, kp_n_per_s=plant.kp_n_per_s,
-                      stiffness_n_per_m=plant.stiffness_n_per_m)
     is_paper = abs(a - a0) < 1e-9 and abs(b - b0) < 1e-9 and abs(xi - xi0) < 1e-9
-    return FunnelChoice(nominal, report, d, is_paper, tuple(reasons))
+    return FunnelChoice(params, report, d, is_paper, tuple(reasons))
 
 
 def funnel_yaml(choice: FunnelChoice) -> Dict[str, object]:

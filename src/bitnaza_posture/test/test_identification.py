@@ -124,19 +124,20 @@ def test_the_paper_set_is_kept_when_the_plant_allows_it():
     plant = ident.plant_pair(spring)
     assert plant.kp_n_per_s == pytest.approx(5000.0)
     assert plant.kp_body_free_n_per_s == pytest.approx(2500.0)
-    # With the conservative gain kp U = 5 kN/s: a b < 5000 * 0.8 - 2000 = 2000: the paper's
-    # 5400 N/s does not fit at U = 2; U = 3 gives 7500 * 0.8 - 2000 = 4000: still not.
+    # No disturbance: a b < 5000 * 2 * 0.8 - 2000 = 6000 holds for the paper's 5400 N/s.
     budget = ident.Budget(noise_rms_n=5.0, lag_s=0.024)
     choice = ident.closest_feasible_set(plant, budget)
+    assert choice.is_paper_set and choice.distance == 0.0 and choice.report.feasible
+    # The parallel slopes at 0.3 m/s (sup|d| = 3960 N/s, 110 N kinks): a b < 2040 N/s and
+    # varpi > 110 N; the paper's set is outside, the closest feasible one is returned.
+    sloped = ident.Budget(disturbance_rate_n_per_s=3960.0, disturbance_jump_n=110.0,
+                          noise_rms_n=5.0, lag_s=0.024)
+    choice = ident.closest_feasible_set(plant, sloped)
     p = choice.params
-    assert choice.report.feasible and not choice.reasons
-    assert p.a_n * p.b_per_s < ident.ab_bound(2500.0, p.u_max, p.rho5, budget)
-    assert not choice.is_paper_set and p.b_per_s < 7.2
-    assert p.kp_n_per_s == 5000.0 and p.stiffness_n_per_m == 36000.0, 'the nominal pair'
-    # Full K seen by the leg (legs all force-controlled): the paper's set is feasible as is.
-    stiff = ident.SpringFit(36000.0, 1000.0, (36000.0,) * 6, 36000.0, 0.99, 5.0)
-    choice = ident.closest_feasible_set(ident.plant_pair(stiff), budget)
-    assert choice.is_paper_set and choice.distance == 0.0
+    assert choice.report.feasible and not choice.reasons and not choice.is_paper_set
+    assert p.a_n * p.b_per_s < ident.ab_bound(5000.0, p.u_max, p.rho5, sloped) == 2040.0
+    assert choice.report.varpi_n > 110.0
+    assert p.kp_n_per_s == 5000.0 and p.stiffness_n_per_m == 36000.0, 'the identified pair'
 
 
 def test_the_choice_is_feasible_for_the_funnel_node_and_rejects_noise():
