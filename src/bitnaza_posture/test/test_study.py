@@ -31,7 +31,8 @@ def test_quick_study_writes_every_output(quick):
         with open(out / f'{name}.csv', encoding='utf-8') as handle:
             rows = list(csv.reader(handle))
         assert len(rows) >= 3 and all(len(r) == len(rows[0]) for r in rows), name
-    for name in ('map_error_ic_minus_fc', 'rho5_varrho', 'map_error_x_rho5', 'gains'):
+    for name in ('map_error_ic_minus_fc', 'rho5_varrho', 'map_error_x_rho5', 'gains',
+                 'map_error_bands', 'rho5_bands', 'model_errors'):
         assert (out / f'{name}.png').stat().st_size > 5000, name
     text = (out / 'study.md').read_text(encoding='utf-8')
     assert text.count('|---|') >= 7 and "## The paper's claims" in text

@@ -512,6 +512,14 @@ class Study:
                                      'cells': cells, 'crossover_offset_m': crossover,
                                      'grid_mean_deg': grid.tolist()}
         self.tables.append(table)
+        bands = {f'IC, height scale {sc:g}': _band(
+            cfg.map_offsets_m, [cells[f'{dx:g},{sc:g}']['stats'] for dx in cfg.map_offsets_m],
+            scale_x=100.0) for sc in cfg.map_scales}
+        bands['FC [750, 7.20, 250] (blind)'] = _band(cfg.map_offsets_m,
+                                                     [fc_stats] * len(cfg.map_offsets_m),
+                                                     scale_x=100.0)
+        self._band_plot('map_error_bands', bands, 'map offset (cm)', 'angle range (deg)',
+                        'Map error of the baseline (band: min-max over seeds)')
         self._heat_map('map_error_ic_minus_fc', grid - fc_stats['mean'],
                        [f'{dx * 100:g}' for dx in cfg.map_offsets_m],
                        [f'{s:g}' for s in cfg.map_scales], 'map offset (cm)',
@@ -568,6 +576,10 @@ class Study:
         self.summary['event_parameters'] = {'cells': cells, 'grid_mean_deg': grid.tolist(),
                                             'theorem1_region': region.tolist()}
         self.tables.append(table)
+        self._band_plot('rho5_bands', {f'varrho {v:g}': _band(
+            cfg.rho5, [cells[f'{r:g},{v:g}']['stats'] for r in cfg.rho5]) for v in cfg.varrho},
+            'rho5', 'angle range (deg)', 'FC [750, 7.20, 250]: event parameters (band: min-max '
+            'over seeds)')
         self._heat_map('rho5_varrho', grid, [f'{v:g}' for v in cfg.varrho],
                        [f'{r:g}' for r in cfg.rho5], 'varrho', 'rho5',
                        'FC angle range (deg); ° Theorem 1 with d = 0, * with the terrain',
@@ -663,6 +675,12 @@ class Study:
                 table.csv_rows.append(_stats_csv([name, 'impedance'], ic) + [0])
         self.summary['model_errors'] = out
         self.tables.append(table)
+        self.summary.setdefault('_figures', []).append(
+            {'kind': 'bars', 'name': 'model_errors', 'labels': list(cfg.model_errors),
+             'series': {'FC [750, 7.20, 250]': [out[n]['funnel'] for n in cfg.model_errors],
+                        'IC + PFT': [out[n]['impedance'] for n in cfg.model_errors]},
+             'xlabel': '', 'ylabel': 'angle range (deg)',
+             'title': 'Model errors (bars: mean, whiskers: min-max over seeds)'})
 
     # -- equal tuning effort -------------------------------------------------------------
     def tuning(self) -> None:
@@ -756,6 +774,13 @@ def planned_runs(config: StudyConfig) -> int:
             + len(config.omega_n) * len(config.zeta) * courses * seeds
             + model * courses * seeds
             + 2 * grid * courses * len(config.training_seeds) + 2 * courses * seeds)
+
+
+def _band(x: Sequence[float], per_point: Sequence[Dict[str, float]],
+          scale_x: float = 1.0) -> Dict[str, List[float]]:
+    return {'x': [v * scale_x for v in x], 'mean': [p['mean'] for p in per_point],
+            'min': [p['min'] for p in per_point], 'max': [p['max'] for p in per_point],
+            'sd': [p['sd'] for p in per_point]}
 
 
 def _product(values: Sequence[float], n: int) -> List[Tuple[float, ...]]:
@@ -905,6 +930,20 @@ def write_figures(figures: Sequence[Dict[str, object]], folder: str) -> List[str
                     mark = '' if marks is None else {0: '', 1: '°', 2: '*'}[marks[i][j]]
                     ax.text(j, i, f'{values[i, j]:.2f}{mark}', ha='center', va='center',
                             fontsize=8, color='k')
+        elif spec['kind'] == 'bars':
+            labels = spec['labels']
+            width = 0.8 / len(spec['series'])
+            for n, (label, series) in enumerate(spec['series'].items()):
+                xs = [i + (n - 0.5 * (len(spec['series']) - 1)) * width
+                      for i, v in enumerate(series) if v]
+                kept = [v for v in series if v]
+                means = np.array([v['mean'] for v in kept])
+                ax.bar(xs, means, width, label=label,
+                       yerr=[means - [v['min'] for v in kept],
+                             np.array([v['max'] for v in kept]) - means], capsize=3)
+            ax.set_xticks(range(len(labels)), labels, rotation=35, ha='right', fontsize=8)
+            ax.legend()
+            ax.grid(alpha=0.3, axis='y')
         else:
             for label, band in spec['bands'].items():
                 x = np.asarray(band['x'])
