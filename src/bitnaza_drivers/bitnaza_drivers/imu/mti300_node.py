@@ -1,13 +1,21 @@
 """
-ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), node ``mti300_driver``.
+ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), managed node ``mti300_driver``.
 
 Thin over the ROS-free Xbus modules (:mod:`~bitnaza_drivers.imu.xbus_framing`,
 :mod:`~bitnaza_drivers.imu.mtdata2`, :mod:`~bitnaza_drivers.imu.xbus_handshake`,
-:mod:`~bitnaza_drivers.imu.sample_time`): one timer drains the non-blocking serial port,
-steps the configuration handshake, publishes ``imu/data`` (REP-145) and ``imu/rpy``, and
-reconnects with back-off when the cable goes; a second timer publishes ``/diagnostics``.
-Nothing ever blocks the executor: reads use ``timeout=0`` and the handshake is a state
-machine stepped by the poll timer. The parameters are :data:`TABLE`.
+:mod:`~bitnaza_drivers.imu.sample_time`). A lifecycle node: ``configure`` opens the port and
+runs the configuration handshake, waiting at most :data:`CONFIGURE_WAIT_S` for it (the
+device is checked: it answered with its id, firmware and the requested output
+configuration); ``activate`` starts publishing ``imu/data`` (REP-145) and ``imu/rpy``;
+``deactivate`` stops publishing (the port is still drained and checked); ``cleanup`` and
+``shutdown`` close the port. With ``autostart`` (the default) the node walks itself to
+*active*, retrying ``configure`` until the device answers, so ``ros2 run`` works unmanaged.
+
+While configured, one timer drains the non-blocking serial port, steps the handshake after a
+reconnection or a live rate change, publishes while active, and reconnects with back-off
+when the cable goes; a second timer publishes ``/diagnostics`` in every state. Outside
+``configure`` nothing blocks the executor: reads use ``timeout=0`` and the handshake is a
+state machine stepped by the poll timer. The parameters are :data:`TABLE`.
 """
 import sys
 import time
@@ -15,7 +23,7 @@ from typing import Callable, Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 import serial
 from sensor_msgs.msg import Imu
 
@@ -31,6 +39,7 @@ from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, 
 from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
+from bitnaza_msgs_py.lifecycle_tools import AutoStart, ManagedState, transition_result
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
                                       ContractError, diagnostic_level, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -43,6 +52,16 @@ _IMU_TOPIC = contract.IMU_DATA.name.lstrip('/')     # relative: imu/data
 _RPY_TOPIC = contract.IMU_RPY.name.lstrip('/')      # relative: imu/rpy
 _RESEND_S = 0.1             # a request unanswered this long is sent again
 _NOT_IMPLAUSIBLE = ('start', 'no_valid_field')      # rejections that are not a fault
+# ``configure`` blocks its executor while it waits for the handshake: a device answers it
+# in tens of milliseconds, so one second is generous and still short for the other nodes
+# of a shared executor.
+CONFIGURE_WAIT_S = 1.0
+# Autostart retries ``configure`` this often: a silent device (the port opens, nothing
+# answers) then blocks the executor for at most a third of the time.
+AUTOSTART_RETRY_S = 2.0
+_CONFIGURE_STEP_S = 0.002   # the sleep between reads while configure waits
+# Lifecycle states in which the port is open (or being reopened) and drained.
+_CONFIGURED = (ManagedState.INACTIVE, ManagedState.ACTIVE)
 
 # Plausibility limits are safety limits: read-only (they cannot be loosened live).
 TABLE = ParameterTable({'driver': DriverSettings(), 'plausibility': PlausibilityLimits()}, [
@@ -77,6 +96,9 @@ TABLE = ParameterTable({'driver': DriverSettings(), 'plausibility': Plausibility
           's', 0.0005, 0.1, default=0.01, read_only=True),
     Param('diagnostics_period_s', 'diagnostics period', 's', 0.1, 60.0, default=1.0,
           read_only=True),
+    Param('autostart', 'configure (retried until the device answers) and activate by itself '
+          'at start-up; false leaves the node unconfigured for an orchestrator',
+          default=True, read_only=True),
     Param('plausibility.spike_acceleration_m_per_s2', 'largest jump of any acceleration axis '
           'from the median of the last samples; beyond it a sample is a spike until the next '
           'one confirms it', 'm/s^2', 0.5, 400.0,
@@ -100,15 +122,16 @@ def open_serial_port(path: str, baudrate: int) -> serial.Serial:
     return serial.Serial(path, baudrate, timeout=0, write_timeout=0.5)
 
 
-class Mti300DriverNode(Node):
+class Mti300DriverNode(LifecycleNode):
     """
-    The MTi-300 driver node.
+    The MTi-300 driver, a managed (lifecycle) node.
 
     :param port: an already open serial port (pyserial-like: read, write, in_waiting,
         close) for the first session; None opens the ``port`` parameter
     :param port_factory: ``factory(path, baudrate)`` returning an open port, used for every
         (re)connection; default :func:`open_serial_port`
-    :param kwargs: forwarded to ``Node`` (context, parameter_overrides, namespace...)
+    :param kwargs: forwarded to ``LifecycleNode`` (context, parameter_overrides,
+        namespace...)
     """
 
     def __init__(self, port=None, port_factory: Optional[PortFactory] = None, **kwargs):
@@ -117,6 +140,8 @@ class Mti300DriverNode(Node):
         self._factory = port_factory or open_serial_port
         self._port = None
         self._settings = DriverSettings()
+        self._managed = ManagedState.UNCONFIGURED
+        self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._session = Session.DISCONNECTED
         self._handshake: Optional[Handshake] = None
         self._parser = XbusParser()
@@ -128,7 +153,6 @@ class Mti300DriverNode(Node):
         self._next_connect_s = now
         self._backoff_s = 0.0
         self._last_frame_s = now
-        self._sessions = 0
         self._last_counter: Optional[int] = None
         self._rate_window = (now, 0)
         self.measured_rate_hz = 0.0
@@ -171,8 +195,16 @@ class Mti300DriverNode(Node):
         # must not slow the reads (the stamps still follow the node clock).
         self._poll_timer = self.create_timer(p.values['poll_period_s'], self._poll,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._poll_timer.cancel()              # configure starts it, cleanup stops it
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
+        self._autostart: Optional[AutoStart] = None
+        self._first_start = None
+        if p.values['autostart']:
+            self._autostart = AutoStart(self, lambda: self._managed, AUTOSTART_RETRY_S)
+            # The first attempt on the first spin, not in the constructor: building the
+            # node never touches the hardware.
+            self._first_start = self.create_timer(0.0, self._start_now)
 
     # -- parameters ------------------------------------------------------------------------
     def _apply(self, values: Dict[str, object]) -> None:
@@ -218,16 +250,125 @@ class Mti300DriverNode(Node):
         """Return a copy of the plausibility counters: each rule's rejections, accepted..."""
         return dict(self._plausibility.counters)
 
+    @property
+    def managed_state(self) -> ManagedState:
+        """Return the lifecycle state (unconfigured, inactive, active or finalized)."""
+        return self._managed
+
+    # -- the lifecycle ---------------------------------------------------------------------
+    def _start_now(self) -> None:
+        if self._first_start is not None:
+            self._first_start.cancel()
+        if self._autostart is not None:
+            self._autostart.step()
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the port and wait (at most :data:`CONFIGURE_WAIT_S`) for the handshake."""
+        now = time.monotonic()
+        reason = self._open(now)
+        if reason is None:
+            reason = self._await_handshake(now + CONFIGURE_WAIT_S)
+        if reason is not None:
+            self._close_port(log=False)
+            self._session = Session.DISCONNECTED
+            self.last_error = self._configure_error = reason
+            if self._autostart is not None and not self._autostart.done:
+                self.get_logger().warning(
+                    f'configure failed: {reason}; retrying in {AUTOSTART_RETRY_S:.1f} s',
+                    throttle_duration_sec=5.0)
+            else:
+                self.get_logger().error(f'configure failed: {reason}')
+            return transition_result(False)
+        self._configure_error = ''
+        self._backoff_s = 0.0
+        self._managed = ManagedState.INACTIVE
+        self._poll_timer.reset()
+        self.get_logger().info(f'configured: {self._settings.port} open'
+                               + (', device checked' if self._settings.configure_device
+                                  else ' (configure_device false: device not checked)'))
+        return transition_result(True)
+
+    def _await_handshake(self, deadline_s: float) -> Optional[str]:
+        """Step the handshake until it ends or ``deadline_s``; return why it failed."""
+        while self._session is Session.CONFIGURING:
+            if time.monotonic() >= deadline_s:
+                self.counters['configuration_failures'] += 1
+                step = self._handshake.step.value if self._handshake.step else 'none'
+                return (f'no complete handshake within {CONFIGURE_WAIT_S:.1f} s '
+                        f'(waiting at {step})')
+            time.sleep(_CONFIGURE_STEP_S)
+            self._drain(time.monotonic())
+        if self._port is None:
+            return self.last_error              # the handshake failed: _lost recorded why
+        return None
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start publishing imu/data and imu/rpy."""
+        self._managed = ManagedState.ACTIVE
+        self.get_logger().info('active: publishing imu/data and imu/rpy')
+        return transition_result(True)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop publishing; the port stays open, drained and checked."""
+        self._managed = ManagedState.INACTIVE
+        self.get_logger().info('inactive: not publishing')
+        return transition_result(True)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the port."""
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the port (from any state)."""
+        self._release(ManagedState.FINALIZED)
+        return transition_result(True)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the port after a transition raised; the node goes back to unconfigured."""
+        self.get_logger().error(f'a transition from {state.label} raised: port closed')
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)
+
+    def _release(self, managed: ManagedState) -> None:
+        self._poll_timer.cancel()
+        self._close_port(log=True)
+        self._managed = managed
+        self._session = Session.DISCONNECTED
+        self._handshake = None
+        self._reconfigure = False
+        self._streaming = False
+        self.orientation_valid = False
+        self._configure_error = ''
+        self._device_fault = False
+
+    def _close_port(self, log: bool) -> None:
+        port, self._port = self._port, None
+        if port is None:
+            return
+        try:
+            port.close()
+        except _PORT_ERRORS:
+            return
+        if log:
+            self.get_logger().info(f'closed {self._settings.port}')
+
+    # -- the session -----------------------------------------------------------------------
     def poll(self) -> None:
         """Drain the port once and step the session (what the poll timer does)."""
         self._poll()
 
     def _poll(self) -> None:
+        if self._managed not in _CONFIGURED:
+            return
         now = time.monotonic()
         if self._port is None:
             if now >= self._next_connect_s:
                 self._connect(now)
             return
+        self._drain(now)
+
+    def _drain(self, now: float) -> None:
         try:
             data = self._port.read(max(1, self._port.in_waiting))
         except _PORT_ERRORS as exc:
@@ -258,21 +399,18 @@ class Mti300DriverNode(Node):
                                         throttle_duration_sec=5.0)
             self._lost(f'configuration failed: {exc}', now)
 
-    def _connect(self, now: float) -> None:
+    def _open(self, now: float) -> Optional[str]:
+        """Open the port and start a session; return why it cannot be opened."""
         v = self._settings
+        self._device_fault = False
         try:
             if self._given_port is not None:
                 port, self._given_port = self._given_port, None
             else:
                 port = self._factory(v.port, v.baudrate)
         except _PORT_ERRORS as exc:
-            self._schedule_retry(f'cannot open {v.port}: {exc}', now)
-            return
+            return f'cannot open {v.port}: {exc}'
         self._port = port
-        if self._sessions:
-            self.counters['reconnects'] += 1
-            self.get_logger().info(f'reconnected to {v.port}')
-        self._sessions += 1
         self._parser.reset()
         self._estimator.reset()
         self._plausibility.reset()
@@ -283,6 +421,16 @@ class Mti300DriverNode(Node):
             self._start_handshake(now)
         else:
             self._session = Session.MEASURING
+        return None
+
+    def _connect(self, now: float) -> None:
+        """Reopen the port after a loss (configured states only)."""
+        reason = self._open(now)
+        if reason is not None:
+            self._schedule_retry(reason, now)
+            return
+        self.counters['reconnects'] += 1
+        self.get_logger().info(f'reconnected to {self._settings.port}')
 
     def _start_handshake(self, now: float) -> None:
         self._reconfigure = False
@@ -309,19 +457,17 @@ class Mti300DriverNode(Node):
                                   throttle_duration_sec=5.0)
 
     def _lost(self, reason: str, now: float) -> None:
-        port, self._port = self._port, None
+        self._close_port(log=False)
         self._session = Session.DISCONNECTED
         self.orientation_valid = False
         if self._streaming:
             # Only a stream that was flowing is an ERROR; waiting for a device is not.
             self.get_logger().error(f'IMU stream stopped: {reason}')
         self._streaming = False
-        if port is not None:
-            try:
-                port.close()
-            except _PORT_ERRORS:
-                pass
-        self._schedule_retry(reason, now)
+        if self._managed in _CONFIGURED:
+            self._schedule_retry(reason, now)     # reconnect by itself
+        else:
+            self.last_error = reason              # configure fails with this reason
 
     def _on_message(self, msg: Message, receive_s: float, now: float) -> None:
         if msg.mid == MID_ERROR:
@@ -398,9 +544,13 @@ class Mti300DriverNode(Node):
         valid = quaternion is not None
         self.orientation_valid = valid
         if not self._streaming:
-            self.get_logger().info('first plausible IMU sample: streaming')
+            self.get_logger().info('first plausible IMU sample')
         self._streaming = self._ever_streamed = True
         self._last_accepted_s = time.monotonic()
+        # Inactive, the samples are checked (the plausibility history stays current for the
+        # first one published after activate) but not published.
+        if self._managed is not ManagedState.ACTIVE:
+            return
         # Filled-in templates built by build_imu: constructing an Imu (covariance arrays)
         # per sample is most of the per-frame cost at 400 Hz.
         imu = self._imu_template(valid, rates is not None, accel is not None)
@@ -468,7 +618,8 @@ class Mti300DriverNode(Node):
             self.measured_rate_hz = (self.counters['imu_published'] - count) / (now - start)
         self._rate_window = (now, self.counters['imu_published'])
         values: Dict[str, object] = dict(
-            session=self._session.value, port=v.port, baudrate=v.baudrate,
+            lifecycle=self._managed.value, session=self._session.value, port=v.port,
+            baudrate=v.baudrate,
             device_id='' if self.device_id is None else f'0x{self.device_id:08X}',
             firmware=self.firmware or '', rate_hz=v.rate_hz,
             measured_rate_hz=f'{self.measured_rate_hz:.1f}',
@@ -493,6 +644,10 @@ class Mti300DriverNode(Node):
         rules = ', '.join(f'{rule} ({n})' for rule, n in sorted(new.items()))
         v = self._settings
         silent_s = max(v.read_timeout_s, 3.0 / v.rate_hz)
+        if self._managed is ManagedState.FINALIZED:
+            return False, True, 'finalized (shut down): port closed, not publishing'
+        if self._managed is ManagedState.UNCONFIGURED:
+            return self._unconfigured_status()
         if self._session is Session.DISCONNECTED:
             # A fault only for a stream that was flowing or a device that refused; before
             # that we wait for the device.
@@ -513,7 +668,21 @@ class Mti300DriverNode(Node):
             return False, True, f'implausible samples rejected: {rules}'
         if not self.orientation_valid:
             return False, True, 'orientation not valid (status bit 1 clear)'
+        if self._managed is ManagedState.INACTIVE:
+            return False, True, 'inactive: the device streams, nothing published'
         return False, False, 'streaming'
+
+    def _unconfigured_status(self) -> Tuple[bool, bool, str]:
+        """Return (fault, degraded, message) while unconfigured (the port is closed)."""
+        if self._configure_error and self._device_fault:
+            return True, False, f'device fault: {self._configure_error}'
+        if self._autostart is not None and not self._autostart.done:
+            if self._configure_error:
+                return False, True, f'waiting for the device: {self._configure_error}'
+            return False, True, 'waiting for the device: starting'
+        if self._configure_error:
+            return False, True, f'unconfigured: configure failed: {self._configure_error}'
+        return False, True, 'unconfigured: waiting for configure (lifecycle services)'
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticStatus on /diagnostics."""
@@ -535,14 +704,7 @@ class Mti300DriverNode(Node):
 
     def destroy_node(self) -> None:
         """Close the port, then destroy the node."""
-        port, self._port = self._port, None
-        if port is not None:
-            try:
-                port.close()
-            except _PORT_ERRORS:
-                pass
-            else:
-                self.get_logger().info(f'closed {self._settings.port}')
+        self._close_port(log=True)
         super().destroy_node()
 
 
