@@ -355,7 +355,12 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
                              Parameter('configure_device', value=reconfigure_every > 0),
                              Parameter('read_timeout_s', value=60.0),
                              Parameter('reconnect_backoff_min_s', value=0.0),
-                             Parameter('reconnect_backoff_max_s', value=0.0)])
+                             Parameter('reconnect_backoff_max_s', value=0.0),
+                             Parameter('autostart', value=False)])
+    # A managed node: the fuzz calls poll() without spinning, so it drives the lifecycle
+    # itself (the fake port answers the handshake at once).
+    node.trigger_configure()
+    node.trigger_activate()
     # The fuzz makes the node warn a lot, and log ERROR for random device errors. Logger
     # levels are per process and name: put it back afterwards.
     log_level = node.get_logger().get_effective_level()
