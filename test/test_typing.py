@@ -33,6 +33,8 @@ CORE_MODULES = [
     'bitnaza_drivers/bitnaza_drivers/legs/force_tare.py',
     'bitnaza_drivers/bitnaza_drivers/legs/leg_can_bus.py',
     'bitnaza_drivers/bitnaza_drivers/imu/mti300_plausibility.py',
+    'bitnaza_drivers/bitnaza_drivers/commissioning/hardware_check.py',
+    'bitnaza_posture/bitnaza_posture/identification.py',
 ]
 
 

@@ -556,18 +556,20 @@ def test_stop_rule_defaults_are_the_robots_limits():
 
 def test_table_defaults_come_from_the_core_dataclasses(ros_context,
                                                        no_leaked_buses):  # noqa: F811
-    """Every row with a field takes MasterConfig's or SafetyConfig's value; the node has it."""
+    """Every row with a field takes its core's value (master, safety, tare); the node has it."""
     import dataclasses
+    from bitnaza_drivers.legs.force_tare import TareConfig
     from bitnaza_drivers.legs.leg_can_bus import MasterConfig
     from bitnaza_drivers.legs.leg_can_node import TABLE
     from bitnaza_drivers.legs.leg_safety import SafetyConfig
     from bitnaza_drivers.legs.operator_interface import STOP_RULE_PARAMS
-    cores = {'master': MasterConfig(), 'safety': SafetyConfig()}
+    cores = {'master': MasterConfig(), 'safety': SafetyConfig(), 'tare': TareConfig()}
     fields = [row for row in TABLE if row.param.field]
-    assert len(fields) >= 23
+    assert len(fields) >= 27
     for row in fields:
         source, attribute = row.param.field.split('.')
-        assert row.default == getattr(cores[source], attribute), row.name
+        core = getattr(cores[source], attribute)
+        assert row.default == (list(core) if isinstance(core, tuple) else core), row.name
     assert {p.name for p in STOP_RULE_PARAMS} <= set(TABLE.names)
     bus = can.Bus(interface='virtual', channel=unique_channel(), receive_own_messages=False)
     node = LegCanDriverNode(bus, context=ros_context, parameter_overrides=[

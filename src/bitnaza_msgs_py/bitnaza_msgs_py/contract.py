@@ -97,6 +97,12 @@ LEGS_RECOVER = Topic(
     '/legs/recover', 'std_srvs/srv/Trigger', QOS_RELIABLE,
     'service of leg_can_driver or mock_hardware', 'operators',
     'reset drive faults (CiA 402 bit-7 edge); the legs stay disabled until enabled.')
+LEGS_TARE = Topic(
+    '/legs/tare', 'std_srvs/srv/Trigger', QOS_RELIABLE,
+    'service of leg_can_driver or mock_hardware', 'operators (commissioning)',
+    'zero the force sensors (robot lifted, legs disabled): force_offset_n = the mean of the '
+    'last tare.samples samples; refused with the reason while enabled, a sensor stale or '
+    'the spread above tare.max_spread_n; written to tare.output_path.')
 POSTURE_REFERENCE = Topic(
     '/posture/reference', 'geometry_msgs/msg/Vector3Stamped', QOS_RELIABLE,
     'operators or a navigation stack', 'posture_planner',
@@ -109,7 +115,7 @@ DIAGNOSTICS = Topic(
 TOPICS: Tuple[Topic, ...] = (
     IMU_DATA, IMU_RPY, LEGS_FORCE, LEGS_CYLINDER_STATE, LEGS_FORCE_DESIRED,
     LEGS_FOOT_TRAJECTORY, CYLINDER_COMMAND, FUNNEL_STATE, POSTURE_REFERENCE, DIAGNOSTICS)
-SERVICES: Tuple[Topic, ...] = (LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER)
+SERVICES: Tuple[Topic, ...] = (LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER, LEGS_TARE)
 
 # Node-relative names of the per-leg topics: a controller started with -r __ns:=/leg_3
 # publishes /leg_3/cylinder_command.

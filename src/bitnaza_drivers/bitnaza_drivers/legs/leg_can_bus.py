@@ -245,8 +245,8 @@ class BusLink:
         self._backoff_s = 0.0
         if bus is None and factory is None:
             raise LegCanError(f'bus {name}: neither a bus nor a factory given')
-        self.bus = bus
-        if bus is None:
+        self.bus: Optional[can.BusABC] = bus
+        if factory is not None and bus is None:
             try:
                 self.bus = factory()
             except (can.CanError, OSError, ValueError) as exc:
@@ -288,7 +288,7 @@ class BusLink:
 
     def take(self, limit: int) -> List[can.Message]:
         """Return up to ``limit`` frames handed over by the reader (oldest first)."""
-        out = []
+        out: List[can.Message] = []
         rx = self.rx
         while rx and len(out) < limit:
             out.append(rx.popleft())
@@ -296,11 +296,12 @@ class BusLink:
 
     def send(self, arbitration_id: int, data: bytes, timeout_s: float) -> bool:
         """Send one frame; count and swallow errors; return True when sent."""
-        if not self.up:
+        bus = self.bus
+        if bus is None or not self.up:
             return False
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
-            self.bus.send(msg, timeout=timeout_s)
+            bus.send(msg, timeout=timeout_s)
         except (can.CanError, OSError, ValueError) as exc:
             self.stats.send_errors += 1
             self.stats.last_error = f'send failed: {exc}'

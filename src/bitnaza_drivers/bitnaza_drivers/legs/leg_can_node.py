@@ -5,7 +5,8 @@ Thin: the cycle (drives, sensors, safety, bus health) is :class:`LegCanMaster` i
 :mod:`bitnaza_drivers.legs.leg_can_bus`; this node declares the parameters, opens the buses (or
 takes open ones from the constructor), runs the cycle from a timer (never blocking: frames
 arrive through reader threads), subscribes to ``/leg_<i>/cylinder_command``, serves
-``/legs/enable``, ``/legs/stop``, ``/legs/recover`` and publishes ``/legs/force``,
+``/legs/enable``, ``/legs/stop``, ``/legs/recover``, ``/legs/tare`` and publishes
+``/legs/force`` (minus the tare's ``force_offset_n``),
 ``/legs/cylinder_state`` and ``/diagnostics``.
 
 The drives guard themselves (see :mod:`bitnaza_drivers.legs.leg_can_bus`): the heartbeat consumer
@@ -29,13 +30,16 @@ from sensor_msgs.msg import JointState
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path
 from bitnaza_drivers.legs.force_sensor import ForceSensorBank
+from bitnaza_drivers.legs.force_tare import ForceTare, TareConfig
 from bitnaza_drivers.legs.leg_can_bus import BusLink, GuardState, LegCanMaster, MasterConfig
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
-from bitnaza_drivers.legs.operator_interface import (check_stop_rules,
+from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tare,
                                                      create_command_subscriptions,
-                                                     create_leg_services, MAX_TIMEOUT_S,
-                                                     READ_ONLY, SAFETY, STOP_RULE_PARAMS,
-                                                     STOP_RULE_SOURCES)
+                                                     create_leg_services, create_tare_service,
+                                                     MAX_TIMEOUT_S, READ_ONLY, SAFETY,
+                                                     STOP_RULE_PARAMS, STOP_RULE_SOURCES,
+                                                     TARE, TARE_PARAMS, TARE_SOURCES,
+                                                     tare_diagnostics)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, diagnostic_level)
@@ -47,9 +51,10 @@ BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
 MASTER = 'master'
 
 # The node's parameters: the CAN master's settings (defaults from MasterConfig), the
-# stop rules shared with mock_hardware (operator_interface), and the node's own (buses,
-# rates, the DBC). Every one is read-only except the soft stroke limits.
-TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES}, [
+# stop rules and the tare shared with mock_hardware (operator_interface), and the node's
+# own (buses, rates, the DBC). Every one is read-only except the soft stroke limits and the
+# tare's.
+TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES, **TARE_SOURCES}, [
     Param('interface', 'python-can interface', default='socketcan',
           choices=('socketcan', 'slcan', 'virtual', 'pcan', 'kvaser'), read_only=True),
     Param('channel', 'python-can channel (one bus for all legs when buses.channels is '
@@ -69,6 +74,7 @@ TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES}, [
     Param('mode', 'drive mode of operation', field='master.mode',
           choices=tuple(sorted(cia402.MODES)), read_only=True),
     *STOP_RULE_PARAMS,
+    *TARE_PARAMS,
     Param('heartbeat_timeout_s', f'a drive heartbeat silent this long is a fault '
           f'({READ_ONLY}; hard limit {MAX_TIMEOUT_S} s)', 's', 0.01, MAX_TIMEOUT_S,
           field='master.heartbeat_timeout_s', read_only=True),
@@ -158,12 +164,14 @@ class LegCanDriverNode(Node):
         self.params = p
         v = p.declare_table(TABLE)
         p.add_check(check_stop_rules)
+        p.add_check(check_tare)
         p.add_check(self._check_heartbeats)
         p.add_check(self._check_sdo_writes)
         # What the parameters apply to exists before they are applied (p.finish); the
         # buses open only after the start-up values passed every check.
         self.supervisor = LegSafetySupervisor()
         self.sensors = ForceSensorBank(str(v['dbc_file']) or default_dbc_path())
+        self.tare = ForceTare()
         self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
                                             cycle_time_sum_s=0.0, bad_commands=0)
         self.last_result = None
@@ -186,6 +194,7 @@ class LegCanDriverNode(Node):
                                                    self._count_bad_command)
         create_leg_services(self, self.master.enable, self.master.quick_stop,
                             self.master.recover)
+        create_tare_service(self, self.tare, lambda: self.supervisor.enabled)
         self._diag = DiagnosticsPublisher(self)
         # The cycle is the drives' heartbeat: always on the steady clock, never on a simulated
         # one (use_sim_time only changes the stamps).
@@ -236,7 +245,9 @@ class LegCanDriverNode(Node):
                 f'docs/leg_can_driver.md)')
 
     def _apply(self, values: Dict[str, object]) -> None:
-        safety = cast(SafetyConfig, TABLE.build(values)[SAFETY])
+        configs = TABLE.build(values)
+        safety = cast(SafetyConfig, configs[SAFETY])
+        self.tare.config = cast(TareConfig, configs[TARE])
         self.supervisor.config = safety
         self.sensors.timeout_s = safety.force_timeout_s
         self.sensors.range_n = (safety.force_min_n, safety.force_max_n)
@@ -282,7 +293,9 @@ class LegCanDriverNode(Node):
         result = self.master.cycle(start)
         self.last_result = result
         stamp = self.get_clock().now().to_msg()
-        self._force_pub.publish(build_leg_forces(stamp, result.forces_n))
+        # The offsets apply to what is published only: the stop rules judged the raw value.
+        self.tare.feed(result.forces_n, self.supervisor.enabled)
+        self._force_pub.publish(build_leg_forces(stamp, self.tare.corrected(result.forces_n)))
         self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
                                                      result.velocity_m_per_s,
                                                      result.torque_nm))
@@ -317,7 +330,8 @@ class LegCanDriverNode(Node):
              'cycle_thread_priority': self.params.values['cycle_thread_priority'],
              'priority_applied': self.priority_applied,
              'enabled': self.supervisor.enabled,
-             'supervisor_state': self.supervisor.state.value})]
+             'supervisor_state': self.supervisor.state.value,
+             **tare_diagnostics(self.tare)})]
         for leg, drive in self.master.drives.items():
             reading = self.sensors.reading(leg, now)
             hb_age = '' if drive.heartbeat_s is None else f'{now - drive.heartbeat_s:.3f}'
@@ -333,6 +347,7 @@ class LegCanDriverNode(Node):
             out.append(build_diagnostic_status(
                 f'leg_can_driver: leg_{leg}', level, message,
                 {'force_valid': reading.valid, 'force_reason': reading.reason,
+                 'force_offset_n': f'{self.tare.offsets_n[leg - 1]:.3f}',
                  'drive_state': drive.machine.state.value,
                  'drive_error': drive.machine.error or '',
                  'nmt_state': drive.nmt_state, 'heartbeat_age_s': hb_age,

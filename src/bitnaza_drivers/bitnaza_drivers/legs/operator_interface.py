@@ -21,9 +21,12 @@ import time
 from typing import Callable, cast, Dict, Mapping, Optional, Tuple
 
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
+from bitnaza_drivers.legs.force_tare import (default_output_path, ForceTare, OFFSETS_PARAMETER,
+                                             TareConfig, write_offsets)
 from bitnaza_drivers.legs.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
@@ -84,6 +87,83 @@ STOP_RULE_PARAMS: Tuple[Param, ...] = (
 )
 SAFETY_KEYS = tuple(p.name for p in STOP_RULE_PARAMS if p.field is not None)
 _STOP_RULE_TABLE = ParameterTable(STOP_RULE_SOURCES, STOP_RULE_PARAMS)
+
+
+# The force-sensor tare (/legs/tare), the same on both faces: rows for each node's table,
+# defaults from TareConfig (source TARE_SOURCES). The offsets are live: the tare sets them
+# through the node's own parameters, checked like any change.
+TARE = 'tare'
+TARE_SOURCES: Mapping[str, object] = {TARE: TareConfig()}
+TARE_PARAMS: Tuple[Param, ...] = (
+    Param(OFFSETS_PARAMETER, "each leg's force-sensor zero, subtracted before /legs/force is "
+          'published (set by /legs/tare; the stop rules judge the raw value)', 'N',
+          field='tare.offsets_n', length=contract.LEG_COUNT),
+    Param('tare.samples', '/legs/tare averages this many samples per sensor (the last ones '
+          'before the request, the legs disabled)', '', 10, 10_000, field='tare.samples'),
+    Param('tare.max_spread_n', "/legs/tare is refused when a sensor's samples spread (max - "
+          'min) more than this (robot moving, sensor noisy)', 'N', 0.0, 1000.0,
+          open_low=True, field='tare.max_spread_n'),
+    Param('tare.output_path', '/legs/tare writes the offsets to this parameter file (loads '
+          'with --params-file; empty: $ROS_HOME/leg_force_offsets.yaml)',
+          field='tare.output_path'),
+)
+
+
+def check_tare(values: Mapping[str, object]) -> Optional[str]:
+    """Return why the offsets are implausible (a ParameterSet check), or None."""
+    low, high = FORCE_SENSOR_RANGE_N
+    offsets = [float(v) for v in values[OFFSETS_PARAMETER]]
+    if not all(low <= v <= high for v in offsets):
+        return (f"{OFFSETS_PARAMETER} must lie within the sensors' rated range "
+                f'[{low:g}, {high:g}] N, got {offsets}')
+    return None
+
+
+def create_tare_service(node: Node, tare: ForceTare,
+                        enabled: Optional[Callable[[], bool]] = None) -> None:
+    """
+    Create ``/legs/tare`` (std_srvs/Trigger) on ``node``; it never waits for samples.
+
+    The node feeds ``tare`` every cycle and applies ``tare.config`` from its parameters;
+    ``enabled()`` says whether the legs are enabled at the request (None: as at the last
+    cycle). An
+    accepted tare sets ``force_offset_n`` through the node's parameters (checked like any
+    change), then writes the parameter file; if either fails, the old offsets stay and the
+    answer says why. Refusals are logged as warnings, new offsets at info.
+    """
+    def refuse(response: Trigger.Response, text: str) -> Trigger.Response:
+        response.success, response.message = False, text
+        node.get_logger().warning(f'/legs/tare: {text}')
+        return response
+
+    def on_tare(request: Trigger.Request, response: Trigger.Response):
+        result = tare.request(enabled() if enabled is not None else None)
+        if not result.accepted:
+            return refuse(response, result.message)
+        old = list(tare.offsets_n)
+        outcome = node.set_parameters([Parameter(OFFSETS_PARAMETER,
+                                                 value=list(result.offsets_n))])[0]
+        if not outcome.successful:
+            return refuse(response, f'tare not applied: {outcome.reason}')
+        path = tare.config.output_path or default_output_path()
+        try:
+            path = write_offsets(path, node.get_fully_qualified_name(), result.offsets_n)
+        except OSError as exc:
+            node.set_parameters([Parameter(OFFSETS_PARAMETER, value=old)])
+            return refuse(response, f'tare not applied: cannot write {path}: {exc}')
+        response.success = True
+        response.message = f'{result.message}; written to {path}'
+        node.get_logger().info(f'/legs/tare: {response.message}')
+        return response
+
+    node.create_service(Trigger, contract.LEGS_TARE.name, on_tare)
+
+
+def tare_diagnostics(tare: ForceTare) -> Dict[str, str]:
+    """Return the tare's key-values for a node's overall DiagnosticStatus."""
+    last = tare.last_result
+    return {OFFSETS_PARAMETER: ', '.join(f'{v:.3f}' for v in tare.offsets_n),
+            'tare': last.message if last is not None else 'not requested'}
 
 
 def stop_rule_table() -> ParameterTable:
