@@ -353,14 +353,14 @@ BusFactory = Callable[[BusSettings], can.BusABC]
 
 def open_bus(settings: BusSettings) -> can.BusABC:
     """Open one bus with python-can as ``leg_can_driver`` does."""
-    kwargs: Dict[str, object] = dict(interface=settings.interface, channel=settings.channel,
-                                     bitrate=settings.bitrate)
-    if settings.interface == 'slcan':
-        kwargs['sleep_after_open'] = 0.0
     if settings.interface == 'virtual':
-        kwargs = dict(interface='virtual', channel=settings.channel,
-                      receive_own_messages=False)
-    return can.Bus(**kwargs)
+        return can.Bus(interface='virtual', channel=settings.channel,
+                       receive_own_messages=False)
+    if settings.interface == 'slcan':
+        return can.Bus(interface='slcan', channel=settings.channel, bitrate=settings.bitrate,
+                       sleep_after_open=0.0)
+    return can.Bus(interface=settings.interface, channel=settings.channel,
+                   bitrate=settings.bitrate)
 
 
 class _Reader(can.Listener):

@@ -546,11 +546,12 @@ class SdoUpload:
                 self.state = UploadState.DONE
                 return None
             if command & 0xE2 == 0x40:                   # segmented
-                size = struct.unpack_from('<I', bytes(data), 4)[0] if command & 1 else None
-                if size is not None and size > self.max_size:
-                    self._fail(f'object of {size} bytes exceeds {self.max_size}')
+                # -1: the server did not indicate the size (s bit clear).
+                announced = struct.unpack_from('<I', bytes(data), 4)[0] if command & 1 else -1
+                if announced > self.max_size:
+                    self._fail(f'object of {announced} bytes exceeds {self.max_size}')
                     return None
-                self._size = size if size is not None else -1
+                self._size = announced
                 self._sent_s = now_s
                 return sdo_upload_segment_request(self.node, self._toggle)
             return None
