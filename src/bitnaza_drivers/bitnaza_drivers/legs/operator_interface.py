@@ -18,7 +18,7 @@ A node composes its table from its own rows and these::
 """
 import math
 import time
-from typing import Callable, cast, Dict, Mapping, Optional, Tuple
+from typing import Callable, Dict, Mapping, Optional, Tuple
 
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -30,8 +30,7 @@ from bitnaza_drivers.legs.force_tare import (default_output_path, ForceTare, OFF
 from bitnaza_drivers.legs.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
-from bitnaza_msgs_py.node_tools import ParameterSet
-from bitnaza_msgs_py.parameter_table import Param, ParameterTable
+from bitnaza_msgs_py.parameter_table import Param
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.robot import (CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANGE_N,
                                    STROKE_M)
@@ -86,7 +85,6 @@ STOP_RULE_PARAMS: Tuple[Param, ...] = (
           f'{MAX_TIMEOUT_S} s)', 's', 0.001, MAX_TIMEOUT_S, default=0.1, read_only=True),
 )
 SAFETY_KEYS = tuple(p.name for p in STOP_RULE_PARAMS if p.field is not None)
-_STOP_RULE_TABLE = ParameterTable(STOP_RULE_SOURCES, STOP_RULE_PARAMS)
 
 
 # The force-sensor tare (/legs/tare), the same on both faces: rows for each node's table,
@@ -166,11 +164,6 @@ def tare_diagnostics(tare: ForceTare) -> Dict[str, str]:
             'tare': last.message if last is not None else 'not requested'}
 
 
-def stop_rule_table() -> ParameterTable:
-    """Return the stop-rule rows alone as a table (docs, tests; nodes add their own rows)."""
-    return _STOP_RULE_TABLE
-
-
 def check_stop_rules(values: Mapping[str, object]) -> Optional[str]:
     """Return why the stop-rule values are inconsistent (a ParameterSet check), or None."""
     if values['force_min_n'] >= values['force_max_n']:
@@ -178,18 +171,6 @@ def check_stop_rules(values: Mapping[str, object]) -> Optional[str]:
     if values['stroke_min_m'] >= values['stroke_max_m']:
         return 'stroke_min_m must be < stroke_max_m'
     return None
-
-
-def declare_safety_parameters(p: ParameterSet) -> None:
-    """Declare the stop-rule rows alone on ``p``, with :func:`check_stop_rules`."""
-    p.declare_table(_STOP_RULE_TABLE)
-    p.add_check(check_stop_rules)
-
-
-def safety_config(values: Mapping[str, object]) -> SafetyConfig:
-    """Return the supervisor's settings from the stop-rule parameter values."""
-    built = _STOP_RULE_TABLE.build({k: float(values[k]) for k in SAFETY_KEYS if k in values})
-    return cast(SafetyConfig, built[SAFETY])
 
 
 def create_leg_services(node: Node, enable: Callable[[bool, float], Tuple[bool, str]],
