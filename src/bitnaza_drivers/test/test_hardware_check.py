@@ -5,6 +5,7 @@ Every case asserts the exit status and the exact problem lines, so a check that 
 noticing a missing or implausible device fails here.
 """
 import os
+import time
 
 import pytest
 import yaml
@@ -19,6 +20,10 @@ from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 
 LEGS = (1, 2, 3, 4, 5, 6)
 FORCE_N = 713.0
+# The emulator and the check share this process (and, in CI, two cores with other suites):
+# a 100 Hz cycle and a 0.3 s SDO timeout keep the emulator's slcan link from falling behind.
+CYCLE_HZ = 100.0
+SDO_TIMEOUT_S = 0.3
 
 
 @pytest.fixture
@@ -43,7 +48,8 @@ def imu_emulator(tmp_path):
 
 def _can_config(channel, listen_s=0.5, **kwargs):
     return hc.CanCheckConfig((hc.BusSettings('slcan', channel, 1_000_000, LEGS),),
-                             listen_s=listen_s, **kwargs)
+                             listen_s=listen_s, cycle_rate_hz=CYCLE_HZ,
+                             sdo_timeout_s=SDO_TIMEOUT_S, **kwargs)
 
 
 def _lines(report, what):
@@ -57,6 +63,7 @@ def test_all_present_through_the_executable(can_emulator, imu_emulator, tmp_path
     params.write_text(yaml.safe_dump({
         'leg_can_driver': {'ros__parameters': {
             'interface': 'slcan', 'channel': channel, 'bitrate': 1000000,
+            'cycle_rate_hz': CYCLE_HZ, 'sdo_timeout_s': SDO_TIMEOUT_S,
             'buses': {'channels': [channel], 'legs': ['1,2,3,4,5,6']}}},
         'mti300_driver': {'ros__parameters': {'port': imu_emulator.link_path,
                                               'baudrate': 115200}}}))
@@ -85,10 +92,14 @@ def test_all_present_values_are_measured(can_emulator, imu_emulator):
         assert sensor.mean_n == pytest.approx(FORCE_N + sensor.leg, abs=0.05)
         # The emulator's load cells have 0.05 N of noise: the rms over the window shows it.
         assert 0.02 < sensor.rms_noise_n < 0.1
-        assert sensor.frames >= 0.8 * sensor.syncs and sensor.syncs > 50
+        assert sensor.frames >= 0.8 * sensor.syncs and sensor.syncs > 0.5 * CYCLE_HZ
     assert [d.nmt_state for d in report.drives] == [cia402.HB_PRE_OPERATIONAL] * 6
     assert report.imu.rate_hz == pytest.approx(100.0, rel=0.2)
     assert report.imu.filter_valid_share == 1.0
+    deadline = time.monotonic() + 2.0       # the emulator's thread handles the NMT frames
+    while time.monotonic() < deadline and any(
+            emu.drives[leg].nmt != cia402.HB_PRE_OPERATIONAL for leg in LEGS):
+        time.sleep(0.01)
     assert all(emu.drives[leg].nmt == cia402.HB_PRE_OPERATIONAL for leg in LEGS), \
         'nodes found pre-operational are left pre-operational'
     assert all(emu.drive_state(leg) == cia402.State.SWITCH_ON_DISABLED for leg in LEGS), \
@@ -123,7 +134,7 @@ def test_a_force_sensor_silent(can_emulator):
     report = hc.run_check(_can_config(channel), None)
     assert report.problems() == [
         f'force sensor of leg 2 (slcan:{channel}): silent (no frame in 0.5 s of SYNC at '
-        '250 Hz)']
+        '100 Hz)']
 
 
 def test_a_force_sensor_stuck_at_one_value(can_emulator):
