@@ -177,6 +177,7 @@ class LegCanDriverNode(Node):
         self.last_result = None
         self.priority_applied: Optional[bool] = None   # None: not asked for
         self._last_tick_s: Optional[float] = None
+        self._released = False
         p.finish()
         v = p.values
         self.config = master_config(v)
@@ -377,11 +378,10 @@ class LegCanDriverNode(Node):
 
     def destroy_node(self) -> None:
         """Zero velocity + quick stop, then disable voltage; release the buses; destroy."""
-        master = getattr(self, 'master', None)
         try:
-            if master is not None:
-                self.master = None
-                master.close()
+            if not self._released:
+                self._released = True      # a second destroy_node sends nothing
+                self.master.close()
         finally:
             super().destroy_node()
 
