@@ -14,6 +14,8 @@ operator is never undone.
 import enum
 from typing import Callable, Optional
 
+from lifecycle_msgs.srv import ChangeState
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 
 
@@ -70,3 +72,29 @@ class AutoStart:
         if self._timer is not None:
             self._node.destroy_timer(self._timer)
             self._timer = None
+
+
+def refuse_invalid_transitions(node: LifecycleNode) -> None:
+    """
+    Answer ``change_state`` with ``success: false`` for a transition the state does not have.
+
+    rclpy 7.1.5 (the Jazzy wheels) raises ``RCLError`` from the service callback instead
+    (ros2/rclpy#1209, fixed upstream by ros2/rclpy#1319): the exception escapes the spin and
+    ends the driver process, so one wrong request (``activate`` while unconfigured) would
+    stop the IMU or the legs. The state machine is unchanged when it raises.
+    """
+    for service in node.services:
+        if service.srv_type is not ChangeState:
+            continue
+        original = service.callback
+
+        def guarded(request, response, original=original):
+            try:
+                return original(request, response)
+            except _rclpy.RCLError as exc:
+                node.get_logger().warning(
+                    f'transition {request.transition.id} {request.transition.label!r} '
+                    f'refused: {exc}', throttle_duration_sec=1.0)
+                response.success = False
+                return response
+        service.callback = guarded

@@ -39,7 +39,8 @@ from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, 
 from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
-from bitnaza_msgs_py.lifecycle_tools import AutoStart, ManagedState, transition_result
+from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
+                                             transition_result)
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
                                       ContractError, diagnostic_level, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -198,6 +199,7 @@ class Mti300DriverNode(LifecycleNode):
         self._poll_timer.cancel()              # configure starts it, cleanup stops it
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
+        refuse_invalid_transitions(self)
         self._autostart: Optional[AutoStart] = None
         self._first_start = None
         if p.values['autostart']:
