@@ -26,6 +26,8 @@ study: setup
 	@$(ENV) && export ROS_DOMAIN_ID=$${STUDY_DOMAIN_ID:-62} && python -m bitnaza_posture.system.study \
 		--out results/study --realtime-seeds $${STUDY_REALTIME_SEEDS:-0} $(STUDY_ARGS)
 
+# Every benchmarks/bench_*.py; bench_wire_latency (issue 11, docs/latency.md) takes
+# BENCH_WIRE_S seconds per case (default 20, four cases).
 bench: setup
 	@$(ENV) && for b in benchmarks/bench_*.py; do echo "== $$b"; python $$b || exit 1; done
 
