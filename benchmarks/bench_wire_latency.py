@@ -167,7 +167,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         if n is not None and (n, leg) not in produced:
             produced[(n, leg)] = t
     lo, hi = window
-    wire, wire_all6, loop, slack, early_wire = [], [], [], [], []
+    wire, wire_all6, loop, slack, early_wire, waited = [], [], [], [], [], []
     early_same = early_counted = 0
     same = late = reused = input_late = lost = counted = 0
     value_checked = value_mismatch = 0
@@ -181,6 +181,9 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         if not ok:
             input_late += 1
         worst = -math.inf
+        if n in force_time:
+            waited.extend(force_time[n] - sample[(n, leg)] for leg in range(1, 7)
+                          if (n, leg) in sample)
         for leg in range(1, 7):
             src = in_force.get((n + 1, leg))
             if src is None or src[0] != n:
@@ -243,6 +246,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'wire_ms': [1e3 * percentile(wire, q) for q in (50, 99, 100)],
         'wire_all6_ms': [1e3 * percentile(wire_all6, q) for q in (50, 99, 100)],
         'loop_ms': [1e3 * percentile(loop, q) for q in (50, 99, 100)],
+        'frame_to_publish_ms': [1e3 * percentile(waited, q) for q in (50, 99, 100)],
         'slack_ms': [1e3 * percentile(slack, q) for q in (1, 50)],
         'tick_ms': [1e3 * percentile([b - a for a, b in inside], q) for q in (50, 99)],
         'period_p99_ms': 1e3 * percentile(intervals, 99),
@@ -599,7 +603,9 @@ def main(argv=None) -> int:
                     f'{r["input_late"]} / {r["late"]} / {r["reused"]} / {r["lost"]} | '
                     f'{100 * r["early_same_cycle"]:.2f} %, {fmt(r["early_wire_ms"][:2])} | '
                     f'graph {100 * total:.0f}: {per} |')
-        print(f'{name}: done (tick p50/p99 {fmt(r["tick_ms"])} ms, tick interval p99 / max '
+        print(f'{name}: done (frame sent -> /legs/force published p50 / p99 / max '
+              f'{fmt(r["frame_to_publish_ms"])} ms, tick p50 / p99 {fmt(r["tick_ms"])} ms, '
+              f'tick interval p99 / max '
               f'{r["period_p99_ms"]:.2f} / {r["period_max_ms"]:.2f} ms, SYNCs lost '
               f'{r["syncs_lost"]}, RPDO values checked {r["value_checked"]}, mismatched '
               f'{r["value_mismatch"]})', flush=True)
