@@ -8,6 +8,9 @@ is not on the ground.
 """
 import json
 import os
+import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -29,6 +32,12 @@ from bitnaza_posture.system.leg_identify import LegIdentifyNode, Outcome
 pytestmark = pytest.mark.ros
 
 LEG = 2
+# The mock and leg_identify share one process on a loaded 2-core machine: a stall of 0.1 s
+# happens. These tolerances keep the mock's stop rules and leg_identify's stale rule from
+# firing on the test machine's stalls; the stale-sensor test breaks the rule on purpose.
+MOCK_TOLERANCE = [Parameter('command_timeout_s', value=0.3),
+                  Parameter('force_timeout_s', value=0.3)]
+STALE_TIMEOUT_S = 0.3
 
 
 class Harness:
@@ -41,11 +50,13 @@ class Harness:
         self.mock = MockHardwareNode(simulator=self.simulator, context=context,
                                      parameter_overrides=[
                                          Parameter('auto_enable', value=auto_enable),
-                                         Parameter('diagnostics_period_s', value=0.2)])
+                                         Parameter('diagnostics_period_s', value=0.2),
+                                         *MOCK_TOLERANCE])
         self.out = str(tmp_path / 'identification')
         overrides = [Parameter('legs', value=str(LEG)), Parameter('duration_s', value=2.5),
                      Parameter('output_dir', value=self.out),
-                     Parameter('start_timeout_s', value=3.0)]
+                     Parameter('start_timeout_s', value=3.0),
+                     Parameter('stale_timeout_s', value=STALE_TIMEOUT_S)]
         overrides += [Parameter(name, value=value) for name, value in identify]
         self.node = LegIdentifyNode(context=context, parameter_overrides=overrides)
         self.probe = rclpy.create_node('probe', context=context)
@@ -120,9 +131,8 @@ def test_a_force_limit_aborts_with_zero_velocity(harness_factory):
     assert h.node.outcome == Outcome.ABORTED
     assert 'force' in h.node.reason and 'outside the limits 200 .. 760 N' in h.node.reason
     stop = h.node.stopped_at_stamp_s
-    before = [v for t, v in h.commands if t < stop]
+    assert any(v != 0.0 for t, v in h.commands if t < stop), 'the leg was moving'
     after = [v for t, v in h.commands if t >= stop]
-    assert any(v != 0.0 for v in before), 'the leg was moving when the limit was hit'
     assert len(after) >= 5 and all(v == 0.0 for v in after), after
     deadline = time.monotonic() + 1.0
     while time.monotonic() < deadline and abs(h.simulator.rod_velocity_m_per_s()[LEG - 1]) > 1e-4:
@@ -142,3 +152,65 @@ def test_refuses_with_a_reason(harness_factory, case):
     assert h.node.outcome == Outcome.REFUSED
     assert h.node.reason.startswith(expected), h.node.reason
     assert all(v == 0.0 for _, v in h.commands), 'nothing moved'
+
+
+def test_a_stale_sensor_aborts_with_zero_velocity(harness_factory):
+    h = harness_factory(identify=[('duration_s', 10.0)])
+    assert wait_for(h.executor, lambda: any(v != 0.0 for _, v in h.commands), 20.0)
+    h.executor.remove_node(h.mock)          # the driver goes silent mid-motion
+    h.run(timeout_s=10.0)
+    h.executor.add_node(h.mock)             # for close()
+    assert h.node.outcome == Outcome.ABORTED
+    assert h.node.reason.startswith('stale sensor data: no sample for'), h.node.reason
+    stop = h.node.stopped_at_stamp_s
+    assert max(t for t, v in h.commands if v != 0.0) <= stop, 'no motion answered later'
+    tail = h.commands[[i for i, (_, v) in enumerate(h.commands) if v != 0.0][-1] + 1:]
+    assert len(tail) >= 5, 'zero velocity kept being commanded after the abort'
+
+
+def test_ctrl_c_of_the_executable_leaves_zero_velocity(ros_context, tmp_path):
+    """SIGINT to ``leg_identify`` (run as ros2 run runs it) mid-motion: zero from then on."""
+    simulator = RobotSimulator()
+    mock = MockHardwareNode(simulator=simulator, context=ros_context, parameter_overrides=[
+        Parameter('auto_enable', value=True), Parameter('diagnostics_period_s', value=0.2),
+        *MOCK_TOLERANCE])
+    probe = rclpy.create_node('probe', context=ros_context)
+    received = []
+    probe.create_subscription(
+        JointState, contract.cylinder_command_topic(LEG),
+        lambda m: received.append((time.monotonic(), parse_cylinder_command(m, LEG))),
+        qos_for(contract.CYLINDER_COMMAND))
+    executor = make_executor(context=ros_context)
+    executor.add_node(mock)
+    executor.add_node(probe)
+    src = os.path.join(os.path.dirname(__file__), '..', '..')
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [os.path.join(src, pkg) for pkg in ('bitnaza_posture', 'bitnaza_drivers',
+                                            'bitnaza_msgs_py')]
+        + [os.environ.get('PYTHONPATH', '')]))
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'bitnaza_posture.system.leg_identify', '--ros-args',
+         '-p', f"legs:='{LEG}'", '-p', 'duration_s:=20.0',
+         '-p', f'stale_timeout_s:={STALE_TIMEOUT_S}', '-p', f'output_dir:={tmp_path}'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        moving = wait_for(executor, lambda: sum(v != 0.0 for _, v in received) > 20, 40.0)
+        assert moving, 'leg_identify never moved the leg'
+        process.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        assert wait_for(executor, lambda: process.poll() is not None, 15.0), 'did not exit'
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        output = process.stdout.read()
+        executor.remove_node(mock)
+        executor.remove_node(probe)
+        mock.destroy_node()
+        probe.destroy_node()
+    assert process.returncode == 1, output
+    assert 'SIGINT: stopped by the operator' in output
+    late = [v for t, v in received if t > sent + 0.3]
+    assert late and all(v == 0.0 for v in late), late
+    assert received[-1][1] == 0.0
+    assert 'Traceback' not in output

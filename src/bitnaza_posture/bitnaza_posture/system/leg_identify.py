@@ -46,6 +46,8 @@ from bitnaza_posture import funnel
 from bitnaza_posture import identification as ident
 
 ENABLED_SOURCES = ('leg_can_driver', 'mock_hardware')
+# The graph's name for an endpoint whose node it has not (or no longer) discovered.
+UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 
 
 class RunState(enum.Enum):
@@ -227,8 +229,11 @@ class LegIdentifyNode(Node):
             self._tick()
 
     # -- the cycle ------------------------------------------------------------------------
-    def _publish(self, stamp_s: float, leg: Optional[int], velocity: float) -> None:
-        stamp = rclpy.time.Time(nanoseconds=int(stamp_s * 1e9)).to_msg()
+    def _publish(self, stamp_s: Optional[float], leg: Optional[int], velocity: float) -> None:
+        # A command answers a sample and carries its stamp; zero commands sent without a new
+        # sample (stopping) carry the clock's time, so the driver's stamp check accepts them.
+        stamp = self.get_clock().now().to_msg() if stamp_s is None else \
+            rclpy.time.Time(nanoseconds=int(stamp_s * 1e9)).to_msg()
         for other, pub in self._command_pubs.items():
             pub.publish(build_cylinder_command(stamp, other, velocity if other == leg else 0.0))
 
@@ -270,12 +275,17 @@ class LegIdentifyNode(Node):
     def _try_start(self, stamp: float, forces, extension) -> None:
         elapsed = time.monotonic() - self._started_mono
         timeout = self.params.values['start_timeout_s']
-        others = [leg for leg, pub in self._command_pubs.items()
-                  if any(info.node_name != self.get_name()
-                         for info in self.get_publishers_info_by_topic(pub.topic_name))]
+        others: Dict[int, List[str]] = {}
+        for leg, pub in self._command_pubs.items():
+            names = sorted({f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+                            for info in self.get_publishers_info_by_topic(pub.topic_name)
+                            if info.node_name not in (self.get_name(), UNKNOWN_NODE)})
+            if names:
+                others[leg] = names
         if others:
-            self._refuse(f'another node commands legs {others} (stop the funnel or impedance '
-                         'controllers first)')
+            self._refuse(f'another node commands legs {sorted(others)}: '
+                         f'{", ".join(sorted({n for v in others.values() for n in v}))} '
+                         f'(stop the funnel or impedance controllers first)')
             return
         if self.enabled is not True:
             # The operator may still be enabling them: wait, then refuse.
@@ -328,8 +338,7 @@ class LegIdentifyNode(Node):
                          'running?)')
         if self.state == RunState.STOPPING:
             # Zero velocity from the timer too: the samples may be what stopped.
-            stamp = self._last_tick_stamp if self._last_tick_stamp is not None else 0.0
-            self._publish(stamp, None, 0.0)
+            self._publish(None, None, 0.0)
             if self._stop_mono is not None and now - self._stop_mono > 0.3:
                 self.state = RunState.FINISHED
 
@@ -338,8 +347,7 @@ class LegIdentifyNode(Node):
         """Abort from outside (Ctrl-C): zero velocity to every leg at once."""
         if self.state in (RunState.WAITING, RunState.RUNNING):
             self._abort(reason)
-        stamp = self._last_tick_stamp if self._last_tick_stamp is not None else 0.0
-        self._publish(stamp, None, 0.0)
+        self._publish(None, None, 0.0)
 
     def _refuse(self, reason: str) -> None:
         self.get_logger().error(f'refused: {reason}')
@@ -360,7 +368,7 @@ class LegIdentifyNode(Node):
         self._stop_mono = time.monotonic()
         self.stopped_at_stamp_s = self._last_tick_stamp
         if self._last_tick_stamp is not None:
-            self._publish(self._last_tick_stamp, None, 0.0)
+            self._publish(None, None, 0.0)
         if outcome == Outcome.IDENTIFIED:
             try:
                 self._analyse()
