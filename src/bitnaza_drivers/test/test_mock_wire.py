@@ -1,6 +1,8 @@
 """The mock robot's wire face in one process: the real drivers over the device emulators."""
 import math
 import os
+import sys
+import tempfile
 import threading
 import time
 
@@ -13,7 +15,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import SetBool
 
-from bitnaza_drivers.mock.mock_wire import build_mock_wire_graph, EMULATOR_LOG_LENGTH, MockWireNode
+from bitnaza_drivers.mock.mock_wire import (build_mock_wire_graph, EMULATOR_LOG_LENGTH, main,
+                                            MockWireNode)
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_imu, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
@@ -240,3 +243,60 @@ def test_parameter_fuzz_of_the_wire_face(wire):
     assert report.unanswered == 0
     assert report.accepted > 5 and report.rejected > 5, str(report)
     assert mock.stats['ticks'] > ticks_before + 50
+
+
+# -- main(): a start-up error is a reason and 2, a callback's error a traceback and 1 ---------
+def _no_emulator_threads_left():
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and any(
+            t.name.startswith(EMULATOR_THREADS) for t in threading.enumerate()):
+        time.sleep(0.05)
+    return not [t.name for t in threading.enumerate() if t.name.startswith(EMULATOR_THREADS)]
+
+
+def test_main_refuses_bad_start_up_parameters_with_the_reason_and_exit_code_2(
+        ros_domain, monkeypatch, capfd):
+    import bitnaza_drivers.mock.mock_wire as mock_wire
+
+    def started(*_args, **_kwargs):
+        raise AssertionError('the graph started with a start-up error')
+    monkeypatch.setattr(mock_wire, 'spin_until_shutdown', started)   # fail, never hang
+    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)     # config/ of the source tree
+    # A value the file does not set: a global -p loses to the node's --params-file.
+    assert main(args=['mock_wire', '--ros-args', '-p', 'force_rate_hz:=5.0']) == 2
+    err = capfd.readouterr().err
+    assert err.startswith('[mock_wire] ') and 'force_rate_hz' in err, err
+    assert 'Traceback' not in err
+    assert _no_emulator_threads_left()
+
+
+def test_main_ends_a_callback_error_with_its_traceback_and_exit_code_1(
+        ros_domain, monkeypatch, capfd):
+    calls = []
+    original = MockWireNode._tick
+
+    def failing_tick(self):
+        calls.append(1)
+        if len(calls) == 50:
+            # A ValueError too: only a start-up error may end with code 2 and no traceback.
+            raise ValueError('injected in the wire tick')
+        original(self)
+    monkeypatch.setattr(MockWireNode, '_tick', failing_tick)
+    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)
+    assert main(args=['mock_wire']) == 1
+    assert len(calls) == 50                     # it stopped at the error
+    err = capfd.readouterr().err
+    assert 'stopping after an error' in err
+    assert 'ValueError: injected in the wire tick' in err
+    assert _no_emulator_threads_left()          # every node destroyed: emulators stopped
+
+
+def test_start_up_values_are_refused_before_a_pty_a_bus_or_a_temp_dir_exists(
+        ros_context, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # the node's own temp dir
+    with pytest.raises(ValueError, match='must differ'):
+        MockWireNode(context=ros_context, parameter_overrides=[
+            Parameter('fault.force_silent_leg', value=2),
+            Parameter('fault.force_stuck_leg', value=2)])
+    assert list(tmp_path.iterdir()) == []
+    assert _no_emulator_threads_left()

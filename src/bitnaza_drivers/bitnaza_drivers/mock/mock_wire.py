@@ -31,12 +31,16 @@ import shutil
 import sys
 import tempfile
 import time
+import traceback
 import uuid
 from collections import deque
 from typing import cast, Dict, List, Optional, Sequence
 
 import can
 import numpy as np
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -54,7 +58,8 @@ from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_foot_trajectory,
                                       diagnostic_level)
-from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet
+from bitnaza_msgs_py.node_tools import (destroy_nodes, DiagnosticsPublisher, init_process,
+                                        make_executor, ParameterSet, spin_until_shutdown)
 from bitnaza_msgs_py.qos import qos_for
 
 _IMU_STATUS_OK = mtdata2.STATUS_SELFTEST_OK | mtdata2.STATUS_ORIENTATION_VALID
@@ -146,13 +151,9 @@ class MockWireNode(Node):
         self.robot = MockRobot(settings, simulator=sim,
                                devices=EmulatorFaults(self.can_emulator, self.imu_emulator))
         self._wall_timers: List = []
-        try:
-            self._publish_rod_state()
-            self._feed_forces(sim.force_sample())
-            self.params.finish()        # injects the start-up faults, into the emulators too
-        except BaseException:
-            self._release()             # no half-built node keeps a pty, a bus or a temp dir
-            raise
+        self._publish_rod_state()
+        self._feed_forces(sim.force_sample())
+        self.params.finish()        # injects the start-up faults, into the emulators too
         self.imu_emulator.start()
         self.can_emulator.start()
 
@@ -285,10 +286,6 @@ class MockWireNode(Node):
         """Stop the emulator threads, close the pty and the bus, remove the temp dir."""
         for timer in self._wall_timers:
             timer.cancel()
-        self._release()
-        super().destroy_node()
-
-    def _release(self) -> None:
         self.can_emulator.stop()
         self.imu_emulator.stop()
         if self._can_bus is not None:
@@ -297,6 +294,7 @@ class MockWireNode(Node):
         if self._tmpdir is not None:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
             self._tmpdir = None
+        super().destroy_node()
 
 
 def _params_file(name: str) -> List[str]:
@@ -348,29 +346,36 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
 
 
 def main(args=None) -> int:
-    """Run the wire face alone (``python -m bitnaza_drivers.mock.mock_wire``) until Ctrl-C."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+    """
+    Run the wire face alone (``ros2 run bitnaza_drivers mock_wire``) until a stop signal.
 
-    from bitnaza_msgs_py.node_tools import make_executor, spin_until_shutdown
-    rclpy.init(args=args)
+    As :func:`~bitnaza_msgs_py.node_tools.run_node` does for one node: invalid start-up
+    parameters end with the reason and exit code 2; an exception escaping a callback is
+    printed with its traceback and ends with exit code 1, after every node is destroyed.
+    """
+    stop = init_process(args=args)
     nodes: List[Node] = []
     code = 0
     try:
-        nodes = build_mock_wire_graph()
+        try:
+            nodes = build_mock_wire_graph()
+        except (ValueError, ParameterException) as exc:
+            print(f'[mock_wire] {exc}', file=sys.stderr, flush=True)
+            return 2
         executor = make_executor('auto')
         for node in nodes:
             executor.add_node(node)
-        spin_until_shutdown(executor)
+        spin_until_shutdown(executor, stop=stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:
-        print(f'[mock_wire] {exc}', flush=True)
-        code = 2
+    except Exception:  # a callback's error: stop the emulators and drivers, then exit 1
+        print(f'[mock_wire] stopping after an error:\n{traceback.format_exc()}',
+              file=sys.stderr, flush=True)
+        code = 1
     finally:
-        for node in nodes:
-            node.destroy_node()
+        destroy_nodes(nodes)
         rclpy.try_shutdown()
+        stop.restore()
     return code
 
 
