@@ -78,7 +78,7 @@ CASES = (Case('nodes', 250.0, 1), Case('nodes', 500.0, 2),
 
 # -- analysis (pure: records in, figures out) ---------------------------------------------
 def percentile(values: Sequence[float], q: float) -> float:
-    """Return the q-th percentile (nearest rank), nan for no values."""
+    """Return the q-th percentile of the values (nearest rank); nan for none."""
     if not values:
         return math.nan
     ordered = sorted(values)
@@ -316,7 +316,7 @@ def child_env(domain: int, fastdds_xml: str) -> Dict[str, str]:
 
 
 def executable(pkg: str, exe: str) -> List[str]:
-    """Return the command of an installed executable (what ``ros2 run pkg exe`` runs)."""
+    """Return the command of an installed executable (what ros2 run runs)."""
     return [os.path.join(TOP, 'install', pkg, 'lib', pkg, exe)]
 
 
@@ -388,12 +388,12 @@ def keep(opts, case: Case, records: dict, tmp: str) -> None:
 
 
 def whole_line_pty():
-    """
+    r"""
     Return an SlcanPtyBus whose writes never cut a line.
 
     ``SlcanPtyBus`` writes each line with one non-blocking ``os.write`` and ignores a short
     count: when the driver's reader falls behind and the pty's buffer is nearly full, the
-    line is cut and the next one glued to it (``'1z\\r'``), python-can's slcan parser raises and
+    line is cut and the next one glued to it (``'1z\r'``), python-can's slcan parser raises and
     the driver takes the bus down (a stop). A real adapter drops whole frames, never halves:
     here the rest of a cut line waits up to 50 ms for room (as a USB adapter's buffer would
     stall its sender), after which it is dropped.
