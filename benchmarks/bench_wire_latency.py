@@ -316,7 +316,7 @@ def child_env(domain: int, fastdds_xml: str) -> Dict[str, str]:
 
 
 def executable(pkg: str, exe: str) -> List[str]:
-    """Return the command of an installed executable (what ros2 run runs)."""
+    """Return the command line of an installed program: what ros2 run starts."""
     return [os.path.join(TOP, 'install', pkg, 'lib', pkg, exe)]
 
 
