@@ -478,6 +478,10 @@ class Budget:
 # breached by the lag alone).
 XI_NOISE_FACTOR = 6.0
 B_LAG_PRODUCT = 0.2
+# Margins of the chosen set (the plant is known to a few per cent, not exactly): a b at most
+# 95 % of its bound, varpi at least 1.2 times the kink jump.
+AB_MARGIN = 0.95
+JUMP_MARGIN = 1.2
 
 
 @dataclass(frozen=True)
@@ -535,14 +539,14 @@ class FunnelChoice:
 
 def _candidate_ok(a: float, b: float, xi: float, u_max: float, rho5: float, varrho: float,
                   kp: float, budget: Budget) -> bool:
-    if not (a * b < ab_bound(kp, u_max, rho5, budget) and varrho * u_max < 1.0
+    if not (a * b < AB_MARGIN * ab_bound(kp, u_max, rho5, budget) and varrho * u_max < 1.0
             and xi >= XI_NOISE_FACTOR * budget.noise_rms_n
             and b * budget.lag_s <= B_LAG_PRODUCT):
         return False
     # varpi of Theorem 2 (e(0) = 0) must exceed the force step at a ramp kink.
     omega = budget.force_rate_bound_n_per_s + budget.disturbance_rate_n_per_s + a * b
     varpi = min(xi / 2.0, kp * (1.0 - rho5) * xi / (2.0 * omega))
-    return varpi > budget.disturbance_jump_n
+    return varpi > JUMP_MARGIN * budget.disturbance_jump_n
 
 
 def closest_feasible_set(plant: PlantPair, budget: Budget,
@@ -556,7 +560,7 @@ def closest_feasible_set(plant: PlantPair, budget: Budget,
     Feasible: the corrected Theorem 1 with the plant's kp and the budget (checked again
     with :func:`bitnaza_posture.funnel.feasibility`, as funnel_controller checks it),
     varpi above the kink jumps, xi at least six noise rms, b times the actuator lag at most
-    0.2. U-hat is the default 2 when
+    0.2, with the margins ``AB_MARGIN`` and ``JUMP_MARGIN``. U-hat is the default 2 when
     that suffices, else the smallest of 2.5 and 3 the drives' speed allows; varrho keeps
     varrho U-hat at ``varrho_u``.
 

@@ -124,7 +124,7 @@ def test_the_paper_set_is_kept_when_the_plant_allows_it():
     plant = ident.plant_pair(spring)
     assert plant.kp_n_per_s == pytest.approx(5000.0)
     assert plant.kp_body_free_n_per_s == pytest.approx(2500.0)
-    # No disturbance: a b < 5000 * 2 * 0.8 - 2000 = 6000 holds for the paper's 5400 N/s.
+    # No disturbance: a b < 5000 * 2 * 0.8 - 2000 = 6000 (95 %: 5700) holds for the paper's 5400.
     budget = ident.Budget(noise_rms_n=5.0, lag_s=0.024)
     choice = ident.closest_feasible_set(plant, budget)
     assert choice.is_paper_set and choice.distance == 0.0 and choice.report.feasible
@@ -135,8 +135,9 @@ def test_the_paper_set_is_kept_when_the_plant_allows_it():
     choice = ident.closest_feasible_set(plant, sloped)
     p = choice.params
     assert choice.report.feasible and not choice.reasons and not choice.is_paper_set
-    assert p.a_n * p.b_per_s < ident.ab_bound(5000.0, p.u_max, p.rho5, sloped) == 2040.0
-    assert choice.report.varpi_n > 110.0
+    assert ident.ab_bound(5000.0, 2.0, 0.2, sloped) == 2040.0
+    assert p.a_n * p.b_per_s < 0.95 * ident.ab_bound(5000.0, p.u_max, p.rho5, sloped)
+    assert choice.report.varpi_n > 1.2 * 110.0
     assert p.kp_n_per_s == 5000.0 and p.stiffness_n_per_m == 36000.0, 'the identified pair'
 
 

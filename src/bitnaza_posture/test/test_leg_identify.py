@@ -191,14 +191,17 @@ def test_ctrl_c_of_the_executable_leaves_zero_velocity(ros_context, tmp_path):
     process = subprocess.Popen(
         [sys.executable, '-m', 'bitnaza_posture.system.leg_identify', '--ros-args',
          '-p', f"legs:='{LEG}'", '-p', 'duration_s:=20.0',
-         '-p', f'stale_timeout_s:={STALE_TIMEOUT_S}', '-p', f'output_dir:={tmp_path}'],
+         '-p', f'stale_timeout_s:={STALE_TIMEOUT_S}', '-p', 'start_timeout_s:=30.0',
+         '-p', f'output_dir:={tmp_path}'],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sent = exited = None
     try:
-        moving = wait_for(executor, lambda: sum(v != 0.0 for _, v in received) > 20, 40.0)
-        assert moving, 'leg_identify never moved the leg'
-        process.send_signal(signal.SIGINT)
-        sent = time.monotonic()
-        assert wait_for(executor, lambda: process.poll() is not None, 15.0), 'did not exit'
+        moving = wait_for(executor, lambda: sum(v != 0.0 for _, v in received) > 20
+                          or process.poll() is not None, 40.0) and process.poll() is None
+        if moving:
+            process.send_signal(signal.SIGINT)
+            sent = time.monotonic()
+            exited = wait_for(executor, lambda: process.poll() is not None, 15.0)
     finally:
         if process.poll() is None:
             process.kill()
@@ -208,6 +211,8 @@ def test_ctrl_c_of_the_executable_leaves_zero_velocity(ros_context, tmp_path):
         executor.remove_node(probe)
         mock.destroy_node()
         probe.destroy_node()
+    assert sent is not None, f'leg_identify never moved the leg:\n{output}'
+    assert exited, f'leg_identify did not exit after SIGINT:\n{output}'
     assert process.returncode == 1, output
     assert 'SIGINT: stopped by the operator' in output
     late = [v for t, v in received if t > sent + 0.3]

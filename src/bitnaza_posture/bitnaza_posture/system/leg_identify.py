@@ -534,7 +534,7 @@ def write_report(results: Dict[str, object], records: Dict[int, ident.LegRecord]
         f'| plant.kp / plant.stiffness | {plant["kp_n_per_s"]:.0f} N/s / '  # type: ignore
         f'{plant["stiffness_n_per_m"]:.0f} N/m (v = {plant["velocity_per_u_m_per_s"]:.4f} '
         'm/s per unit u) |',
-        f'| gain with the body free (Theorem 1 checked with it) | '
+        f'| gain of one leg moving alone, body free (for comparison) | '
         f'{plant["kp_body_free_n_per_s"]:.0f} N/s |',
         f'| disturbance sup\\|d\\| / kink jump | {budget["disturbance_rate_n_per_s"]:.0f} N/s / '
         f'{budget["disturbance_jump_n"]:.1f} N |', '',
@@ -547,9 +547,9 @@ def write_report(results: Dict[str, object], records: Dict[int, ident.LegRecord]
                      f'{a["time_constant_s"] * 1e3:.1f} | {a["dead_time_s"] * 1e3:.1f} | '
                      f'{fit["noise_rms_n"][leg - 1]:.2f} |')
     lines += ['', '## Where the corrected Theorem 1 holds', '',
-              'a b < kp U-hat (1 - rho5) - sup|dF*/dt| - sup|d| and varrho U-hat < 1 (kp: the '
-              'gain with the body free); also xi >= 6 noise rms, b (lag + dead time) <= 0.2, '
-              'varpi above the kink jump.', '',
+              'a b < kp U-hat (1 - rho5) - sup|dF*/dt| - sup|d| and varrho U-hat < 1 (kp = '
+              'plant.kp); the chosen set also keeps a b within 95 % of the bound, xi >= 6 '
+              'noise rms, b (lag + dead time) <= 0.2 and varpi >= 1.2 kink jumps.', '',
               '| U-hat | rho5 | a b below [N/s] | varrho below | rod speed [m/s] |',
               '|---|---|---|---|---|']
     for row in results['region']:  # type: ignore[union-attr]
@@ -562,7 +562,7 @@ def write_report(results: Dict[str, object], records: Dict[int, ident.LegRecord]
               + ('the paper set.' if choice['is_paper_set']  # type: ignore[index]
                  else f'closest to the paper set [750, 7.20, 250] (relative distance '
                  f'{choice["distance"]:.3f}).'), '',
-              f'Theorem 1 (body-free gain): {choice["summary"]}', '',
+              f'Corrected Theorem 1 (funnel.feasibility): {choice["summary"]}', '',
               'Parameter file: `funnel_controller_identified.yaml`.', '', '## Fits', '']
     lines += [f'![leg {leg}]({name})' for leg, name in figures]
     path = os.path.join(out, 'identification.md')
