@@ -83,6 +83,30 @@ class LegIdentifyNode(Node):
     def __init__(self, **kwargs) -> None:
         """Create the node; it starts by itself once the preconditions hold."""
         super().__init__('leg_identify', **kwargs)
+        self.state = RunState.WAITING
+        self.outcome = Outcome.NONE
+        self.reason = ''
+        self.records: Dict[int, ident.LegRecord] = {}
+        self.results: Dict[str, object] = {}
+        self.report_path = ''
+        self.yaml_path = ''
+        self.leg: Optional[int] = None
+        self.enabled: Optional[bool] = None
+        self._driver_status = ''
+        self._excitation: Optional[ident.LegExcitation] = None
+        self._queue: List[int] = []
+        self._leg_t0: Optional[float] = None
+        self._force: Optional[tuple] = None
+        self._force_stamp: Optional[float] = None
+        self._state_msg: Optional[JointState] = None
+        self._state_stamp: Optional[float] = None
+        self._last_tick_stamp: Optional[float] = None
+        self._unpaired = 0
+        self._last_sample_mono: Optional[float] = None
+        self._started_mono = time.monotonic()
+        self._watchdog_mono: Optional[float] = None
+        self._stop_mono: Optional[float] = None
+        self.stopped_at_stamp_s: Optional[float] = None
         p = ParameterSet(self)
         d = ident.ExcitationConfig()
         s = ident.SafetyLimits()
@@ -129,6 +153,7 @@ class LegIdentifyNode(Node):
         v = p.values
         self.params = p
         self.legs = parse_legs(str(v['legs']))
+        self._queue = list(self.legs)
         self.excitation_config = ident.ExcitationConfig(
             amplitude_m_per_s=v['amplitude_m_per_s'], bit_s=v['bit_s'],
             duration_s=v['duration_s'], settle_s=v['settle_s'],
@@ -137,30 +162,6 @@ class LegIdentifyNode(Node):
             force_min_n=v['force_min_n'], force_max_n=v['force_max_n'],
             stroke_m=(v['stroke_min_m'], v['stroke_max_m']),
             stale_timeout_s=v['stale_timeout_s'])
-        self.state = RunState.WAITING
-        self.outcome = Outcome.NONE
-        self.reason = ''
-        self.records: Dict[int, ident.LegRecord] = {}
-        self.results: Dict[str, object] = {}
-        self.report_path = ''
-        self.yaml_path = ''
-        self.leg: Optional[int] = None
-        self.enabled: Optional[bool] = None
-        self._driver_status = ''
-        self._excitation: Optional[ident.LegExcitation] = None
-        self._queue = list(self.legs)
-        self._leg_t0: Optional[float] = None
-        self._force: Optional[tuple] = None
-        self._force_stamp: Optional[float] = None
-        self._state_msg: Optional[JointState] = None
-        self._state_stamp: Optional[float] = None
-        self._last_tick_stamp: Optional[float] = None
-        self._unpaired = 0
-        self._last_sample_mono: Optional[float] = None
-        self._started_mono = time.monotonic()
-        self._watchdog_mono: Optional[float] = None
-        self._stop_mono: Optional[float] = None
-        self.stopped_at_stamp_s: Optional[float] = None
         self._command_pubs = {leg: self.create_publisher(
             JointState, contract.cylinder_command_topic(leg), qos_for(contract.CYLINDER_COMMAND))
             for leg in contract.LEG_NUMBERS}
