@@ -27,6 +27,7 @@ from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for
 from bitnaza_posture import funnel
+from bitnaza_posture.funnel_controller_node import FunnelControllerNode
 from bitnaza_posture.system.leg_identify import LegIdentifyNode, Outcome
 
 pytestmark = pytest.mark.ros
@@ -95,7 +96,8 @@ def harness_factory(ros_context, tmp_path):
 
 @pytest.mark.parametrize('stiffness, tau', [(36000.0, 0.02), (36000.0 * 1.4, 0.05)],
                          ids=['nominal', 'stiffer-slower'])
-def test_identification_follows_the_plant(harness_factory, stiffness, tau):
+def test_identification_follows_the_plant(harness_factory, ros_context, config_dir, stiffness,
+                                          tau):
     h = harness_factory(stiffness=stiffness, tau=tau)
     h.run()
     assert h.node.outcome == Outcome.IDENTIFIED, h.node.reason
@@ -114,6 +116,19 @@ def test_identification_follows_the_plant(harness_factory, stiffness, tau):
         force_rate_bound_n_per_s=values['force_rate_bound_n_per_s'],
         disturbance_rate_bound_n_per_s=values['disturbance_rate_bound_n_per_s'])
     assert funnel.feasibility(params).feasible
+    # Loaded after the package's file, as docs/commissioning.md says: every key declared,
+    # every value taken (require_feasible would refuse an infeasible set at start-up).
+    controller = FunnelControllerNode(
+        context=ros_context, namespace=f'/leg_{LEG}',
+        parameter_overrides=[Parameter('leg', value=LEG)],
+        cli_args=['--ros-args',
+                  '--params-file', os.path.join(config_dir, 'funnel_controller.yaml'),
+                  '--params-file', h.node.yaml_path])
+    try:
+        for name, value in values.items():
+            assert controller.get_parameter(name).value == value, name
+    finally:
+        controller.destroy_node()
     report = open(os.path.join(h.out, 'identification.md')).read()
     assert '## Where the corrected Theorem 1 holds' in report
     assert os.path.isfile(os.path.join(h.out, f'identification_leg_{LEG}.png'))
