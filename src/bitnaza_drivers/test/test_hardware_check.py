@@ -83,6 +83,42 @@ def test_all_present_through_the_executable(can_emulator, imu_emulator, tmp_path
         'the check never writes the output configuration'
 
 
+def test_the_robots_two_buses_from_the_drivers_own_file(config_dir, tmp_path, capsys,
+                                                        no_leaked_buses):  # noqa: F811
+    """config/leg_can_driver.yaml as it is (two buses, legs 1-3 and 4-6), the ports overridden."""
+    ptys, emulators = [], []
+    try:
+        for legs in ((1, 2, 3), (4, 5, 6)):
+            pty = SlcanPtyBus()
+            emu = LegCanEmulator(pty, legs=legs)
+            for leg in legs:
+                emu.set_force(leg, FORCE_N)
+            ptys.append(pty)
+            emulators.append(emu.start())
+        emulators[1].inject_heartbeat_loss(6)
+        emulators[1].drives[6].sdo_silent = True
+        channels = f'[{ptys[0].slave_name}, {ptys[1].slave_name}]'
+        status = main(['--ros-args', '--params-file',
+                       os.path.join(config_dir, 'leg_can_driver.yaml'),
+                       '-p', 'interface:=slcan', '-p', f'buses.channels:={channels}',
+                       '-p', f'cycle_rate_hz:={CYCLE_HZ}', '-p', f'sdo_timeout_s:={SDO_TIMEOUT_S}',
+                       '-p', 'check_imu:=false', '-p', 'listen_s:=0.5'])
+    finally:
+        for emu in emulators:
+            emu.stop()
+        for pty in ptys:
+            pty.shutdown()
+    out = capsys.readouterr().out
+    assert status == 1, out
+    lines = out.rstrip().splitlines()
+    assert lines[-2:] == [
+        '1 problem(s):',
+        f'  drive of leg 6 (node 6, slcan:{ptys[1].slave_name}): not heard (no heartbeat, no '
+        'SDO answer, no TPDO1)']
+    assert out.count('BITNAZA emulated CiA 402 cylinder') == 5
+    assert f'slcan:{ptys[0].slave_name}' in out and '1,2,3' in out and '4,5,6' in out
+
+
 def test_all_present_values_are_measured(can_emulator, imu_emulator):
     emu, channel = can_emulator
     report = hc.run_check(_can_config(channel, listen_s=1.0),
