@@ -344,3 +344,15 @@ def test_settings_reject_rates_that_are_not_positive():
         with pytest.raises(ValueError, match=name):
             MockRobotSettings(**{name: 0.0})
     assert MockRobotSettings(force_rate_hz=500.0, real_time_factor=2.0).step_s == 0.004
+
+
+def test_the_tare_sees_the_raw_forces_of_disabled_legs_only():
+    robot, wall = supervised()
+    forces = [run(robot, wall, 1).forces_n.copy() for _ in range(250)]
+    result = robot.tare.request()
+    assert result.accepted, result.message
+    assert result.offsets_n == pytest.approx(np.mean(forces, axis=0).tolist(), abs=1e-9)
+    enabled(robot, wall)
+    result = robot.tare.request()
+    assert not result.accepted and result.refusal.value == 'legs enabled'
+    assert MockRobot(MockRobotSettings()).tare is None     # the wire face's driver tares

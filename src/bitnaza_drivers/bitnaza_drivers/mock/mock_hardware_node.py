@@ -36,11 +36,14 @@ from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
+from bitnaza_drivers.legs.force_tare import ForceTare, TareConfig
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyDecision
-from bitnaza_drivers.legs.operator_interface import (check_stop_rules,
+from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tare,
                                                      create_command_subscriptions,
-                                                     create_leg_services, SAFETY,
-                                                     STOP_RULE_PARAMS, STOP_RULE_SOURCES)
+                                                     create_leg_services, create_tare_service,
+                                                     SAFETY, STOP_RULE_PARAMS,
+                                                     STOP_RULE_SOURCES, TARE, TARE_PARAMS,
+                                                     TARE_SOURCES, tare_diagnostics)
 from bitnaza_drivers.mock.mock_robot import (fault_conflict, MockRobot, MockRobotSettings,
                                              SimClock)
 from bitnaza_drivers.mock.physics import RobotSimulator
@@ -64,7 +67,7 @@ def _imu_row(key: str, description: str, unit: str, low: float = 0.0) -> Param:
 
 # The mock robot's parameters, both faces (``config/mock_hardware.yaml``): defaults from the
 # core's MockRobotSettings (physics: SimulationParameters, its IMU: ImuNoiseParameters;
-# faults: FaultInjection) and the stop rules shared with leg_can_driver.
+# faults: FaultInjection), and the stop rules and the tare shared with leg_can_driver.
 MOCK_PARAMS: Tuple[Param, ...] = (
     Param('course', 'terrain course: a name (flat, parallel, separated, rough) or a YAML path',
           field=f'{MOCK}.course', read_only=True),
@@ -129,8 +132,9 @@ FAULT_PARAMS: Tuple[Param, ...] = (
     Param('fault.heartbeat_lost_leg', 'leg whose drive heartbeat is lost: every leg stops '
           '(0 = none)', '', 0, contract.LEG_COUNT, field=f'{MOCK}.faults.heartbeat_lost_leg'),
 )
-TABLE = ParameterTable({MOCK: MockRobotSettings(), **STOP_RULE_SOURCES},
-                       [*MOCK_PARAMS, *STOP_RULE_PARAMS, *NODE_PARAMS, *FAULT_PARAMS])
+TABLE = ParameterTable({MOCK: MockRobotSettings(), **STOP_RULE_SOURCES, **TARE_SOURCES},
+                       [*MOCK_PARAMS, *STOP_RULE_PARAMS, *TARE_PARAMS, *NODE_PARAMS,
+                        *FAULT_PARAMS])
 
 
 def declare_mock_parameters(p: ParameterSet) -> Dict[str, object]:
@@ -142,6 +146,7 @@ def declare_mock_parameters(p: ParameterSet) -> Dict[str, object]:
     """
     values = p.declare_table(TABLE)
     p.add_check(check_stop_rules)
+    p.add_check(check_tare)
     p.add_check(lambda v: fault_conflict(v['fault.force_silent_leg'],
                                          v['fault.force_stuck_leg']))
     return values
@@ -238,7 +243,8 @@ class MockHardwareNode(Node):
         built = TABLE.build(values)
         settings = cast(MockRobotSettings, built[MOCK])
         self.robot = MockRobot(settings, simulator=simulator,
-                               safety=cast(SafetyConfig, built[SAFETY]))
+                               safety=cast(SafetyConfig, built[SAFETY]),
+                               tare=cast(TareConfig, built[TARE]))
         self.params.finish()        # injects the start-up faults
         robot = self.robot
         imu = robot.simulator.params.imu
@@ -259,6 +265,7 @@ class MockHardwareNode(Node):
         self._clock_face = ClockFace(self, robot)
         create_command_subscriptions(self, self._on_command, self._count_bad_command)
         create_leg_services(self, self._enable, self._quick_stop, self._recover)
+        create_tare_service(self, self.tare, lambda: self.supervisor.enabled)
         self._diag = DiagnosticsPublisher(self)
         # The node's own timers run on the steady clock: with use_sim_time a ROS-time timer
         # would wait for the /clock this node itself publishes.
@@ -281,7 +288,7 @@ class MockHardwareNode(Node):
 
     def _apply(self, values: Dict[str, object]) -> None:
         built = TABLE.build(values)
-        self.robot.set_safety(cast(SafetyConfig, built[SAFETY]))
+        self.robot.set_safety(cast(SafetyConfig, built[SAFETY]), cast(TareConfig, built[TARE]))
         self.robot.set_faults(cast(MockRobotSettings, built[MOCK]).faults)
 
     # -- the core's state, read by tests and tools ------------------------------------------
@@ -294,6 +301,11 @@ class MockHardwareNode(Node):
     def supervisor(self) -> LegSafetySupervisor:
         """Return the core's stop rules (the CAN driver's supervisor)."""
         return cast(LegSafetySupervisor, self.robot.supervisor)
+
+    @property
+    def tare(self) -> ForceTare:
+        """Return the core's force-sensor tare (``/legs/tare``, ``force_offset_n``)."""
+        return cast(ForceTare, self.robot.tare)
 
     @property
     def last_decision(self) -> Optional[SafetyDecision]:
@@ -344,7 +356,8 @@ class MockHardwareNode(Node):
             self.get_logger().info(event)
         sim = self.robot.simulator
         stamp = self._clock_face.stamp()
-        self._force_pub.publish(build_leg_forces(stamp, tick.forces_n.tolist()))
+        # Published minus the tare's offsets; the stop rules judged the raw values.
+        self._force_pub.publish(build_leg_forces(stamp, self.tare.corrected(tick.forces_n)))
         self._state_pub.publish(build_cylinder_state(stamp, sim.rod_extension_m().tolist(),
                                                      sim.rod_velocity_m_per_s().tolist()))
         if tick.imu_due:
@@ -390,7 +403,7 @@ class MockHardwareNode(Node):
         values.update({
             'clock_s': f'{robot.now_s():.3f}' if robot.clock is not None else '',
             'bad_commands': robot.stats['bad_commands'], 'commands': robot.stats['commands'],
-            'enabled': self.supervisor.enabled})
+            'enabled': self.supervisor.enabled, **tare_diagnostics(self.tare)})
         return [build_diagnostic_status('mock_hardware', level, message, values,
                                         hardware_id='mock')]
 

@@ -5,8 +5,9 @@ Plain Python and numpy; no ROS import. :class:`MockRobot` owns the
 :class:`~bitnaza_drivers.mock.physics.RobotSimulator`, the simulated clock of ``sim_time``
 (:class:`SimClock`) and the injected faults (:class:`FaultInjection`); on the topic face it
 also owns the CAN driver's :class:`~bitnaza_drivers.legs.leg_safety.LegSafetySupervisor`
-(``safety=`` given), on the wire face the real driver supervises and the core only steps
-the physics with the drives' target velocities. :meth:`MockRobot.tick` is one cycle of
+(``safety=`` given) and the force-sensor tare of ``/legs/tare``; on the wire face the real
+driver supervises (and tares) and the core only steps the physics with the drives' target
+velocities. :meth:`MockRobot.tick` is one cycle of
 either face; the faces only translate between the core and their transport:
 
 * ``mock_hardware_node.MockHardwareNode`` (topic face): topics and services in, the core's
@@ -28,6 +29,7 @@ from typing import Callable, Dict, List, Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
+from bitnaza_drivers.legs.force_tare import ForceTare, TareConfig
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig, SafetyDecision
 from bitnaza_drivers.mock.courses import CourseError, load_course
 from bitnaza_drivers.mock.physics import RobotSimulator, SimulationParameters
@@ -287,6 +289,7 @@ class MockRobot:
     def __init__(self, settings: Optional[MockRobotSettings] = None,
                  simulator: Optional[RobotSimulator] = None,
                  safety: Optional[SafetyConfig] = None,
+                 tare: Optional[TareConfig] = None,
                  devices: Optional[FaultDevices] = None,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
         """
@@ -297,6 +300,7 @@ class MockRobot:
             physics settings irrelevant; None builds one from ``settings``
         :param safety: the stop rules: the core supervises the legs (topic face); None: the
             face's drivers do (wire face) and :meth:`tick` needs the drives' velocities
+        :param tare: the tare's settings and offsets, with ``safety`` (defaults if None)
         :param devices: told when a fault starts and ends (the wire face's emulators)
         :param monotonic: the wall clock [s] (the stop rules' time without sim_time)
         :raises ValueError: a course that does not load, a bad setting
@@ -306,6 +310,9 @@ class MockRobot:
         self.simulator = simulator if simulator is not None else build_simulator(s)
         self.supervisor: Optional[LegSafetySupervisor] = \
             LegSafetySupervisor(safety) if safety is not None else None
+        # The tare sees the raw forces the supervisor judged; the face publishes them
+        # corrected (``tare.corrected``).
+        self.tare: Optional[ForceTare] = ForceTare(tare) if safety is not None else None
         self.devices = devices
         self.clock: Optional[SimClock] = SimClock(s.step_s) if s.sim_time else None
         self._monotonic = monotonic
@@ -383,10 +390,12 @@ class MockRobot:
         if faults.imu_silent != old.imu_silent:
             devices.imu_unplugged(faults.imu_silent)
 
-    def set_safety(self, config: SafetyConfig) -> None:
-        """Replace the stop rules' limits (live parameters)."""
+    def set_safety(self, config: SafetyConfig, tare: Optional[TareConfig] = None) -> None:
+        """Replace the stop rules' limits and the tare's settings (live parameters)."""
         if self.supervisor is not None:
             self.supervisor.config = config
+        if self.tare is not None and tare is not None:
+            self.tare.config = tare
 
     def _need_supervisor(self) -> LegSafetySupervisor:
         if self.supervisor is None:
@@ -482,6 +491,8 @@ class MockRobot:
             self.auto_enable_pending = not ok
             if ok:
                 events.append('legs enabled automatically')
+        if self.tare is not None:
+            self.tare.feed(forces, sup.enabled)
         return tuple(events)
 
     def legs_enabled(self, enabled: bool) -> Optional[str]:
