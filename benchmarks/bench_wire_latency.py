@@ -584,13 +584,21 @@ def main(argv=None) -> int:
               '/ max [ms] | all six p50 / p99 / max | loop force->intake p50 / p99 / max | '
               'slack p1 / p50 | input late / late / reused / lost | early publish (what-if): '
               'same-cycle, wire p50 / p99 | CPU per process (% of a core) |')
-    rows, results = [], {}
+    rows, results, failed = [], {}, []
     by_name = {c.name: c for c in CASES}
     for i, name in enumerate(opts.cases):
         case = by_name[name]
         with tempfile.TemporaryDirectory(prefix='bench_wire_') as tmp:
             runner = run_nodes if case.deployment == 'nodes' else run_bringup
-            r = runner(case, opts, opts.domain + i % 5, tmp)
+            try:
+                r = runner(case, opts, opts.domain + i % 5, tmp)
+            except (OSError, ValueError, KeyError, IndexError, subprocess.SubprocessError) as exc:
+                # No records (a process failed to start or died): say so, run the others.
+                failed.append(name)
+                keep(opts, case, {}, tmp)
+                rows.append(f'| {name} | FAILED: {type(exc).__name__}: {exc} |')
+                print(f'{name}: FAILED ({exc}); --keep DIR keeps the logs', flush=True)
+                continue
         results[name] = r
         cpu = r['cpu']
         total = sum(v for n, v in cpu.items() if not n.endswith('main thread')
@@ -616,7 +624,7 @@ def main(argv=None) -> int:
     if opts.json:
         with open(opts.json, 'w') as handle:
             json.dump(results, handle, indent=1)
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == '__main__':
