@@ -111,6 +111,11 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     ``time.monotonic`` (one clock for every process).
     """
     period_s = 1.0 / rate_hz
+    for key in ('ticks', 'forces', 'commands'):
+        if not driver.get(key):
+            raise ValueError(f'the recorder saw no {key} of leg_can_driver (did the node, its '
+                             f'cycle timer, /legs/force or the command topics change? see '
+                             f'wire_probe.DriverRecorder)')
     ticks = [t[0] for t in driver['ticks']]
     # Per leg: frames (t, value) and RPDOs (t, cw, target), each in time order.
     frames = {leg: [] for leg in range(1, 7)}
@@ -453,7 +458,8 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     legs_param = '[' + ','.join("'" + ','.join(map(str, g)) + "'" for g in groups) + ']'
     driver_args = ['--ros-args', '--params-file', os.path.join(CONFIG, 'leg_can_driver.yaml'),
                    '-p', 'interface:=slcan', '-p', f'buses.channels:={channels}',
-                   '-p', f'buses.legs:={legs_param}', '-p', f'cycle_rate_hz:={case.rate_hz}']
+                   '-p', f'buses.legs:={legs_param}', '-p', f'cycle_rate_hz:={case.rate_hz}',
+                   '-p', f'cycle_thread_priority:={opts.priority}']
     commands = {
         'leg_can_driver': probe_command('bitnaza_drivers.legs.leg_can_node:main', record,
                                         prof('leg_can_driver'), opts.executor) + driver_args}
@@ -516,7 +522,8 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
     env = child_env(domain, opts.fastdds_xml)
     record = os.path.join(tmp, 'bringup.json')
     total_s = opts.warmup_s + opts.duration_s + 25.0
-    extra = ['--wrap-emulator', '--driver-rate', str(case.rate_hz)]
+    extra = ['--wrap-emulator', '--driver-rate', str(case.rate_hz),
+             '--driver-priority', str(opts.priority)]
     cmd = probe_command('bitnaza_posture.system.bringup:main', record,
                         os.path.join(opts.profile, f'{case.name}-bringup.prof')
                         if opts.profile else '', '', extra)
@@ -565,6 +572,8 @@ def main(argv=None) -> int:
                         '(FASTRTPS_DEFAULT_PROFILES_FILE)')
     parser.add_argument('--executor', default='', choices=['', 'events', 'single'],
                         help="override every node's executor (default: the nodes' own)")
+    parser.add_argument('--priority', type=int, default=0,
+                        help="the driver's cycle_thread_priority (SCHED_FIFO; 0: normal)")
     parser.add_argument('--profile', default='', help='cProfile every process into this dir')
     parser.add_argument('--domain', type=int, default=int(os.environ.get(
         'BENCH_WIRE_DOMAIN_ID', '55')))
@@ -578,6 +587,7 @@ def main(argv=None) -> int:
     print(f'wire-to-wire: {opts.duration_s:.0f} s per case after {opts.warmup_s:.0f} s warm-up'
           f'{", Fast DDS profile " + opts.fastdds_xml if opts.fastdds_xml else ""}'
           f'{", executor " + opts.executor if opts.executor else ""}'
+          f'{f", cycle_thread_priority {opts.priority}" if opts.priority else ""}'
           f'{", PROFILED (cProfile: latencies are not representative)" if opts.profile else ""}',
           flush=True)
     header = ('| case | buses | cycles (Hz) | legs enabled | same-cycle | wire-to-wire p50 / p99 '

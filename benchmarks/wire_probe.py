@@ -18,9 +18,10 @@ Nothing here changes what a node does; every hook only appends a tuple to a list
 
 As a launcher (``python benchmarks/wire_probe.py [options] MODULE:FUNC [args ...]``) it
 installs the hooks, optionally wraps every ``LegCanEmulator`` bus built in the process
-(``--wrap-emulator``: bringup's mock_wire), overrides the executor (``--executor``) or the
-driver's cycle rate (``--driver-rate``), runs the entry point (optionally under cProfile,
-``--profile PATH``) and writes the records as JSON (``--record PATH``) when it returns.
+(``--wrap-emulator``: bringup's mock_wire), overrides the executor (``--executor``), the
+driver's cycle rate (``--driver-rate``) or its cycle thread's priority
+(``--driver-priority``), runs the entry point (optionally under cProfile, ``--profile PATH``)
+and writes the records as JSON (``--record PATH``) when it returns.
 """
 import argparse
 import cProfile
@@ -92,9 +93,11 @@ class RecordingBus:
 class DriverRecorder:
     """Hooks on ``rclpy.node.Node`` that record the driver node's ticks, forces, commands."""
 
-    def __init__(self, driver_rate_hz: Optional[float] = None) -> None:
+    def __init__(self, driver_rate_hz: Optional[float] = None,
+                 driver_priority: int = 0) -> None:
         """Create an empty record; :meth:`install` patches the Node class."""
         self.driver_rate_hz = driver_rate_hz
+        self.driver_priority = driver_priority
         self.ticks: List[tuple] = []      # (start, end) monotonic
         self.forces: List[tuple] = []     # (stamp ns, t, efforts)
         self.commands: List[tuple] = []   # (leg, stamp ns, velocity, t)
@@ -111,9 +114,14 @@ class DriverRecorder:
         original_subscription = Node.create_subscription
 
         def init(node, node_name, *args, **kwargs):
-            if node_name == DRIVER_NODE and recorder.driver_rate_hz:
+            if node_name == DRIVER_NODE:
                 overrides = list(kwargs.get('parameter_overrides') or [])
-                overrides.append(Parameter('cycle_rate_hz', value=float(recorder.driver_rate_hz)))
+                if recorder.driver_rate_hz:
+                    overrides.append(Parameter('cycle_rate_hz',
+                                               value=float(recorder.driver_rate_hz)))
+                if recorder.driver_priority:
+                    overrides.append(Parameter('cycle_thread_priority',
+                                               value=int(recorder.driver_priority)))
                 kwargs['parameter_overrides'] = overrides
             original_init(node, node_name, *args, **kwargs)
 
@@ -200,10 +208,12 @@ def main(argv=None) -> int:
     parser.add_argument('--wrap-emulator', action='store_true')
     parser.add_argument('--executor', default='', choices=['', 'events', 'single'])
     parser.add_argument('--driver-rate', type=float, default=0.0)
+    parser.add_argument('--driver-priority', type=int, default=0,
+                        help="the driver's cycle_thread_priority (SCHED_FIFO)")
     parser.add_argument('entry', help='MODULE:FUNC')
     parser.add_argument('args', nargs=argparse.REMAINDER)
     opts = parser.parse_args(argv)
-    recorder = DriverRecorder(opts.driver_rate or None)
+    recorder = DriverRecorder(opts.driver_rate or None, opts.driver_priority)
     recorder.install()
     buses: List[RecordingBus] = []
     if opts.wrap_emulator:
