@@ -127,3 +127,10 @@ def test_a_frame_after_its_tick_is_an_input_miss():
 def test_an_rpdo_with_another_value_than_its_command_is_counted():
     r = analyse(*schedule(wrong_rpdo=(120, 5)))
     assert r['value_mismatch'] == 1
+
+
+def test_a_driver_record_without_commands_fails_with_the_reason():
+    driver, bus = schedule()
+    driver['commands'] = []
+    with pytest.raises(ValueError, match='no commands of leg_can_driver'):
+        analyse(driver, bus)
