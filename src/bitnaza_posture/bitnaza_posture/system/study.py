@@ -820,19 +820,37 @@ def _below(a: Dict[str, float], b: Dict[str, float]) -> str:
     return 'tie'
 
 
+def _paired(a: Sequence[float], b: Sequence[float]) -> str:
+    """
+    Return whether a lies below b, seed by seed (the same seeds: the same noise and ground).
+
+    'below' when the mean of a - b plus two standard errors of that mean is < 0, 'above'
+    when minus two is > 0, else 'tie'.
+    """
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    se = float(d.std(ddof=1)) / math.sqrt(d.size) if d.size > 1 else 0.0
+    if d.mean() + 2.0 * se < 0.0:
+        return 'below'
+    if d.mean() - 2.0 * se > 0.0:
+        return 'above'
+    return 'tie'
+
+
 def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
     """
     Judge the paper's four claims from the study's numbers.
 
-    A difference counts when the means differ by more than two standard errors of the
-    difference over the seeds; otherwise it is a tie.
+    Tests are compared seed by seed (:func:`_paired`: a difference counts when it exceeds
+    two standard errors of the mean paired difference); the exact-map comparison, whose
+    cells keep only their statistics, uses two standard errors of the difference of means.
     """
     seeds = summary['seeds']
     s = {int(k): v['stats'] for k, v in seeds.items()}
+    values = {int(k): v['values'] for k, v in seeds.items()}
     claims = []
     # 1. funnel below impedance.
-    parallel = [_below(s[t], s[4]) for t in (5, 6)]
-    separated = [_below(s[t], s[7]) for t in (8, 9)]
+    parallel = [_paired(values[t], values[4]) for t in (5, 6)]
+    separated = [_paired(values[t], values[7]) for t in (8, 9)]
     me = summary.get('map_error', {})
     crossover = me.get('crossover_offset_m', {})
     exact = me.get('cells', {}).get('0,1', {}).get('stats')
@@ -847,8 +865,18 @@ def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
     if tuned:
         evidence.append(f'after equal tuning: FC {fmt(tuned["funnel_tuned"]["evaluation"])} vs '
                         f'IC {fmt(tuned["impedance_tuned"]["evaluation"])}')
+    # Model errors under which the funnel controller loses its lead over the baseline.
+    errors = summary.get('model_errors', {})
+    nominal_ic = errors.get('nominal', {}).get('impedance')
+    lost = [name for name, e in errors.items()
+            if (e.get('impedance') or nominal_ic)
+            and e['funnel']['mean'] >= (e.get('impedance') or nominal_ic)['mean']]
+    if lost:
+        evidence.append('the funnel controller loses under: ' + ', '.join(
+            f'{name} (FC {fmt(errors[name]["funnel"])})' for name in lost))
     all_below = all(v == 'below' for v in parallel + separated)
-    exact_ic_wins = bool(exact and me.get('funnel') and exact['mean'] < me['funnel']['mean'])
+    exact_ic_wins = bool(exact and me.get('funnel')
+                         and _below(exact, me['funnel']) == 'below')
     if all_below and exact_ic_wins:
         verdict = ('holds only when the terrain map of the baseline is wrong by more than the '
                    'crossover; with an exact map the baseline wins')
@@ -856,11 +884,14 @@ def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
         verdict = 'holds'
     else:
         verdict = 'does not hold'
+    if all_below and lost:
+        verdict += '; and only when the model of the planner holds (not under ' + ', '.join(
+            lost) + ')'
     claims.append({'claim': 'funnel control keeps the body more level than the impedance '
                             'baseline (Tests 4-9)', 'verdict': verdict,
                    'evidence': '; '.join(evidence)})
     # 2. [750, 7.20, 250] best.
-    pair = [_below(s[6], s[5]), _below(s[9], s[8])]
+    pair = [_paired(values[6], values[5]), _paired(values[9], values[8])]
     best_tuned = tuned.get('funnel_tuned', {}).get('parameters')
     evidence = [f'parallel: [750, 7.20, 250] {fmt(s[6])} vs [600, 7.20, 400] {fmt(s[5])} '
                 f'({pair[0]})', f'separated: {fmt(s[9])} vs {fmt(s[8])} ({pair[1]})']
@@ -871,15 +902,17 @@ def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
         verdict = 'holds'
     elif all(p == 'tie' for p in pair):
         verdict = 'does not hold: the two sets tie within the spread over seeds'
-    elif 'above' in pair and 'below' not in pair:
-        verdict = 'does not hold: [600, 7.20, 400] is better'
     else:
-        verdict = 'holds only on one course'
+        names = dict(zip(SLOPE_COURSES, pair))
+        words = {'below': 'better', 'tie': 'a tie', 'above': 'worse'}
+        verdict = ('does not hold' if 'below' not in pair else 'holds only on one course') + \
+            ': [750, 7.20, 250] is ' + ', '.join(f'{words[v]} on the {c} course'
+                                                for c, v in names.items())
     claims.append({'claim': '[750, 7.20, 250] is the best funnel set', 'verdict': verdict,
                    'evidence': '; '.join(evidence)})
     # 3. a smaller b widens the force error (Test 2 above Test 1).
-    rel = _below(s[1], s[2])
-    v1, v2 = seeds['1']['values'], seeds['2']['values']
+    v1, v2 = values[1], values[2]
+    rel = _paired(v1, v2)
     every = all(b > a for a, b in zip(v1, v2))
     verdict = ('holds' if rel == 'below' and every else
                'holds on average, not in every seed' if rel == 'below' else 'does not hold')
@@ -890,8 +923,8 @@ def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
                                f'{fmt(s[2], 1)} N; Test 2 larger in '
                                f'{sum(b > a for a, b in zip(v1, v2))} of {len(v1)} seeds'})
     # 4. Test 1 below Test 3.
-    rel = _below(s[1], s[3])
-    v3 = seeds['3']['values']
+    v3 = values[3]
+    rel = _paired(v1, v3)
     verdict = {'below': 'holds', 'tie': 'does not hold: the two tie within the spread',
                'above': 'does not hold: Test 3 is smaller'}[rel]
     claims.append({'claim': 'Test 1 has a smaller E-force range than Test 3',
