@@ -304,7 +304,7 @@ class MockHardwareNode(Node):
 
     @property
     def tare(self) -> ForceTare:
-        """Return the core's force-sensor tare (``/legs/tare``, ``force_offset_n``)."""
+        """Return the core's force-sensor tare, whose offsets are subtracted before publishing."""
         return cast(ForceTare, self.robot.tare)
 
     @property

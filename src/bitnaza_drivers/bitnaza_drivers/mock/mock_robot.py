@@ -492,7 +492,7 @@ class MockRobot:
             if ok:
                 events.append('legs enabled automatically')
         if self.tare is not None:
-            self.tare.feed(forces, sup.enabled)
+            self.tare.feed(forces.tolist(), sup.enabled)
         return tuple(events)
 
     def legs_enabled(self, enabled: bool) -> Optional[str]:
