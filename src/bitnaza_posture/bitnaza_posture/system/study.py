@@ -905,9 +905,9 @@ def judge_claims(summary: Dict[str, object]) -> List[Dict[str, str]]:
     else:
         names = dict(zip(SLOPE_COURSES, pair))
         words = {'below': 'better', 'tie': 'a tie', 'above': 'worse'}
+        where = ', '.join(f'{words[v]} on the {c} course' for c, v in names.items())
         verdict = ('does not hold' if 'below' not in pair else 'holds only on one course') + \
-            ': [750, 7.20, 250] is ' + ', '.join(f'{words[v]} on the {c} course'
-                                                for c, v in names.items())
+            ': [750, 7.20, 250] is ' + where
     claims.append({'claim': '[750, 7.20, 250] is the best funnel set', 'verdict': verdict,
                    'evidence': '; '.join(evidence)})
     # 3. a smaller b widens the force error (Test 2 above Test 1).
