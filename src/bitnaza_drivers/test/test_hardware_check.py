@@ -256,3 +256,61 @@ def test_ros_args_split():
          '__ns:=/y', '--params-file', 'b.yaml', '--', 'tail'])
     assert plain == ['--verbose', 'tail'] and files == ['a.yaml', 'b.yaml']
     assert overrides == [('port', '/dev/x')]
+
+
+# What iproute2 prints for a SocketCAN interface (format of ip -details -statistics).
+IP_LINK_UP = """3: can0: <NOARP,UP,LOWER_UP,ECHO> mtu 16 qdisc pfifo_fast state UP qlen 10
+    link/can  promiscuity 0 minmtu 0 maxmtu 0
+    can <ONE-SHOT> state ERROR-ACTIVE (berr-counter tx 0 rx 3) restart-ms 100
+          bitrate 1000000 sample-point 0.750
+          tq 12 prop-seg 29 phase-seg1 30 phase-seg2 20 sjw 1
+    RX: bytes  packets  errors  dropped overrun mcast
+    128        16       0       0       0       0
+"""
+IP_LINK_PASSIVE_500K = """4: can1: <NOARP,ECHO> mtu 16 qdisc noop state DOWN mode DEFAULT qlen 10
+    link/can  promiscuity 0
+    can state ERROR-PASSIVE (berr-counter tx 128 rx 0) restart-ms 0
+          bitrate 500000 sample-point 0.875
+"""
+
+
+def test_the_socketcan_link_as_the_kernel_reports_it():
+    up = hc.parse_ip_link(IP_LINK_UP)
+    assert up == hc.LinkInfo(True, 'error-active', 1_000_000, 0, 3)
+    bad = hc.parse_ip_link(IP_LINK_PASSIVE_500K)
+    assert bad == hc.LinkInfo(False, 'error-passive', 500_000, 128, 0)
+    result = hc.BusResult(hc.BusSettings('socketcan', 'can1', 1_000_000, (4, 5, 6)))
+    hc.judge_link(result, bad)
+    assert result.problems == [
+        'interface down (sudo ip link set can1 type can bitrate 1000000; sudo ip link set can1 '
+        'up)',
+        'controller error-passive (error counters tx 128 rx 0)',
+        'bit rate 500000 bit/s, the configuration says 1000000']
+    fine = hc.BusResult(hc.BusSettings('socketcan', 'can0', 1_000_000, (1, 2, 3)))
+    hc.judge_link(fine, up)
+    assert fine.problems == [] and fine.state == 'error-active'
+
+
+def test_a_socketcan_bus_is_judged_by_its_link(can_emulator):
+    """The check asks the kernel about socketcan buses (here: slcan frames, a fake link)."""
+    _, channel = can_emulator
+    config = hc.CanCheckConfig((hc.BusSettings('socketcan', channel, 1_000_000, LEGS),),
+                               listen_s=0.3, cycle_rate_hz=CYCLE_HZ,
+                               sdo_timeout_s=SDO_TIMEOUT_S)
+    asked = []
+
+    def slcan_for_socketcan(settings):
+        return hc.open_bus(hc.BusSettings('slcan', settings.channel, settings.bitrate,
+                                          settings.legs))
+
+    def link(name):
+        asked.append(name)
+        return hc.parse_ip_link(IP_LINK_PASSIVE_500K)
+
+    buses, drives, _ = hc.check_can(config, bus_factory=slcan_for_socketcan, link_reader=link)
+    assert asked == [channel]
+    assert buses[0].state == 'error-passive'
+    assert 'bit rate 500000 bit/s, the configuration says 1000000' in buses[0].problems
+    assert all(d.heard for d in drives)
+    table = hc.HardwareReport(buses, drives, [], None, imu_expected=False).table()
+    assert 'tx 128 rx 0' in table and '500000' in table

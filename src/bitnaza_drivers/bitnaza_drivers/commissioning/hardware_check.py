@@ -20,7 +20,9 @@ Both need the devices to themselves: stop ``leg_can_driver`` and ``mti300_driver
 import collections
 import enum
 import math
+import re
 import statistics
+import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -153,6 +155,7 @@ class BusResult:
     state: str = 'unknown'
     error_frames: int = 0
     frames: int = 0
+    link: Optional['LinkInfo'] = None
     sent: int = 0
     send_errors: int = 0
     last_send_error: str = ''
@@ -288,11 +291,14 @@ class HardwareReport:
                 out.append('  ' + '  '.join(str(c).ljust(w) for c, w in zip(r, widths)))
             out.append('')
 
-        rows = [(b.name, 'up' if b.up else 'DOWN', str(b.settings.bitrate), b.state,
+        rows = [(b.name, 'up' if b.up else 'DOWN', str(b.settings.bitrate) if b.link is None
+                 or b.link.bitrate is None else str(b.link.bitrate), b.state,
+                 '-' if b.link is None or b.link.tx_errors is None
+                 else f'tx {b.link.tx_errors} rx {b.link.rx_errors}',
                  str(b.error_frames), str(b.frames), f'{b.send_errors}/{b.sent}',
                  ','.join(map(str, b.settings.legs))) for b in self.buses]
-        section('CAN buses', ('bus', 'link', 'bit/s', 'state', 'error frames',
-                              'frames received', 'send errors', 'legs'), rows)
+        section('CAN buses', ('bus', 'opened', 'bit/s', 'state', 'error counters',
+                              'error frames', 'frames received', 'send errors', 'legs'), rows)
         rows = []
         for d in self.drives:
             ident = d.identity
@@ -378,15 +384,89 @@ class _Reader(can.Listener):
 
 
 def _bus_state(bus: can.BusABC) -> str:
+    # BusABC.state answers ACTIVE for every interface that does not implement it: only an
+    # interface's own property says something.
+    if getattr(type(bus), 'state', None) is getattr(can.BusABC, 'state', None):
+        return 'not reported'
     try:
         return str(bus.state.name).lower()
     except (AttributeError, NotImplementedError, can.CanError, OSError):
         return 'unknown'
 
 
+@dataclass(frozen=True)
+class LinkInfo:
+    """
+    A SocketCAN interface as the kernel reports it (``ip -details -statistics link show``).
+
+    :param up: the interface is up
+    :param state: the controller state, e.g. 'error-active', 'error-passive', 'bus-off'
+    :param bitrate: the configured bit rate [bit/s] (None if not shown)
+    :param tx_errors: transmit error counter (None if not shown)
+    :param rx_errors: receive error counter (None if not shown)
+    """
+
+    up: bool
+    state: Optional[str]
+    bitrate: Optional[int]
+    tx_errors: Optional[int]
+    rx_errors: Optional[int]
+
+
+_LINK_FLAGS = re.compile(r'^\d+:\s+\S+:\s+<([^>]*)>')
+_CAN_STATE = re.compile(r'\bcan\s+(?:<[^>]*>\s+)?state\s+([A-Z-]+)'
+                        r'(?:\s+\(berr-counter tx (\d+) rx (\d+)\))?')
+_BITRATE = re.compile(r'\bbitrate (\d+)')
+
+
+def parse_ip_link(text: str) -> LinkInfo:
+    """Parse the output of ``ip -details -statistics link show <channel>``."""
+    flags = _LINK_FLAGS.search(text.strip())
+    up = flags is not None and 'UP' in flags.group(1).split(',')
+    state = _CAN_STATE.search(text)
+    bitrate = _BITRATE.search(text)
+    return LinkInfo(up, state.group(1).lower() if state else None,
+                    int(bitrate.group(1)) if bitrate else None,
+                    int(state.group(2)) if state and state.group(2) else None,
+                    int(state.group(3)) if state and state.group(3) else None)
+
+
+def read_socketcan_link(channel: str) -> Optional[LinkInfo]:
+    """Return the kernel's view of a SocketCAN channel (None when ``ip`` cannot tell)."""
+    try:
+        done = subprocess.run(['ip', '-details', '-statistics', 'link', 'show', channel],
+                              capture_output=True, text=True, timeout=2.0, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return parse_ip_link(done.stdout) if done.returncode == 0 else None
+
+
+LinkReader = Callable[[str], Optional[LinkInfo]]
+
+
+def judge_link(result: 'BusResult', link: Optional[LinkInfo]) -> None:
+    """Add the problems of a SocketCAN link (down, error-passive, bus-off, wrong bit rate)."""
+    if link is None:
+        return
+    result.link = link
+    if link.state:
+        result.state = link.state
+    if not link.up:
+        result.problems.append(f'interface down (sudo ip link set {result.settings.channel} '
+                               f'type can bitrate {result.settings.bitrate}; sudo ip link set '
+                               f'{result.settings.channel} up)')
+    if link.state in ('error-passive', 'bus-off', 'stopped'):
+        result.problems.append(f'controller {link.state} (error counters tx {link.tx_errors} '
+                               f'rx {link.rx_errors})')
+    if link.bitrate is not None and link.bitrate != result.settings.bitrate:
+        result.problems.append(f'bit rate {link.bitrate} bit/s, the configuration says '
+                               f'{result.settings.bitrate}')
+
+
 def check_can(config: CanCheckConfig, bus_factory: BusFactory = open_bus,
               clock: Callable[[], float] = time.monotonic,
-              sleep: Callable[[float], None] = time.sleep
+              sleep: Callable[[float], None] = time.sleep,
+              link_reader: LinkReader = read_socketcan_link
               ) -> Tuple[List[BusResult], List[DriveResult], List[SensorResult]]:
     """
     Open the buses, read and listen to every drive and sensor, close the buses.
@@ -395,6 +475,8 @@ def check_can(config: CanCheckConfig, bus_factory: BusFactory = open_bus,
     :param bus_factory: opens one bus (tests hand in slcan on a pty or virtual buses)
     :param clock: monotonic time [s]
     :param sleep: waits between cycles
+    :param link_reader: the kernel's view of a SocketCAN channel (state, error counters,
+        bit rate); asked for ``socketcan`` buses only
     :returns: (bus results, drive results, sensor results), sorted by leg
     """
     bank = ForceSensorBank(config.dbc_path or default_dbc_path(), config.legs,
@@ -429,6 +511,9 @@ def check_can(config: CanCheckConfig, bus_factory: BusFactory = open_bus,
             notifier.stop(timeout=1.0)
             result.state = _bus_state(bus)
             bus.shutdown()
+    for result in buses:
+        if result.settings.interface == 'socketcan':
+            judge_link(result, link_reader(result.settings.channel))
     for result, _, reader, _ in opened:
         if reader.error:
             result.problems.append(f'receive error: {reader.error}')
