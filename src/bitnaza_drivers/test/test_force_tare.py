@@ -171,6 +171,12 @@ class Probe:
     def enable(self, on=True):
         return self.call(self.enable_client, SetBool.Request(data=on))
 
+    def wait_cycles(self, count, counter, timeout_s=30.0):
+        """Spin until ``counter()`` grew by ``count`` (a starved node cycles slower)."""
+        start = counter()
+        assert wait_for(self.executor, lambda: counter() >= start + count, timeout_s), \
+            f'{counter() - start} of {count} cycles in {timeout_s} s'
+
     def spin(self, seconds):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
@@ -227,7 +233,8 @@ class DriverRig:
         self.io.wait_all_valid()
         assert wait_for(self.io.executor, lambda: all(
             d.configured for d in self.node.master.drives.values()), 30.0)
-        self.io.spin(0.5)                     # 50 cycles at 250 Hz: a full window
+        # A full window of 50 samples, however slowly a loaded machine runs the cycle.
+        self.io.wait_cycles(60, lambda: self.node.stats['cycles'])
 
     def close(self):
         self.io.close()
@@ -367,6 +374,10 @@ class MockRig:
                 ('tare.output_path', self.path), *overrides]])
         self.io = Probe(context, self.node)
 
+    def full_window(self):
+        """Spin until the mock ticked more than a window (50 samples)."""
+        self.io.wait_cycles(60, lambda: self.node.stats['ticks'])
+
     def close(self):
         self.io.close()
         self.node.destroy_node()
@@ -377,7 +388,7 @@ def test_mock_tare_accepted_applied_written_and_loadable(ros_context, tmp_path):
     rig = MockRig(ros_context, tmp_path)
     try:
         rig.io.wait_all_valid()
-        rig.io.spin(0.5)
+        rig.full_window()
         before = rig.io.fresh_forces(20)
         response = rig.io.tare()
         assert response.success, response.message
@@ -405,7 +416,7 @@ def test_mock_tare_refusals_name_their_reason(ros_context, tmp_path, case):
                  'spread': [('tare.max_spread_n', 0.01)]}.get(case, [])
     rig = MockRig(ros_context, tmp_path, overrides)
     try:
-        rig.io.spin(1.0)
+        rig.full_window()
         if case == 'enabled':
             rig.io.wait_all_valid()
             rig.io.velocity = 0.0
