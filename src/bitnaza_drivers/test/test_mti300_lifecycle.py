@@ -14,8 +14,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 
 from bitnaza_drivers.imu import xbus_framing as framing
-from bitnaza_drivers.imu.mti300_node import (AUTOSTART_RETRY_S, CONFIGURE_WAIT_S,
-                                             Mti300DriverNode, open_serial_port)
+from bitnaza_drivers.imu.mti300_node import (AUTOSTART_RETRY_S, Mti300DriverNode,
+                                             open_serial_port)
 from bitnaza_drivers.imu.mti300_settings import Session
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_msgs_py.lifecycle_tools import ManagedState
@@ -147,12 +147,12 @@ def test_full_cycle_through_the_lifecycle_services(orchestrate, emulator):
     assert status.level == DiagnosticStatus.WARN
     assert status.message == 'unconfigured: waiting for configure (lifecycle services)'
 
-    # configure: the port opens and the handshake is done when the service answers.
+    # configure: the port opens; the handshake runs while inactive.
     emulator_fds = _fds_on(tty)
     assert rig.transition(_CONFIGURE)
     assert rig.state() == 'inactive'
-    assert emulator.rate_hz == 20 and emulator.measuring, 'configure did not wait'
-    assert rig.node.session is Session.MEASURING
+    assert rig.wait(lambda: rig.node.session is Session.MEASURING, 10.0), 'no handshake'
+    assert emulator.rate_hz == 20 and emulator.measuring
     assert rig.node.device_id == 0x03701234 and rig.node.firmware == '1.8.2'
     assert _fds_on(tty) == emulator_fds + 1 and rig.ports[-1].is_open
     # Inactive: the device streams and is read, nothing is published.
@@ -199,6 +199,7 @@ def test_full_cycle_through_the_lifecycle_services(orchestrate, emulator):
     # configure again: a new port, a new handshake, and it streams once active.
     assert rig.transition(_CONFIGURE)
     assert len(rig.ports) == 2 and rig.ports[-1].is_open
+    assert rig.wait(lambda: rig.node.session is Session.MEASURING, 10.0)
     assert framing.MID_GOTO_CONFIG in emulator.received[requests:]
     assert framing.MID_GOTO_MEASUREMENT in emulator.received[requests:]
     assert rig.transition(_ACTIVATE)
@@ -234,23 +235,32 @@ def test_configure_fails_without_a_device_and_says_why(orchestrate, tmp_path, ca
         emu.stop()
 
 
-def test_configure_on_a_silent_port_gives_up_within_its_bound(orchestrate):
+def test_a_silent_port_never_blocks_the_executor_and_diagnostics_say_why(orchestrate):
     master, slave = os.openpty()        # a port that opens, with no device behind it
     path = os.ttyname(slave)
     try:
-        rig = orchestrate(path)
-        start = time.monotonic()
-        assert not rig.transition(_CONFIGURE)
-        took = time.monotonic() - start
-        # The executor is blocked for the bounded wait, not the handshake's 5 x 2 s.
-        assert CONFIGURE_WAIT_S * 0.9 <= took <= CONFIGURE_WAIT_S + 2.0, took
-        assert rig.state() == 'unconfigured'
-        assert not rig.ports[-1].is_open and _fds_on(path) == 1     # only our slave end
-        assert os.read(master, 100).startswith(bytes.fromhex('FA FF 30 00'))  # GoToConfig
-        status = rig.fresh_status()
-        assert status.level == DiagnosticStatus.WARN
-        assert 'no complete handshake within 1.0 s (waiting at goto_config)' in status.message
-        assert rig.node.counters['configuration_failures'] == 1
+        rig = orchestrate(path, configure_timeout_s=0.3)
+        # Another node's timer on the same executor, as leg_can_driver's cycle in bringup:
+        # its drives stop when the executor is blocked for 0.3 s.
+        ticks = []
+        rig.probe.create_timer(0.01, lambda: ticks.append(time.monotonic()))
+        rig.spin_for(0.3)
+        assert rig.transition(_CONFIGURE), 'the port opened: configure succeeds'
+        assert rig.state() == 'inactive'
+        assert rig.wait(lambda: rig.node.counters['configuration_failures'] >= 2, 10.0)
+        status = rig.status()
+        assert status.level == DiagnosticStatus.WARN, status
+        assert rig.wait(lambda: rig.status().message.startswith(
+            'waiting for the device: configuration failed: no answer to goto_config within '
+            '0.3 s'), 5.0), rig.status()
+        assert rig.transition(_ACTIVATE)
+        rig.spin_for(1.0)
+        assert rig.imu == [] and rig.node.counters['imu_published'] == 0
+        assert os.read(master, 4096).startswith(bytes.fromhex('FA FF 30 00'))  # GoToConfig
+        # Each failed handshake closed its port before the next one opened.
+        assert len(rig.ports) >= 2 and not any(port.is_open for port in rig.ports[:-1])
+        gaps = [b - a for a, b in zip(ticks, ticks[1:])]
+        assert len(ticks) > 100 and max(gaps) < 0.25, max(gaps)
     finally:
         os.close(master)
         os.close(slave)
@@ -263,18 +273,20 @@ class _RefusingEmulator(Mti300Emulator):
         self._reply(framing.MID_ERROR, b'\x28')
 
 
-def test_a_device_fault_fails_configure_as_an_error(orchestrate):
+def test_a_device_fault_is_an_error_and_nothing_is_published(orchestrate):
     emu = _RefusingEmulator().start()
     try:
         rig = orchestrate(emu.link_path)
-        assert not rig.transition(_CONFIGURE)
-        assert rig.state() == 'unconfigured'
-        assert not rig.ports[-1].is_open
-        status = rig.fresh_status()
-        assert status.level == DiagnosticStatus.ERROR
+        assert rig.transition(_CONFIGURE)
+        assert rig.transition(_ACTIVATE)
+        assert rig.wait(lambda: rig.node.counters['configuration_failures'] >= 1, 10.0)
+        assert rig.wait(lambda: rig.status().level == DiagnosticStatus.ERROR, 5.0)
+        status = rig.status()
         assert status.message.startswith('device fault: configuration failed')
         assert '0x28' in status.message
-        assert rig.imu == []
+        assert rig.values(status)['lifecycle'] == 'active'
+        rig.spin_for(0.5)
+        assert rig.imu == [] and rig.node.counters['imu_published'] == 0
     finally:
         emu.stop()
 

@@ -4,18 +4,21 @@ ROS 2 driver of the Xsens MTi-300 IMU over RS422 (Xbus), managed node ``mti300_d
 Thin over the ROS-free Xbus modules (:mod:`~bitnaza_drivers.imu.xbus_framing`,
 :mod:`~bitnaza_drivers.imu.mtdata2`, :mod:`~bitnaza_drivers.imu.xbus_handshake`,
 :mod:`~bitnaza_drivers.imu.sample_time`). A lifecycle node: ``configure`` opens the port and
-runs the configuration handshake, waiting at most :data:`CONFIGURE_WAIT_S` for it (the
-device is checked: it answered with its id, firmware and the requested output
-configuration); ``activate`` starts publishing ``imu/data`` (REP-145) and ``imu/rpy``;
-``deactivate`` stops publishing (the port is still drained and checked); ``cleanup`` and
-``shutdown`` close the port. With ``autostart`` (the default) the node walks itself to
-*active*, retrying ``configure`` until the device answers, so ``ros2 run`` works unmanaged.
+starts the configuration handshake (it fails when the port cannot be opened; the handshake's
+outcome is on ``/diagnostics``); ``activate`` starts publishing ``imu/data`` (REP-145) and
+``imu/rpy``; ``deactivate`` stops publishing (the port is still drained and checked);
+``cleanup`` and ``shutdown`` close the port. With ``autostart`` (the default) the node walks
+itself to *active*, retrying ``configure`` until the port opens, so ``ros2 run`` works
+unmanaged.
 
-While configured, one timer drains the non-blocking serial port, steps the handshake after a
-reconnection or a live rate change, publishes while active, and reconnects with back-off
-when the cable goes; a second timer publishes ``/diagnostics`` in every state. Outside
-``configure`` nothing blocks the executor: reads use ``timeout=0`` and the handshake is a
-state machine stepped by the poll timer. The parameters are :data:`TABLE`.
+``configure`` does not wait for the handshake: a driver sharing the executor (bringup runs
+``leg_can_driver`` beside it) must send its heartbeat every 0.1 s, and the drives stop when
+it is silent for 0.3 s, which any bounded wait long enough for a slow or silent device would
+exceed. While configured, one timer drains the non-blocking serial port, steps the handshake
+(also after a reconnection or a live rate change), publishes while active, and reconnects
+with back-off when the cable goes; a second timer publishes ``/diagnostics`` in every state.
+Nothing blocks the executor: reads use ``timeout=0`` and the handshake is a state machine
+stepped by the poll timer. The parameters are :data:`TABLE`.
 """
 import sys
 import time
@@ -53,14 +56,8 @@ _IMU_TOPIC = contract.IMU_DATA.name.lstrip('/')     # relative: imu/data
 _RPY_TOPIC = contract.IMU_RPY.name.lstrip('/')      # relative: imu/rpy
 _RESEND_S = 0.1             # a request unanswered this long is sent again
 _NOT_IMPLAUSIBLE = ('start', 'no_valid_field')      # rejections that are not a fault
-# ``configure`` blocks its executor while it waits for the handshake: a device answers it
-# in tens of milliseconds, so one second is generous and still short for the other nodes
-# of a shared executor.
-CONFIGURE_WAIT_S = 1.0
-# Autostart retries ``configure`` this often: a silent device (the port opens, nothing
-# answers) then blocks the executor for at most a third of the time.
-AUTOSTART_RETRY_S = 2.0
-_CONFIGURE_STEP_S = 0.002   # the sleep between reads while configure waits
+# Autostart retries ``configure`` (opening the port: it never blocks) this often.
+AUTOSTART_RETRY_S = 1.0
 # Lifecycle states in which the port is open (or being reopened) and drained.
 _CONFIGURED = (ManagedState.INACTIVE, ManagedState.ACTIVE)
 
@@ -97,8 +94,8 @@ TABLE = ParameterTable({'driver': DriverSettings(), 'plausibility': Plausibility
           's', 0.0005, 0.1, default=0.01, read_only=True),
     Param('diagnostics_period_s', 'diagnostics period', 's', 0.1, 60.0, default=1.0,
           read_only=True),
-    Param('autostart', 'configure (retried until the device answers) and activate by itself '
-          'at start-up; false leaves the node unconfigured for an orchestrator',
+    Param('autostart', 'configure (retried until the port opens) and activate by itself at '
+          'start-up; false leaves the node unconfigured for an orchestrator',
           default=True, read_only=True),
     Param('plausibility.spike_acceleration_m_per_s2', 'largest jump of any acceleration axis '
           'from the median of the last samples; beyond it a sample is a spike until the next '
@@ -265,11 +262,10 @@ class Mti300DriverNode(LifecycleNode):
             self._autostart.step()
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Open the port and wait (at most :data:`CONFIGURE_WAIT_S`) for the handshake."""
-        now = time.monotonic()
-        reason = self._open(now)
-        if reason is None:
-            reason = self._await_handshake(now + CONFIGURE_WAIT_S)
+        """Open the port and start the handshake (its outcome goes to /diagnostics)."""
+        reason = self._open(time.monotonic())
+        if reason is None and self._port is None:
+            reason = self.last_error                # the first write failed: _lost said why
         if reason is not None:
             self._close_port(log=False)
             self._session = Session.DISCONNECTED
@@ -285,24 +281,11 @@ class Mti300DriverNode(LifecycleNode):
         self._backoff_s = 0.0
         self._managed = ManagedState.INACTIVE
         self._poll_timer.reset()
-        self.get_logger().info(f'configured: {self._settings.port} open'
-                               + (', device checked' if self._settings.configure_device
-                                  else ' (configure_device false: device not checked)'))
+        self.get_logger().info(
+            f'configured: {self._settings.port} open' + (
+                ', configuring the device' if self._settings.configure_device
+                else ' (configure_device false: reading what the device streams)'))
         return transition_result(True)
-
-    def _await_handshake(self, deadline_s: float) -> Optional[str]:
-        """Step the handshake until it ends or ``deadline_s``; return why it failed."""
-        while self._session is Session.CONFIGURING:
-            if time.monotonic() >= deadline_s:
-                self.counters['configuration_failures'] += 1
-                step = self._handshake.step.value if self._handshake.step else 'none'
-                return (f'no complete handshake within {CONFIGURE_WAIT_S:.1f} s '
-                        f'(waiting at {step})')
-            time.sleep(_CONFIGURE_STEP_S)
-            self._drain(time.monotonic())
-        if self._port is None:
-            return self.last_error              # the handshake failed: _lost recorded why
-        return None
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start publishing imu/data and imu/rpy."""
@@ -676,8 +659,6 @@ class Mti300DriverNode(LifecycleNode):
 
     def _unconfigured_status(self) -> Tuple[bool, bool, str]:
         """Return (fault, degraded, message) while unconfigured (the port is closed)."""
-        if self._configure_error and self._device_fault:
-            return True, False, f'device fault: {self._configure_error}'
         if self._autostart is not None and not self._autostart.done:
             if self._configure_error:
                 return False, True, f'waiting for the device: {self._configure_error}'
