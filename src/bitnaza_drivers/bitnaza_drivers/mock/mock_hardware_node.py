@@ -245,7 +245,6 @@ class MockHardwareNode(Node):
         self.robot = MockRobot(settings, simulator=simulator,
                                safety=cast(SafetyConfig, built[SAFETY]),
                                tare=cast(TareConfig, built[TARE]))
-        self.params.finish()        # injects the start-up faults
         robot = self.robot
         imu = robot.simulator.params.imu
         # The IMU message's covariances: the model's numbers, never 0 (0 means unknown).
@@ -279,6 +278,7 @@ class MockHardwareNode(Node):
                                   clock=wall),
                 self.create_timer(1.0 / settings.foot_trajectory_rate_hz,
                                   self._publish_foot_trajectory, clock=wall)]
+        self.params.finish()        # every attribute exists: inject the start-up faults
         self.get_logger().info(
             f'mock robot on course {robot.simulator.course.name!r} at '
             f'{robot.simulator.params.speed_m_per_s} m/s, physics at {settings.force_rate_hz} '

@@ -150,12 +150,8 @@ class MockWireNode(Node):
         self.imu_emulator.received = deque(maxlen=EMULATOR_LOG_LENGTH)
         self.robot = MockRobot(settings, simulator=sim,
                                devices=EmulatorFaults(self.can_emulator, self.imu_emulator))
-        self._wall_timers: List = []
         self._publish_rod_state()
         self._feed_forces(sim.force_sample())
-        self.params.finish()        # injects the start-up faults, into the emulators too
-        self.imu_emulator.start()
-        self.can_emulator.start()
 
         self._clock_face = ClockFace(self, self.robot)
         self._foot_pub = self.create_publisher(JointState, contract.LEGS_FOOT_TRAJECTORY.name,
@@ -164,11 +160,16 @@ class MockWireNode(Node):
         self._enable_client = self.create_client(SetBool, contract.LEGS_ENABLE.name)
         self._enable_future = None
         wall = steady_clock()        # never waits for the /clock this node publishes
-        self._wall_timers += [
+        self._wall_timers = [
             self.create_timer(self.robot.period_s, self._tick, clock=wall),
             self.create_timer(1.0 / settings.foot_trajectory_rate_hz,
                               self._publish_foot_trajectory, clock=wall),
             self.create_timer(values['diagnostics_period_s'], self._publish_diag, clock=wall)]
+        # Every attribute exists: inject the start-up faults, into the emulators too, before
+        # they send their first frame.
+        self.params.finish()
+        self.imu_emulator.start()
+        self.can_emulator.start()
         self.get_logger().info(
             f'mock robot (wire face) on course {sim.course.name!r}: IMU on '
             f'{self.imu_port}, legs on virtual CAN channel {self.can_channel!r}, physics at '
