@@ -75,8 +75,14 @@ def run_fast(seed: int = 1) -> Dict[int, PostureRun]:
     return runs
 
 
-def run_realtime(seed: int = 1, domain_id: int = 62) -> Dict[int, Dict[str, object]]:
-    """Run Tests 4-9 through bringup on the mock robot (nodes over ROS topics)."""
+def run_realtime(seed: int = 1, domain_id: int = 62,
+                 sim_time: bool = False) -> Dict[int, Dict[str, object]]:
+    """
+    Run Tests 4-9 through bringup on the mock robot (nodes over ROS topics).
+
+    :param sim_time: the mock robot is the graph's clock (bringup ``sim_time``): on a
+        loaded machine simulated time slows down instead of the controllers starving
+    """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ['ROS_DOMAIN_ID'] = str(domain_id)
     import rclpy
@@ -94,7 +100,8 @@ def run_realtime(seed: int = 1, domain_id: int = 62) -> Dict[int, Dict[str, obje
                 Parameter('controller', value=controller), Parameter('course', value=course),
                 Parameter('funnel.a', value=funnel[0]), Parameter('funnel.b', value=funnel[1]),
                 Parameter('funnel.xi', value=funnel[2]), Parameter('seed', value=seed),
-                Parameter('progress_period_s', value=0.0)])
+                Parameter('progress_period_s', value=0.0),
+                Parameter('sim_time', value=sim_time)])
         finally:
             rclpy.try_shutdown(context=context)
         s = out[test]

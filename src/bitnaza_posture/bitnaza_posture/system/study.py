@@ -1018,7 +1018,12 @@ def write_outputs(study: Study, claims: List[Dict[str, str]], folder: str,
     lines += ['', '## Tables', '']
     lines += [t.markdown() for t in study.tables]
     if realtime:
-        lines += ['### Real-time path', '', '| test | over seeds (deg) |', '|---|---|']
+        clock = ('the mock robot as the clock (sim_time)' if realtime.get('sim_time') else
+                 'wall clock')
+        lines += ['### Real-time path', '',
+                  f'Tests 4-9 through bringup, every node over ROS topics, {clock}, seeds '
+                  f'{realtime["seeds"]}.', '', '| test | angle range over seeds (deg) |',
+                  '|---|---|']
         lines += [f'| {t} | {fmt(v)} |' for t, v in realtime['stats'].items()]
         lines.append('')
     lines += ['## Figures', ''] + [f'* `{os.path.basename(p)}`' for p in paths]
@@ -1043,15 +1048,16 @@ def _json_default(value):
     return str(value)
 
 
-def run_realtime_seeds(seeds: Sequence[int], domain_id: int) -> Dict[str, object]:
+def run_realtime_seeds(seeds: Sequence[int], domain_id: int,
+                       sim_time: bool = False) -> Dict[str, object]:
     """Tests 4-9 on the real-time path (bringup over ROS topics) for each seed."""
     from bitnaza_posture.system.experiments import run_realtime
     per_test: Dict[str, List[float]] = {}
     for seed in seeds:
-        out = run_realtime(seed=seed, domain_id=domain_id)
+        out = run_realtime(seed=seed, domain_id=domain_id, sim_time=sim_time)
         for test, s in out.items():
             per_test.setdefault(str(test), []).append(float(s.get(METRIC, math.nan)))
-    return {'seeds': list(seeds), 'values': per_test,
+    return {'seeds': list(seeds), 'sim_time': sim_time, 'values': per_test,
             'stats': {t: stats(v) for t, v in per_test.items()}}
 
 
@@ -1081,14 +1087,16 @@ def main(argv=None) -> int:
                         help='also run Tests 4-9 on the real-time path for this many seeds')
     parser.add_argument('--domain', type=int, default=int(os.environ.get('ROS_DOMAIN_ID',
                                                                          '62')))
+    parser.add_argument('--realtime-sim-time', action='store_true',
+                        help='real-time path with the mock as the clock (a loaded machine)')
     parser.add_argument('--cache', default='',
                         help='keep the runs in this pickle file and reuse them (tables only)')
     args, _ = parser.parse_known_args(argv)
     config = QUICK if args.quick else FULL
     wall0 = time.perf_counter()
     study, claims = run_study(config, max(1, args.workers), cache_path=args.cache)
-    realtime = run_realtime_seeds(config.seeds[:args.realtime_seeds], args.domain) \
-        if args.realtime_seeds > 0 else None
+    realtime = run_realtime_seeds(config.seeds[:args.realtime_seeds], args.domain,
+                                  args.realtime_sim_time) if args.realtime_seeds > 0 else None
     study.summary['wall_s'] = time.perf_counter() - wall0
     write_outputs(study, claims, args.out, realtime)
     for c in claims:
