@@ -388,7 +388,7 @@ class Study:
 
     # -- Tests 1-9 over seeds ------------------------------------------------------------
     def seeds(self) -> None:
-        """Tests 1-9 at the paper's points over the evaluation seeds."""
+        """Run Tests 1-9 at the paper's points over the evaluation seeds."""
         cfg = self.config
         cases = {}
         for test, funnel in FORCE_TESTS.items():
@@ -465,7 +465,7 @@ class Study:
 
     # -- map error -----------------------------------------------------------------------
     def map_error(self) -> None:
-        """The baseline's map error (offset x scale) against the blind funnel controller."""
+        """Sweep the map error of the baseline (offset x scale) against the blind funnel."""
         cfg = self.config
         ic = {(dx, s, course, seed): self._case('impedance', course, seed, map_offset_m=dx,
                                                 map_scale=s)
@@ -527,7 +527,7 @@ class Study:
 
     # -- rho5 x varrho -------------------------------------------------------------------
     def event_parameters(self) -> None:
-        """The funnel controller's event parameters, with the Theorem 1 region."""
+        """Sweep the event parameters rho5 x varrho, the Theorem 1 region marked."""
         cfg = self.config
         cases = {(r, v, course, seed): self._case(
             'funnel', course, seed, funnel_options=(('rho5', r), ('varrho', v)))
@@ -602,7 +602,7 @@ class Study:
 
     # -- posture gains -------------------------------------------------------------------
     def gains(self) -> None:
-        """The posture gains omega_n x zeta (the planner of the funnel controller)."""
+        """Sweep the posture gains omega_n x zeta (the planner of the funnel controller)."""
         cfg = self.config
         cases = {(w, z, course, seed): self._case(
             'funnel', course, seed, planner=(('omega_n', w), ('zeta', z)))
@@ -1050,7 +1050,7 @@ def _json_default(value):
 
 def run_realtime_seeds(seeds: Sequence[int], domain_id: int,
                        sim_time: bool = False) -> Dict[str, object]:
-    """Tests 4-9 on the real-time path (bringup over ROS topics) for each seed."""
+    """Run Tests 4-9 on the real-time path (bringup over ROS topics) for each seed."""
     from bitnaza_posture.system.experiments import run_realtime
     per_test: Dict[str, List[float]] = {}
     for seed in seeds:
