@@ -29,6 +29,7 @@ CONFIG_OWNER = {
     'leg_can_driver.yaml': 'bitnaza_drivers',
     'mock_hardware.yaml': 'bitnaza_drivers',
     'legs.dbc': 'bitnaza_drivers',
+    'fastdds_loopback.xml': 'bitnaza_posture',
 }
 # rosdep keys and ROS package names the suite may depend on (all resolvable on Jazzy/noble;
 # python3-cantools-pip is the rosdistro key for cantools).

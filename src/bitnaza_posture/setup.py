@@ -12,6 +12,7 @@ config_patterns = [
     'impedance_controller.yaml',
     'posture_planner.yaml',
     'bringup.yaml',
+    'fastdds_loopback.xml',
 ]
 
 
