@@ -50,11 +50,11 @@ def _fds_on(path):
 class Orchestrator:
     """The driver, a probe node with the lifecycle clients, both on one executor."""
 
-    def __init__(self, context, port_path, autostart=False, **params):
+    def __init__(self, context, port_path, autostart=False, opener=open_serial_port, **params):
         self.ports = []           # every port the driver opened (pyserial objects)
 
         def factory(path, baudrate):
-            port = open_serial_port(path, baudrate)
+            port = opener(path, baudrate)
             self.ports.append(port)
             return port
         overrides = [Parameter('port', value=port_path), Parameter('autostart', value=autostart),
@@ -315,6 +315,42 @@ def test_autostart_waits_for_the_device_then_reaches_active_and_streams(orchestr
     finally:
         rig.transition(_CLEANUP)
         emu.stop()
+
+
+class _BrokenPort:
+    """A port that opens; the first one made raises an unexpected error on its first write."""
+
+    in_waiting = 0
+    broken = [True]
+
+    def __init__(self, path, baudrate):
+        self.is_open = True
+        self.written = b''
+
+    def read(self, size=1):
+        return b''
+
+    def write(self, data):
+        if self.broken.pop() if self.broken else False:
+            raise RuntimeError('adapter firmware bug')
+        self.written += data
+        return len(data)
+
+    def close(self):
+        self.is_open = False
+
+
+def test_a_transition_that_raises_closes_the_port_and_leaves_the_node_unconfigured(
+        orchestrate):
+    rig = orchestrate('/dev/ttyFAKE', opener=_BrokenPort)
+    assert not rig.transition(_CONFIGURE)          # on_configure raised: on_error ran
+    assert rig.state() == 'unconfigured'
+    assert rig.node.managed_state is ManagedState.UNCONFIGURED
+    assert len(rig.ports) == 1 and not rig.ports[0].is_open, 'on_error left the port open'
+    # The node still works: the next configure opens a port and starts the handshake.
+    assert rig.transition(_CONFIGURE)
+    assert rig.state() == 'inactive' and rig.ports[1].is_open
+    assert rig.ports[1].written.startswith(bytes.fromhex('FA FF 30 00'))      # GoToConfig
 
 
 def test_autostart_is_read_only(orchestrate, emulator):

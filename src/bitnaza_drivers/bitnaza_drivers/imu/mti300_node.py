@@ -174,6 +174,8 @@ class Mti300DriverNode(LifecycleNode):
         # imu/rpy is for people and plots: skip the second publish while nobody listens
         # (checked once per diagnostics period, not per sample).
         self._rpy_wanted = True
+        self._autostart: Optional[AutoStart] = None      # set below when ``autostart``
+        self._first_start = None                          # its first attempt (one-shot timer)
 
         p = self.params = ParameterSet(self, on_change=self._apply)
         p.declare_table(TABLE)
@@ -197,8 +199,6 @@ class Mti300DriverNode(LifecycleNode):
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
         refuse_invalid_transitions(self)
-        self._autostart: Optional[AutoStart] = None
-        self._first_start = None
         if p.values['autostart']:
             self._autostart = AutoStart(self, lambda: self._managed, AUTOSTART_RETRY_S)
             # The first attempt on the first spin, not in the constructor: building the
