@@ -258,6 +258,14 @@ def test_the_devices_hear_each_fault_start_and_end_once():
     assert not sim.force_model.silent.any() and not sim.drive_faults().any()
 
 
+def test_the_settings_faults_are_injected_at_once():
+    devices = Recorder()
+    robot = MockRobot(MockRobotSettings(faults=FaultInjection(heartbeat_lost_leg=4)),
+                      devices=devices)
+    assert devices.calls == [('heartbeat', 4, True)]
+    assert robot.faults == FaultInjection(heartbeat_lost_leg=4)
+
+
 def test_fault_injection_rejects_legs_out_of_range_and_a_sensor_both_silent_and_stuck():
     with pytest.raises(ValueError, match='drive_fault_leg'):
         FaultInjection(drive_fault_leg=7)

@@ -293,7 +293,7 @@ class MockRobot:
                  devices: Optional[FaultDevices] = None,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
         """
-        Create the robot; no fault is injected until :meth:`set_faults`.
+        Create the robot with the faults of ``settings`` injected (devices told).
 
         :param settings: course, rates, clock, physics (defaults if None)
         :param simulator: a ready simulator (tests), which makes the course, seed and
@@ -336,6 +336,7 @@ class MockRobot:
         # Due on the simulated clock (the wall-time face publishes from timers instead).
         self._imu_gate = RateGate(s.physics.imu.rate_hz, start_s)
         self._foot_gate = RateGate(s.foot_trajectory_rate_hz, start_s)
+        self.set_faults(s.faults)
 
     # -- time -----------------------------------------------------------------------------
     def now_s(self) -> float:
