@@ -4,6 +4,9 @@
 # undeclared key. Override the port on the command line:
 #   ros2 run bitnaza_drivers mti300_driver --ros-args \
 #     --params-file config/mti300_driver.yaml -p port:=/dev/serial/by-id/...
+# The driver is a lifecycle node that configures and activates itself (autostart: true);
+# under an orchestrator add -p autostart:=false and drive it with
+#   ros2 lifecycle set /mti300_driver configure   (then activate, deactivate, cleanup).
 mti300_driver:
   ros__parameters:
     # Which adapter: prefer /dev/serial/by-id/... on the robot (survives re-enumeration).
