@@ -340,7 +340,7 @@ class Mti300DriverNode(LifecycleNode):
 
     # -- the session -----------------------------------------------------------------------
     def poll(self) -> None:
-        """Drain the port once and step the session (what the poll timer does)."""
+        """Drain the port once and step the session (the poll timer's work; configured only)."""
         self._poll()
 
     def _poll(self) -> None:
