@@ -2,17 +2,27 @@
 The legs' CAN master cycle, without ROS: drives, force sensors, safety, bus health.
 
 One :class:`LegCanMaster` owns one or more python-can buses (a :class:`BusLink` each, with
-the legs wired to it). Each call of :meth:`LegCanMaster.cycle` (one control period):
+the legs wired to it). A control period has two phases. The authoritative one,
+:meth:`LegCanMaster.cycle`, at the tick:
 
-1. takes the frames the reader threads handed over since the last cycle (the answers to the
-   previous SYNC; drained by count, never stopping at the first ``None``); extended-id, RTR
-   and error frames are counted per kind and never reach the decoders;
+1. takes the frames the reader threads handed over since the last phase (drained by count,
+   never stopping at the first ``None``); extended-id, RTR and error frames are counted per
+   kind and never reach the decoders;
 2. updates drives (TPDO1, EMCY, heartbeat, SDO), force sensors (DBC) and the safety supervisor;
 3. evaluates :class:`~bitnaza_drivers.legs.leg_safety.LegSafetySupervisor` and steps every drive's
    non-blocking :class:`~bitnaza_drivers.legs.cia402.DriveStateMachine` and its
    :class:`~bitnaza_drivers.legs.cia402.SdoConfigurator`;
-4. writes the SDO requests and RPDOs, then SYNC, then (when due) the master heartbeat, on
-   every bus.
+4. writes the SDO requests and RPDOs (the latest commands under this decision), then SYNC,
+   then (when due) the master heartbeat, on every bus.
+
+Then the *sense* phase, :meth:`LegCanMaster.sense`, as soon as every force frame answering
+this SYNC has arrived (a reader thread sees the last one and calls
+:attr:`LegCanMaster.on_sensed`, which must only wake the caller's thread) or at the caller's
+fallback deadline (``MasterConfig.sense_deadline_fraction`` of the period) when one is
+missing: it takes the frames, feeds the force sensors and the supervisor and returns the
+forces to publish. The commands computed from them reach :meth:`LegCanMaster.command` before
+the next tick and go out in the next SYNC's RPDOs: one period from sample to actuation. Every
+safety rule is still judged at every tick, on everything received until then.
 
 The drives guard themselves: at :meth:`LegCanMaster.start` and after every boot-up frame the
 master writes, reads back and compares (from the cycle, one transfer per drive at a time)
@@ -32,7 +42,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Deque, Dict, List, Optional, Sequence, Set, Tuple
 
 import can
 
@@ -91,6 +101,8 @@ class MasterConfig:
     :param sdo_silence_retry_s: a configuration that failed because the drive stayed silent
         starts again after this long (an abort or a wrong read-back waits for recover)
     :param close_stop_time_s: time between the quick stop and the disable voltage on close
+    :param sense_deadline_fraction: the sense phase runs at the latest this fraction of the
+        period after the tick when a force frame is missing (the caller's fallback timer)
     """
 
     counts_per_metre: float = 1_000_000.0
@@ -115,6 +127,7 @@ class MasterConfig:
     sdo_retries: int = 3
     sdo_silence_retry_s: float = 2.0
     close_stop_time_s: float = 0.1
+    sense_deadline_fraction: float = 0.4
 
     @property
     def consumer_time_s(self) -> float:
@@ -235,6 +248,9 @@ class BusLink:
         self.factory = factory
         self.stats = BusStats()
         self.rx: Deque[can.Message] = collections.deque()
+        # Called from the reader thread with every frame it hands over (the master's
+        # sense-phase trigger); must be short and must not raise.
+        self.on_frame: Optional[Callable[[can.Message], None]] = None
         self._recv_timeout_s = recv_timeout_s
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
@@ -285,6 +301,9 @@ class BusLink:
                 return
             if msg is not None:
                 self.rx.append(msg)
+                on_frame = self.on_frame
+                if on_frame is not None:
+                    on_frame(msg)
 
     def take(self, limit: int) -> List[can.Message]:
         """Return up to ``limit`` frames handed over by the reader (oldest first)."""
@@ -381,6 +400,16 @@ class CycleResult:
     events: List[str] = field(default_factory=list)
 
 
+@dataclass
+class SenseResult:
+    """What the sense phase measured (indices 0..5 = leg_1..leg_6)."""
+
+    now_s: float
+    forces_n: Tuple[float, ...]
+    force_reasons: Tuple[str, ...]
+    complete: bool        # every force frame answering this SYNC had arrived
+
+
 class LegCanMaster:
     """The CANopen master of the six legs (drives + force sensors) over one or more buses."""
 
@@ -427,6 +456,18 @@ class LegCanMaster:
         self._nmt_start_pending = False
         self._nmt_sent_s: Dict[Tuple[str, int], float] = {}
         self.cycles = 0
+        # The sense phase: the force frames awaited since the last SYNC (guarded by the lock:
+        # the reader threads remove from it), whether this SYNC's phase is still due, and the
+        # events it saw (reported with the next cycle's).
+        self.on_sensed: Optional[Callable[[], None]] = None
+        self.sense_notify_errors = 0
+        self._force_leg = sensors.frame_ids
+        self._sense_lock = threading.Lock()
+        self._awaited: Set[int] = set()
+        self._sense_due = False
+        self._sense_events: List[str] = []
+        for link in self.links:
+            link.on_frame = self._on_frame
 
     # -- requests (called from service callbacks, same thread as cycle) -----------------
     def start(self, now_s: float) -> None:
@@ -489,7 +530,7 @@ class LegCanMaster:
     def cycle(self, now_s: float) -> CycleResult:
         """Run one control cycle at ``now_s`` (monotonic seconds)."""
         cfg = self.config
-        events: List[str] = []
+        events, self._sense_events = self._sense_events, []
         for link in self.links:
             event = link.check(now_s, cfg)
             if event:
@@ -498,15 +539,7 @@ class LegCanMaster:
                     link.send(*cia402.nmt(cia402.NMT_START, 0), cfg.send_timeout_s)
             for msg in link.take(cfg.max_frames_per_cycle):
                 self._dispatch(link, msg, now_s, events)
-        # Force sensors -> supervisor.
-        forces, reasons = [], []
-        for leg in LEGS:
-            reading = self.sensors.reading(leg, now_s)
-            self.supervisor.force_sample(leg, reading.valid, reading.stamp_s
-                                         if reading.stamp_s is not None else now_s,
-                                         reading.force_n if reading.valid else None)
-            forces.append(reading.force_n if reading.valid else math.nan)
-            reasons.append(reading.reason)
+        forces, reasons = self._feed_forces(now_s)
         # Heartbeats, state-machine errors -> supervisor.
         for leg, drive in self.drives.items():
             if (drive.heartbeat_s is not None and not drive.heartbeat_lost
@@ -551,6 +584,11 @@ class LegCanMaster:
                 d.config is not None and d.config.active for d in self.drives.values()):
             self._nmt_start_pending = False
             self._nmt_start_all()
+        # Armed before SYNC goes out: an answer can arrive before send() returns.
+        with self._sense_lock:
+            self._awaited = {fid for fid, leg in self._force_leg.items()
+                             if self._link_of[leg].up}
+            self._sense_due = True
         for link in self.links:
             link.send(*cia402.sync(), cfg.send_timeout_s)
         self._prev_sync_s, self._last_sync_s = self._last_sync_s, now_s
@@ -568,6 +606,60 @@ class LegCanMaster:
             tuple(d.velocity_m_per_s for d in self.drives.values()),
             tuple(d.torque_raw * cfg.rated_torque_nm / 1000.0 for d in self.drives.values()),
             decision, tuple(targets), events)
+
+    def sense(self, now_s: float) -> Optional[SenseResult]:
+        """
+        Run the sense phase of the last SYNC: take the frames, feed sensors and supervisor.
+
+        Returns None when this SYNC's phase already ran (the trigger and the fallback both
+        call it) or before the first cycle. Decides nothing: the next :meth:`cycle` judges
+        every rule again and writes the RPDOs.
+        """
+        with self._sense_lock:
+            if not self._sense_due:
+                return None
+            self._sense_due = False
+            complete = not self._awaited
+            self._awaited = set()
+        for link in self.links:
+            for msg in link.take(self.config.max_frames_per_cycle):
+                self._dispatch(link, msg, now_s, self._sense_events)
+        forces, reasons = self._feed_forces(now_s)
+        return SenseResult(now_s, tuple(forces), tuple(reasons), complete)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        # Reader thread: the last awaited force frame of this SYNC wakes the sense phase.
+        cob = msg.arbitration_id
+        if cob not in self._force_leg or msg.is_error_frame or msg.is_extended_id \
+                or msg.is_remote_frame:
+            return
+        with self._sense_lock:
+            awaited = self._awaited
+            if cob not in awaited:
+                return
+            awaited.discard(cob)
+            if awaited:
+                return
+        notify = self.on_sensed
+        if notify is None:
+            return
+        try:
+            notify()
+        except Exception:  # noqa: B902 - a failed wake-up must not kill the reader
+            # The caller's fallback deadline runs the phase instead.
+            self.sense_notify_errors += 1
+
+    def _feed_forces(self, now_s: float) -> Tuple[List[float], List[str]]:
+        """Feed every leg's force reading to the supervisor; return forces and reasons."""
+        forces, reasons = [], []
+        for leg in LEGS:
+            reading = self.sensors.reading(leg, now_s)
+            self.supervisor.force_sample(leg, reading.valid, reading.stamp_s
+                                         if reading.stamp_s is not None else now_s,
+                                         reading.force_n if reading.valid else None)
+            forces.append(reading.force_n if reading.valid else math.nan)
+            reasons.append(reading.reason)
+        return forces, reasons
 
     def _goal(self, decision: SafetyDecision) -> Optional[cia402.Goal]:
         if decision.quick_stop:
