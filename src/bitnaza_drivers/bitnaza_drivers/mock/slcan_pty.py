@@ -14,6 +14,9 @@ from typing import List, Optional, Tuple
 
 import can
 
+#: Bytes kept for a pty that took a write only in part; beyond it whole lines are dropped.
+MAX_PENDING = 4096
+
 
 class SlcanPtyBus(can.BusABC):
     r"""
@@ -32,6 +35,10 @@ class SlcanPtyBus(can.BusABC):
         os.set_blocking(self._master_fd, False)
         self.slave_name = os.ttyname(self._slave_fd)
         self._buffer = bytearray()
+        # The part of the output the pty has not taken yet: whole lines after the rest of
+        # one a short write cut; written before anything else, so no line is ever cut.
+        self._out = bytearray()
+        self.lines_dropped = 0
         self._pending: List[can.Message] = []
         self.channel_info = f'slcan pty {self.slave_name}'
         self._lock = threading.Lock()
@@ -45,12 +52,38 @@ class SlcanPtyBus(can.BusABC):
 
     def _write(self, data: bytes) -> None:
         with self._lock:
+            self._flush_locked()
+            if self._out:
+                if len(self._out) + len(data) > MAX_PENDING:
+                    # Dropped whole, never started: the stream stays made of whole lines.
+                    self.lines_dropped += 1
+                    raise can.CanOperationError('pty full: frame dropped')
+                self._out += data
+                return
             try:
-                os.write(self._master_fd, data)
+                written = os.write(self._master_fd, data)
             except BlockingIOError as exc:
+                self.lines_dropped += 1
                 raise can.CanOperationError('pty full: frame dropped') from exc
             except OSError as exc:
                 raise can.CanOperationError(f'pty write failed: {exc}') from exc
+            if written < len(data):
+                self._out += data[written:]
+
+    def _flush_locked(self) -> None:
+        while self._out:
+            try:
+                written = os.write(self._master_fd, self._out)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                raise can.CanOperationError(f'pty write failed: {exc}') from exc
+            del self._out[:written]
+
+    @property
+    def pending_bytes(self) -> int:
+        """Return how many bytes wait for room in the pty (the rest of a short write)."""
+        return len(self._out)
 
     def _recv_internal(self, timeout: Optional[float]) -> Tuple[Optional[can.Message], bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -61,12 +94,20 @@ class SlcanPtyBus(can.BusABC):
             if msg is not None:
                 return msg, False
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            # Room in the pty wakes this loop too: the rest of a short write goes out even
+            # while nothing is received.
             try:
-                ready, _, _ = select.select([self._master_fd], [], [], remaining)
+                ready, writable, _ = select.select(
+                    [self._master_fd], [self._master_fd] if self._out else [], [], remaining)
             except (OSError, ValueError) as exc:
                 raise can.CanOperationError(f'pty closed: {exc}') from exc
+            if writable:
+                with self._lock:
+                    self._flush_locked()
             if not ready:
-                return None, False
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None, False
+                continue
             try:
                 self._buffer += os.read(self._master_fd, 4096)
             except BlockingIOError:
