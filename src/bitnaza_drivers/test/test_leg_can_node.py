@@ -21,6 +21,7 @@ from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py import contract, robot
+from bitnaza_msgs_py.lifecycle_tools import ManagedState
 from bitnaza_msgs_py.messages import build_cylinder_command, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
@@ -81,6 +82,9 @@ class Harness:
         self.stop_client = self.probe.create_client(Trigger, contract.LEGS_STOP.name)
         self.recover_client = self.probe.create_client(Trigger, contract.LEGS_RECOVER.name)
         assert wait_for_matched(self.executor, list(self.pubs.values()), 10.0)
+        # autostart (the default) configures and activates on the first spins.
+        assert wait_for(self.executor,
+                        lambda: self.node.managed_state is ManagedState.ACTIVE, 10.0)
 
     def _command(self):
         if self.commanding:

@@ -1,5 +1,5 @@
 """
-The ``leg_can_driver`` node: the legs' CAN bus(es) in ROS 2.
+The ``leg_can_driver`` node: the legs' CAN bus(es) in ROS 2, a managed (lifecycle) node.
 
 Thin: the cycle (drives, sensors, safety, bus health) is :class:`LegCanMaster` in
 :mod:`bitnaza_drivers.legs.leg_can_bus`; this node declares the parameters, opens the buses (or
@@ -8,6 +8,18 @@ arrive through reader threads), subscribes to ``/leg_<i>/cylinder_command``, ser
 ``/legs/enable``, ``/legs/stop``, ``/legs/recover``, ``/legs/tare`` and publishes
 ``/legs/force`` (minus the tare's ``force_offset_n``),
 ``/legs/cylinder_state`` and ``/diagnostics``.
+
+The lifecycle: ``configure`` opens the buses (it fails, with the reason, when one cannot be
+opened) and starts the master and its cycle: the drives' guards are written by SDO and NMT
+start follows from the cycle, never waited for in the transition. While *inactive* the cycle
+runs (heartbeat, SYNC, guards, bus health) with target velocity 0 and the drives disabled or
+quick-stopped; commands are ignored and ``/legs/enable`` is refused; nothing is published
+on ``/legs/force`` or ``/legs/cylinder_state``. ``activate`` starts publishing and accepting
+commands (the legs still need ``/legs/enable``); ``deactivate`` quick-stops every drive with
+target 0 (a later activate needs a new ``/legs/enable``); ``cleanup`` and ``shutdown`` send
+quick stop and disable voltage and release the buses. With ``autostart`` (the default) the
+node configures itself (retried every :data:`AUTOSTART_RETRY_S` until the buses open) and
+activates, so that ``ros2 run`` works unmanaged.
 
 The drives guard themselves (see :mod:`bitnaza_drivers.legs.leg_can_bus`): the heartbeat consumer
 time, the abort-connection option, the drives' producer heartbeat and extra vendor SDO
@@ -24,14 +36,15 @@ from typing import cast, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import can
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path
 from bitnaza_drivers.legs.force_sensor import ForceSensorBank
 from bitnaza_drivers.legs.force_tare import ForceTare, TareConfig
-from bitnaza_drivers.legs.leg_can_bus import BusLink, GuardState, LegCanMaster, MasterConfig
+from bitnaza_drivers.legs.leg_can_bus import (BusLink, GuardState, LegCanError, LegCanMaster,
+                                              MasterConfig)
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tare,
                                                      create_command_subscriptions,
@@ -41,14 +54,18 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      TARE, TARE_PARAMS, TARE_SOURCES,
                                                      tare_diagnostics)
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
+                                             transition_result)
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
-                                      build_leg_forces, diagnostic_level)
+                                      build_leg_forces, diagnostic_level, Level)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
 
 BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
 MASTER = 'master'
+# Autostart retries ``configure`` (opening the buses: it never waits for a device) this often.
+AUTOSTART_RETRY_S = 1.0
 
 # The node's parameters: the CAN master's settings (defaults from MasterConfig), the
 # stop rules and the tare shared with mock_hardware (operator_interface), and the node's
@@ -112,6 +129,9 @@ TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES, **TARE_SOUR
           field='master.rated_torque_nm', read_only=True),
     Param('diagnostics_period_s', 'diagnostics publishing period', 's', 0.05, 60.0,
           default=1.0, read_only=True),
+    Param('autostart', 'configure (retried until the buses open) and activate by itself at '
+          'start-up; false leaves the node unconfigured for an orchestrator (lifecycle '
+          'services)', default=True, read_only=True),
 ])
 
 
@@ -147,17 +167,18 @@ def master_config(values: Mapping[str, object]) -> MasterConfig:
         [str(t) for t in values.get('drive_sdo_writes', ())]))
 
 
-class LegCanDriverNode(Node):
-    """CANopen master of the six legs (CiA 402 cylinders + force sensors)."""
+class LegCanDriverNode(LifecycleNode):
+    """CANopen master of the six legs (CiA 402 cylinders + force sensors), a managed node."""
 
     def __init__(self, buses: Optional[BusSpec] = None, **kwargs) -> None:
         """
-        Create the node.
+        Create the node (unconfigured: no bus is opened before ``configure``).
 
         :param buses: already-open python-can bus(es) (tests): one bus for all legs or a list
-            of (bus, legs); None opens them from the ``interface``/``channel``/``buses.*``
-            parameters (and reopens them after a failure)
-        :param kwargs: forwarded to :class:`rclpy.node.Node`
+            of (bus, legs), used by every ``configure`` and never shut down by the node;
+            None opens them from the ``interface``/``channel``/``buses.*`` parameters at
+            ``configure`` (and reopens them after a failure)
+        :param kwargs: forwarded to :class:`rclpy.lifecycle.LifecycleNode`
         """
         super().__init__('leg_can_driver', **kwargs)
         p = ParameterSet(self, on_change=self._apply)
@@ -168,46 +189,51 @@ class LegCanDriverNode(Node):
         p.add_check(self._check_heartbeats)
         p.add_check(self._check_sdo_writes)
         # What the parameters apply to exists before they are applied (p.finish); the
-        # buses open only after the start-up values passed every check.
+        # buses open only at configure, after the start-up values passed every check.
         self.supervisor = LegSafetySupervisor()
         self.sensors = ForceSensorBank(str(v['dbc_file']) or default_dbc_path())
         self.tare = ForceTare()
         self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
-                                            cycle_time_sum_s=0.0, bad_commands=0)
+                                            cycle_time_sum_s=0.0, bad_commands=0,
+                                            ignored_commands=0)
         self.last_result = None
         self.priority_applied: Optional[bool] = None   # None: not asked for
+        self.master: Optional[LegCanMaster] = None     # exists from configure to cleanup
+        self._given_buses = buses
+        self._managed = ManagedState.UNCONFIGURED
+        self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._last_tick_s: Optional[float] = None
-        self._released = False
         p.finish()
         v = p.values
         self.config = master_config(v)
-        links, owned = self._links(buses)
-        self.master = LegCanMaster(links, self.sensors, self.supervisor, self.config,
-                                   owns_buses=owned)
         self._period_s = 1.0 / v['cycle_rate_hz']
         self._start_s = time.monotonic()
-        self.master.start(self._start_s)
+        # Plain publishers gated by the node (a LifecyclePublisher drops silently, and
+        # /diagnostics goes out in every state).
         self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
                                                 qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                 qos_for(contract.LEGS_CYLINDER_STATE))
-        self.intake = create_command_subscriptions(self, self.master.command,
+        self.intake = create_command_subscriptions(self, self._command,
                                                    self._count_bad_command)
-        create_leg_services(self, self.master.enable, self.master.quick_stop,
-                            self.master.recover)
+        create_leg_services(self, self._enable, self._quick_stop, self._recover)
         create_tare_service(self, self.tare, lambda: self.supervisor.enabled)
         self._diag = DiagnosticsPublisher(self)
         # The cycle is the drives' heartbeat: always on the steady clock, never on a simulated
-        # one (use_sim_time only changes the stamps).
+        # one (use_sim_time only changes the stamps). It runs from configure to cleanup.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(self._period_s, self._tick, clock=steady)
+        self._timer.cancel()
         self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag,
                                              clock=steady)
-        self.get_logger().info(
-            f'leg CAN driver on {[link.name for link in links]} at {v["cycle_rate_hz"]} Hz, '
-            f'mode {v["mode"]}, DBC {self.sensors.dbc_path}; drives stop '
-            f'{self.config.consumer_time_s:.3f} s after our last heartbeat (0x6007 = '
-            f'{self.config.abort_connection_option})')
+        refuse_invalid_transitions(self)
+        self._autostart: Optional[AutoStart] = None
+        self._first_start = None
+        if v['autostart']:
+            self._autostart = AutoStart(self, lambda: self._managed, AUTOSTART_RETRY_S)
+            # The first attempt on the first spin, not in the constructor: building the
+            # node never touches the buses (param_snapshot, the config-file tests).
+            self._first_start = self.create_timer(0.0, self._start_now, clock=steady)
 
     # -- set-up ---------------------------------------------------------------------------
     @staticmethod
@@ -280,9 +306,145 @@ class LegCanDriverNode(Node):
             kwargs = dict(interface='virtual', channel=channel, receive_own_messages=False)
         return lambda: can.Bus(**kwargs)
 
+    # -- the lifecycle --------------------------------------------------------------------
+    @property
+    def managed_state(self) -> ManagedState:
+        """Return the lifecycle state (unconfigured, inactive, active or finalized)."""
+        return self._managed
+
+    @property
+    def configure_error(self) -> str:
+        """Return why the last ``configure`` failed ('' when it did not)."""
+        return self._configure_error
+
+    def _start_now(self) -> None:
+        if self._first_start is not None:
+            self._first_start.cancel()
+        if self._autostart is not None:
+            self._autostart.step()
+
+    def _open_master(self) -> Tuple[Optional[LegCanMaster], str]:
+        """Open the buses and build the master; return (master, '') or (None, reason)."""
+        try:
+            links, owned = self._links(self._given_buses)
+        except ValueError as exc:
+            return None, str(exc)
+        down = [link for link in links if not link.up]
+        reason = '; '.join(f'bus {link.name}: {link.stats.last_error}' for link in down)
+        master = None
+        if not down:
+            try:
+                master = LegCanMaster(links, self.sensors, self.supervisor, self.config,
+                                      owns_buses=owned)
+            except LegCanError as exc:
+                reason = str(exc)
+        if master is None:
+            for link in links:
+                link.close(shutdown=owned)
+        return master, reason
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the buses and start the master; fail with the reason when a bus will not open."""
+        master, reason = self._open_master()
+        if master is None:
+            self._configure_error = reason
+            if self._autostart is not None and not self._autostart.done:
+                self.get_logger().warning(
+                    f'configure failed: {reason}; retrying in {AUTOSTART_RETRY_S:.1f} s',
+                    throttle_duration_sec=5.0)
+            else:
+                self.get_logger().error(f'configure failed: {reason}')
+            return transition_result(False)
+        self._configure_error = ''
+        # Whatever an earlier session left: the legs start disabled, every request stale.
+        self.supervisor.set_enabled(False, time.monotonic())
+        self.master = master
+        self.last_result = None
+        self._last_tick_s = None
+        self._start_s = time.monotonic()
+        master.start(self._start_s)
+        self._managed = ManagedState.INACTIVE
+        self._timer.reset()
+        v = self.params.values
+        self.get_logger().info(
+            f'configured: leg CAN driver on {[link.name for link in master.links]} at '
+            f'{v["cycle_rate_hz"]} Hz, mode {v["mode"]}, DBC {self.sensors.dbc_path}; drives '
+            f'stop {self.config.consumer_time_s:.3f} s after our last heartbeat (0x6007 = '
+            f'{self.config.abort_connection_option})')
+        return transition_result(True)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start publishing and accepting commands (the legs still need /legs/enable)."""
+        self._managed = ManagedState.ACTIVE
+        self.get_logger().info('active: publishing, accepting commands; legs disabled until '
+                               '/legs/enable')
+        return transition_result(True)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Quick-stop every drive with target 0; stop publishing and accepting commands."""
+        self._managed = ManagedState.INACTIVE
+        self.supervisor.quick_stop(time.monotonic())
+        self.get_logger().warning('inactive: every drive quick-stopped with target 0; '
+                                  'commands ignored (activate, then /legs/enable)')
+        return transition_result(True)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Quick stop and disable voltage, then release the buses."""
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Quick stop and disable voltage, then release the buses (from any state)."""
+        self._release(ManagedState.FINALIZED)
+        return transition_result(True)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop the drives and release the buses after a transition raised (unconfigured)."""
+        self.get_logger().error(f'a transition from {state.label} raised: drives stopped, '
+                                f'buses released')
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)
+
+    def _release(self, managed: ManagedState) -> None:
+        self._timer.cancel()
+        self._managed = managed
+        self.supervisor.quick_stop(time.monotonic())
+        master, self.master = self.master, None
+        if master is not None:
+            master.close()
+            self.get_logger().info(f'released {[link.name for link in master.links]}')
+
     # -- callbacks ------------------------------------------------------------------------
     def _count_bad_command(self) -> None:
         self.stats['bad_commands'] += 1
+
+    def _command(self, leg: int, velocity_m_per_s: float, now_s: float) -> None:
+        # Only an active node takes commands; a command while inactive never reaches the
+        # supervisor, so no later enable can act on it.
+        if self._managed is not ManagedState.ACTIVE or self.master is None:
+            self.stats['ignored_commands'] += 1
+            return
+        self.master.command(leg, velocity_m_per_s, now_s)
+
+    def _enable(self, enabled: bool, now_s: float) -> Tuple[bool, str]:
+        if not enabled or self.master is None:
+            if enabled:
+                return False, f'enable refused: leg_can_driver is {self._managed.value} ' \
+                    f'(configure and activate it first)'
+            return self.supervisor.set_enabled(False, now_s)
+        if self._managed is not ManagedState.ACTIVE:
+            return False, f'enable refused: leg_can_driver is {self._managed.value} ' \
+                f'(activate it first)'
+        return self.master.enable(True, now_s)
+
+    def _quick_stop(self, now_s: float) -> None:
+        self.supervisor.quick_stop(now_s)
+
+    def _recover(self, now_s: float) -> None:
+        if self.master is not None:
+            self.master.recover(now_s)
+        else:
+            self.supervisor.recover(now_s)
 
     def _tick(self) -> None:
         if self.priority_applied is None and self.params.values['cycle_thread_priority'] > 0:
@@ -291,15 +453,20 @@ class LegCanDriverNode(Node):
         if self._last_tick_s is not None and start - self._last_tick_s > 1.5 * self._period_s:
             self.stats['overruns'] += 1
         self._last_tick_s = start
-        result = self.master.cycle(start)
+        master = self.master
+        if master is None:          # the timer runs from configure to cleanup only
+            return
+        result = master.cycle(start)
         self.last_result = result
-        stamp = self.get_clock().now().to_msg()
         # The offsets apply to what is published only: the stop rules judged the raw value.
         self.tare.feed(result.forces_n, self.supervisor.enabled)
-        self._force_pub.publish(build_leg_forces(stamp, self.tare.corrected(result.forces_n)))
-        self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
-                                                     result.velocity_m_per_s,
-                                                     result.torque_nm))
+        if self._managed is ManagedState.ACTIVE:
+            stamp = self.get_clock().now().to_msg()
+            self._force_pub.publish(build_leg_forces(stamp,
+                                                     self.tare.corrected(result.forces_n)))
+            self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
+                                                         result.velocity_m_per_s,
+                                                         result.torque_nm))
         for event in result.events:
             self.get_logger().warning(event, throttle_duration_sec=1.0)
         elapsed = time.monotonic() - start
@@ -307,23 +474,46 @@ class LegCanDriverNode(Node):
         self.stats['cycle_time_sum_s'] += elapsed
         self.stats['cycle_time_max_s'] = max(self.stats['cycle_time_max_s'], elapsed)
 
+    def _overall(self, decision) -> Tuple[Level, str]:
+        """Return the overall (level, message) in this lifecycle state."""
+        faults = self.supervisor.faults()
+        if self._managed is ManagedState.FINALIZED:
+            return diagnostic_level(False, degraded=True), 'finalized (shut down): buses released'
+        if self._managed is ManagedState.UNCONFIGURED:
+            waiting = self._autostart is not None and not self._autostart.done
+            if self._configure_error:
+                head = 'waiting for the buses' if waiting else 'unconfigured: configure failed'
+                return diagnostic_level(False, degraded=True), f'{head}: {self._configure_error}'
+            return diagnostic_level(False, degraded=True), (
+                'starting' if waiting else 'unconfigured: waiting for configure (lifecycle '
+                'services)')
+        if self._managed is ManagedState.INACTIVE:
+            # Deactivated on purpose: the quick stop is the state asked for, not a fault.
+            return diagnostic_level(fault=bool(faults), degraded=True), '; '.join(
+                ['inactive: target 0, drives disabled or quick-stopped, commands ignored']
+                + faults[:3])
+        level = diagnostic_level(
+            fault=bool(decision and decision.quick_stop) or bool(faults),
+            degraded=not (decision and decision.enabled))
+        return level, ('; '.join(decision.reasons[:4]) if decision and decision.reasons
+                       else 'moving')
+
     def diagnostics(self) -> list:
-        """Return the DiagnosticStatus list (overall, per leg, per bus)."""
+        """Return the DiagnosticStatus list (overall; per leg and per bus once configured)."""
         now = time.monotonic()
         result = self.last_result
         s = self.stats
         decision = result.decision if result else None
-        level = diagnostic_level(
-            fault=bool(decision and decision.quick_stop) or bool(self.supervisor.faults()),
-            degraded=not (decision and decision.enabled))
+        level, message = self._overall(decision)
         cycles = max(1, s['cycles'])
         out = [build_diagnostic_status(
-            'leg_can_driver', level,
-            '; '.join(decision.reasons[:4]) if decision and decision.reasons else 'moving',
-            {'cycles': s['cycles'], 'overruns': s['overruns'],
+            'leg_can_driver', level, message,
+            {'lifecycle': self._managed.value, 'configure_error': self._configure_error,
+             'cycles': s['cycles'], 'overruns': s['overruns'],
              'cycle_time_mean_s': f'{s["cycle_time_sum_s"] / cycles:.6f}',
              'cycle_time_max_s': f'{s["cycle_time_max_s"]:.6f}',
              'bad_commands': s['bad_commands'],
+             'ignored_commands': s['ignored_commands'],
              'rejected_commands': ', '.join(
                  f'leg_{leg} {rule} {n}' for leg, rules in self.intake.rejected.items()
                  for rule, n in sorted(rules.items())),
@@ -333,7 +523,10 @@ class LegCanDriverNode(Node):
              'enabled': self.supervisor.enabled,
              'supervisor_state': self.supervisor.state.value,
              **tare_diagnostics(self.tare)})]
-        for leg, drive in self.master.drives.items():
+        master = self.master
+        if master is None:
+            return out
+        for leg, drive in master.drives.items():
             reading = self.sensors.reading(leg, now)
             hb_age = '' if drive.heartbeat_s is None else f'{now - drive.heartbeat_s:.3f}'
             ok = reading.valid and not drive.in_fault and not drive.heartbeat_lost
@@ -357,8 +550,8 @@ class LegCanDriverNode(Node):
                  'configuration_detail': drive.guard_detail,
                  'rejected_commands': sum(self.intake.rejected[leg].values()),
                  **self.sensors.counts(leg)}, hardware_id=f'node {leg}'))
-        loads = self.master.bus_load(now - self._start_s)
-        for link in self.master.links:
+        loads = master.bus_load(now - self._start_s)
+        for link in master.links:
             st = link.stats
             out.append(build_diagnostic_status(
                 f'leg_can_driver: bus {link.name}', diagnostic_level(fault=not link.up),
@@ -379,9 +572,10 @@ class LegCanDriverNode(Node):
     def destroy_node(self) -> None:
         """Zero velocity + quick stop, then disable voltage; release the buses; destroy."""
         try:
-            if not self._released:
-                self._released = True      # a second destroy_node sends nothing
-                self.master.close()
+            self._timer.cancel()
+            master, self.master = self.master, None     # a second destroy_node sends nothing
+            if master is not None:
+                master.close()
         finally:
             super().destroy_node()
 
