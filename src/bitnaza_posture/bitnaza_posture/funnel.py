@@ -23,6 +23,10 @@ range (``PARAMETER_LIMITS``) and every derived quantity of the law and of the Th
 is computed with explicit zero, underflow and overflow checks, so a rejected set comes back
 as a reason, never as an exception.
 
+Theorem 1's sup|d| is the terrain's: :func:`terrain_disturbance` derives it (and the force
+steps at grade kinks) from a height profile and a speed, :func:`check_terrain` checks the
+corrected Theorem 1 with it (docs/experiments.md: its meaning and estimation on the robot).
+
 Plain Python (``math`` only): a step costs a few microseconds.
 """
 import math
