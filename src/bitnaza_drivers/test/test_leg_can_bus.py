@@ -1,5 +1,7 @@
 """The ROS-free master cycle against the emulator: virtual bus, two buses, slcan over a pty."""
+import dataclasses
 import math
+import threading
 import time
 
 import can
@@ -76,6 +78,26 @@ class Rig:
         counts = int(round(velocity * 1e6))
         assert self.run(3.0, velocity, until=lambda r: r.targets_counts == (counts,) * 6 and all(
             self.emu(leg).last_rpdo(leg)[1] == counts for leg in LEGS))
+
+    def phased(self):
+        """Wake an event from the reader threads (on_sensed) and settle the last SYNC."""
+        woken = threading.Event()
+        self.master.on_sensed = woken.set
+        time.sleep(0.1)                  # the answers to the last SYNC are in
+        self.master.sense(time.monotonic())
+        woken.clear()
+        return woken
+
+    def sync_and_sense(self, woken, velocity=None, deadline_s=1.0):
+        """Run one tick, then the sense phase when woken (or at ``deadline_s``)."""
+        now = time.monotonic()
+        if velocity is not None:
+            for leg in LEGS:
+                self.master.command(leg, velocity, now)
+        woken.clear()
+        self.result = self.master.cycle(now)
+        woken.wait(deadline_s)
+        return self.master.sense(time.monotonic())
 
     def close(self):
         self.master.close()
@@ -405,3 +427,90 @@ def test_guard_state_follows_the_configuration():
     drive.config.step(0.02)                                # unanswered, no retry left
     assert drive.guard_state is GuardState.FAILED and not drive.configured
     assert 'no SDO answer (write)' in drive.guard_detail
+
+
+# -- the sense phase: the forces of this SYNC, commands into the next SYNC ----------------
+
+def test_the_sense_phase_has_the_forces_answering_this_sync_once(rig):
+    assert rig.run(5.0, until=rig.ready)
+    woken = rig.phased()
+    assert rig.master.sense(time.monotonic()) is None, 'one sense phase per SYNC'
+    for leg in LEGS:
+        rig.emu(leg).set_force(leg, 50.0 + leg)
+    result = rig.master.cycle(time.monotonic())
+    # The tick only had what arrived before its SYNC: the previous samples.
+    assert result.forces_n == pytest.approx([100.0 * leg for leg in LEGS], abs=0.5)
+    assert woken.wait(1.0), 'the last force frame of this SYNC must wake the sense phase'
+    sensed = rig.master.sense(time.monotonic())
+    assert sensed is not None and sensed.complete
+    assert sensed.forces_n == pytest.approx([50.0 + leg for leg in LEGS], abs=0.5)
+    assert all(reason == '' for reason in sensed.force_reasons)
+    woken.clear()
+    assert not woken.wait(0.05), 'woken twice for one SYNC'
+    assert rig.master.sense(time.monotonic()) is None
+    assert rig.master.sense_notify_errors == 0
+
+
+def test_a_command_after_the_sense_phase_goes_out_in_the_next_sync(rig):
+    rig.enable_moving(0.02)
+    woken = rig.phased()
+    sensed = rig.sync_and_sense(woken, 0.02)
+    assert sensed is not None and sensed.complete
+    assert rig.result.targets_counts == (20000,) * 6
+    for leg in LEGS:
+        rig.master.command(leg, 0.03, time.monotonic())
+    time.sleep(0.02)
+    # Nothing goes out between two ticks: the drives still apply the last SYNC's RPDO.
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 20000 for leg in LEGS)
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.targets_counts == (30000,) * 6
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end and not all(
+            rig.emu(leg).last_rpdo(leg)[1] == 30000 for leg in LEGS):
+        time.sleep(0.002)
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 30000 for leg in LEGS), \
+        'the command must be applied at the next SYNC'
+
+
+def test_a_fault_between_the_phases_zeroes_the_next_rpdo(rig):
+    rig.enable_moving(0.02)
+    woken = rig.phased()
+    assert rig.sync_and_sense(woken, 0.02).complete
+    for leg in LEGS:
+        rig.master.command(leg, 0.03, time.monotonic())
+    rig.emu(4).inject_drive_fault(4, 0x2310)       # its EMCY arrives after the sense phase
+    time.sleep(0.05)
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.decision.stop_all
+    assert any('EMCY 0x2310' in reason for reason in rig.result.decision.reasons)
+    assert rig.result.targets_counts == (0,) * 6
+    rig.run(0.1, 0.03)
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS if leg != 4)
+
+
+def test_a_missing_force_frame_senses_at_the_deadline_and_the_staleness_rule_stops(rig):
+    rig.master.supervisor.config = dataclasses.replace(SAFETY, force_timeout_s=0.1)
+    rig.master.sensors.timeout_s = 0.1
+    rig.enable_moving()
+    woken = rig.phased()
+    rig.emu(3).silence_sensor(3)
+    deadline_s = rig.master.config.sense_deadline_fraction * 0.004
+    sensed = []
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        start = time.monotonic()
+        sensed.append(rig.sync_and_sense(woken, 0.02, deadline_s))
+        if rig.result.decision.stop_all:
+            break
+        time.sleep(max(0.0, 0.004 - (time.monotonic() - start)))
+    assert rig.result.decision.stop_all, 'a silent sensor must stop the legs'
+    assert 'leg_3: force invalid' in rig.result.decision.reasons or \
+        'leg_3: force stale' in rig.result.decision.reasons, rig.result.decision.reasons
+    # Every cycle still had its sense phase: at the deadline, never complete, leg_3's last
+    # value until the timeout, then invalid; the other legs' forces every time.
+    assert all(s is not None and not s.complete for s in sensed[1:])
+    assert math.isnan(sensed[-1].forces_n[2]) and sensed[-1].force_reasons[2] == 'silent'
+    assert all(math.isfinite(f) for s in sensed for i, f in enumerate(s.forces_n) if i != 2)
+    assert len(sensed) >= 10        # 0.1 s of timeout at 250 Hz, whatever the load
+    rig.run(0.1, 0.02)
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
