@@ -103,6 +103,14 @@ LEGS_TARE = Topic(
     'zero the force sensors (robot lifted, legs disabled): force_offset_n = the mean of the '
     'last tare.samples samples; refused with the reason while enabled, a sensor stale or '
     'the spread above tare.max_spread_n; written to tare.output_path.')
+DRIVER_LIFECYCLE = Topic(
+    '/mti300_driver/change_state, /leg_can_driver/change_state (and get_state, '
+    'get_available_transitions)', 'lifecycle_msgs/srv/ChangeState, GetState',
+    QOS_RELIABLE, 'the two drivers (rclpy lifecycle nodes)',
+    'an orchestrator, `ros2 lifecycle set`',
+    'configure opens the devices, activate starts publishing and accepting commands (the legs '
+    'still need /legs/enable), deactivate stops (legs: zero velocity, quick stop), cleanup '
+    'releases the devices; with autostart (default) a driver walks to active by itself.')
 POSTURE_REFERENCE = Topic(
     '/posture/reference', 'geometry_msgs/msg/Vector3Stamped', QOS_RELIABLE,
     'operators or a navigation stack', 'posture_planner',
@@ -115,7 +123,8 @@ DIAGNOSTICS = Topic(
 TOPICS: Tuple[Topic, ...] = (
     IMU_DATA, IMU_RPY, LEGS_FORCE, LEGS_CYLINDER_STATE, LEGS_FORCE_DESIRED,
     LEGS_FOOT_TRAJECTORY, CYLINDER_COMMAND, FUNNEL_STATE, POSTURE_REFERENCE, DIAGNOSTICS)
-SERVICES: Tuple[Topic, ...] = (LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER, LEGS_TARE)
+SERVICES: Tuple[Topic, ...] = (LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER, LEGS_TARE,
+                                DRIVER_LIFECYCLE)
 
 # Node-relative names of the per-leg topics: a controller started with -r __ns:=/leg_3
 # publishes /leg_3/cylinder_command.
