@@ -224,6 +224,14 @@ class LegCanDriverNode(LifecycleNode):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(self._period_s, self._tick, clock=steady)
         self._timer.cancel()
+        # The sense phase (LegCanMaster.sense, publishes /legs/force): woken by the CAN reader
+        # thread (Timer.reset is thread-safe; the EventsExecutor has no guard conditions) once
+        # this SYNC's force frames are in, or at the deadline after the tick when one is not.
+        self._sense_now = self.create_timer(1e-5, self._sense, clock=steady)
+        self._sense_now.cancel()
+        self._sense_late = self.create_timer(self.config.sense_deadline_fraction
+                                             * self._period_s, self._sense, clock=steady)
+        self._sense_late.cancel()
         self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag,
                                              clock=steady)
         refuse_invalid_transitions(self)
@@ -359,6 +367,7 @@ class LegCanDriverNode(LifecycleNode):
         # Whatever an earlier session left: the legs start disabled, every request stale.
         self.supervisor.set_enabled(False, time.monotonic())
         self.master = master
+        master.on_sensed = self._sense_now.reset
         self.last_result = None
         self._last_tick_s = None
         self._start_s = time.monotonic()
@@ -406,13 +415,18 @@ class LegCanDriverNode(LifecycleNode):
         return transition_result(True)
 
     def _release(self, managed: ManagedState) -> None:
-        self._timer.cancel()
+        self._stop_timers()
         self._managed = managed
         self.supervisor.quick_stop(time.monotonic())
         master, self.master = self.master, None
         if master is not None:
             master.close()
             self.get_logger().info(f'released {[link.name for link in master.links]}')
+
+    def _stop_timers(self) -> None:
+        """Stop the cycle and its sense phase (configure starts the cycle again)."""
+        for timer in (self._timer, self._sense_now, self._sense_late):
+            timer.cancel()
 
     # -- callbacks ------------------------------------------------------------------------
     def _count_bad_command(self) -> None:
@@ -457,13 +471,10 @@ class LegCanDriverNode(LifecycleNode):
         if master is None:          # the timer runs from configure to cleanup only
             return
         result = master.cycle(start)
+        self._sense_late.reset()
         self.last_result = result
-        # The offsets apply to what is published only: the stop rules judged the raw value.
-        self.tare.feed(result.forces_n, self.supervisor.enabled)
         if self._managed is ManagedState.ACTIVE:
             stamp = self.get_clock().now().to_msg()
-            self._force_pub.publish(build_leg_forces(stamp,
-                                                     self.tare.corrected(result.forces_n)))
             self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
                                                          result.velocity_m_per_s,
                                                          result.torque_nm))
@@ -473,6 +484,19 @@ class LegCanDriverNode(LifecycleNode):
         self.stats['cycles'] += 1
         self.stats['cycle_time_sum_s'] += elapsed
         self.stats['cycle_time_max_s'] = max(self.stats['cycle_time_max_s'], elapsed)
+
+    def _sense(self) -> None:
+        self._sense_now.cancel()
+        self._sense_late.cancel()
+        master = self.master
+        sensed = master.sense(time.monotonic()) if master is not None else None
+        if sensed is None:          # this SYNC's phase already ran
+            return
+        # The offsets apply to what is published only: the stop rules judged the raw value.
+        self.tare.feed(sensed.forces_n, self.supervisor.enabled)
+        if self._managed is ManagedState.ACTIVE:
+            self._force_pub.publish(build_leg_forces(self.get_clock().now().to_msg(),
+                                                     self.tare.corrected(sensed.forces_n)))
 
     def _overall(self, decision) -> Tuple[Level, str]:
         """Return the overall (level, message) in this lifecycle state."""
@@ -572,7 +596,7 @@ class LegCanDriverNode(LifecycleNode):
     def destroy_node(self) -> None:
         """Zero velocity + quick stop, then disable voltage; release the buses; destroy."""
         try:
-            self._timer.cancel()
+            self._stop_timers()
             master, self.master = self.master, None     # a second destroy_node sends nothing
             if master is not None:
                 master.close()
