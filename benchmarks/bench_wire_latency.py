@@ -101,14 +101,15 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     """
     Return the figures of one run from the driver's and the emulators' records.
 
-    Tick n (the driver's n-th cycle, 0-based) takes the frames that reached the driver
-    before it started and publishes them; in time, those are the answers to the SYNC of tick
-    n - 1 (sent by the sensors after tick n - 1 started) and the commands computed from them
-    go out in the RPDOs of tick n + 1. A published value is traced back to its frame by value
-    (0.01 N; the sensors' noise makes them distinct) among the frames sent before tick n
-    started; the RPDO of tick k for a leg is the first one sent after tick k started (python-
-    can's stamp: the send on the virtual bus, the adapter's parse on slcan). Every time is
-    ``time.monotonic`` (one clock for every process).
+    A publish belongs to tick n, the last tick (the driver's n-th cycle, 0-based) started
+    before it: the sense phase after tick n (``LegCanMaster.sense``) publishes the answers to
+    the SYNC of tick n, a driver that publishes from the tick itself the answers to the SYNC
+    of tick n - 1; in time means the freshest sample is no older than the SYNC of tick n - 1,
+    and the commands computed from it go out in the RPDOs of tick n + 1. A published value is
+    traced back to its frame by value (0.01 N; the sensors' noise makes them distinct) among
+    the frames sent before the publish; the RPDO of tick k for a leg is the first one sent
+    after tick k started (python-can's stamp: the send on the virtual bus, the adapter's
+    parse on slcan). Every time is ``time.monotonic`` (one clock for every process).
     """
     period_s = 1.0 / rate_hz
     for key in ('ticks', 'forces', 'commands'):
@@ -147,7 +148,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if not math.isfinite(value):
                 continue
             centi = int(round(value * 100.0))
-            i = bisect.bisect_left(frame_t[leg], ticks[n]) - 1
+            i = bisect.bisect_left(frame_t[leg], t) - 1
             while i >= 0 and frame_t[leg][i] > ticks[n] - 6 * period_s:
                 if frames[leg][i][1] == centi:
                     sample[(n, leg)] = frame_t[leg][i]
@@ -180,8 +181,10 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         if not lo <= start <= hi or n < 1 or n + 6 >= len(ticks):
             continue
         counted += 1
-        # In time: every published value is a frame answering the SYNC of tick n - 1.
-        ok = all(ticks[n - 1] <= sample.get((n, leg), -math.inf) < start
+        # In time: every published value is a frame answering the SYNC of tick n - 1 (a
+        # driver publishing from its tick) or of tick n (from the sense phase).
+        published = force_time.get(n, start)
+        ok = all(ticks[n - 1] <= sample.get((n, leg), -math.inf) < published
                  for leg in range(1, 7))
         if not ok:
             input_late += 1

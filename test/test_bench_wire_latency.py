@@ -25,7 +25,8 @@ COMMAND_AFTER_S = 0.0012    # publish -> command in the driver's intake
 RPDO_AFTER_S = 0.0001       # tick start -> RPDO at the drive
 
 
-def schedule(late_frame=None, late_command=None, wrong_rpdo=None):
+def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
+             publish_after_s=PUBLISH_AFTER_S):
     """
     Return (driver, bus) records of a run in which every step is on time except as asked.
 
@@ -33,6 +34,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None):
     :param late_command: (tick, leg): the command computed from that tick's publish arrives
         after the next tick started
     :param wrong_rpdo: (tick, leg): that RPDO carries another value than the command
+    :param publish_after_s: tick start -> /legs/force published (after FRAME_AFTER_S: the
+        sense phase publishes this tick's SYNC's frames)
     """
     ticks = [(1.0 + n * PERIOD_S, 1.0 + n * PERIOD_S + 0.0004) for n in range(CYCLES)]
     frames, rpdos, syncs, forces, commands = [], [], [], [], []
@@ -52,11 +55,12 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None):
             frames.append((n + 1, leg, value(n, leg), sent))
     for n in range(1, CYCLES):
         start = ticks[n][0]
-        t_pub = start + PUBLISH_AFTER_S
-        # What the driver has at tick n: the newest frame sent before it started.
+        t_pub = start + publish_after_s
+        # What the driver publishes: the newest frame sent before it took them.
+        taken = min(t_pub, start) if publish_after_s < FRAME_AFTER_S else t_pub
         efforts = []
         for leg in LEGS:
-            newest = max((f for f in frames if f[1] == leg and f[3] < start),
+            newest = max((f for f in frames if f[1] == leg and f[3] < taken),
                          key=lambda f: f[3])
             efforts.append(newest[2] / 100.0)
         stamp = 10_000_000_000 + n
@@ -134,3 +138,16 @@ def test_a_driver_record_without_commands_fails_with_the_reason():
     driver['commands'] = []
     with pytest.raises(ValueError, match='no commands of leg_can_driver'):
         analyse(driver, bus)
+
+
+def test_the_sense_phase_layout_is_one_period_from_frame_to_actuation():
+    sense_s = 0.0002                # the last frame -> the sense phase publishes
+    r = analyse(*schedule(publish_after_s=FRAME_AFTER_S + sense_s))
+    assert r['same_cycle'] == 1.0
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
+    # Frame at tick n + 0.5 ms, carried by the RPDO of tick n + 1 at + 0.1 ms.
+    expected_ms = (PERIOD_S - FRAME_AFTER_S + RPDO_AFTER_S) * 1e3
+    for figure in r['wire_ms'] + r['wire_all6_ms']:
+        assert figure == pytest.approx(expected_ms, abs=1e-6)
+    assert r['frame_to_publish_ms'][1] == pytest.approx(sense_s * 1e3, abs=1e-6)
+    assert r['value_checked'] > 900 and r['value_mismatch'] == 0
