@@ -174,6 +174,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             produced[(n, leg)] = t
     lo, hi = window
     wire, wire_all6, loop, slack, early_wire, waited = [], [], [], [], [], []
+    early_rpdo = []
     early_same = early_counted = 0
     same = late = reused = input_late = lost = counted = 0
     value_checked = value_mismatch = 0
@@ -221,6 +222,12 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if n in force_time:
                 loop.append(cmd_t - force_time[n])
                 slack.append(ticks[n + 1] - cmd_t)
+        # Early RPDO (what-if): the six RPDOs written as soon as the sixth command computed
+        # from this sample is in (before their send cost); the tick would still resend them.
+        took = [produced.get((n, leg)) for leg in range(1, 7)]
+        if all(t is not None for t in took):
+            early_rpdo.extend(max(took) - sample[(n, leg)] for leg in range(1, 7)
+                              if (n, leg) in sample)
         if ok:
             same += 1
         if worst > -math.inf:
@@ -233,7 +240,6 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         for leg in range(1, 7):
             i = bisect.bisect_left(frame_t[leg], ticks[n - 1])
             sent.append(frame_t[leg][i] if i < len(frame_t[leg]) else None)
-        took = [produced.get((n, leg)) for leg in range(1, 7)]
         if all(t is not None for t in sent + took) and n in force_time:
             early_counted += 1
             ready = max(sent) + EARLY_PUBLISH_S + max(took) - force_time[n]
@@ -263,6 +269,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'period_s': period_s,
         'early_same_cycle': early_same / early_counted if early_counted else math.nan,
         'early_wire_ms': [1e3 * percentile(early_wire, q) for q in (50, 99, 100)],
+        'early_rpdo_ms': [1e3 * percentile(early_rpdo, q) for q in (50, 99, 100)],
     }
 
 
@@ -625,7 +632,8 @@ def main(argv=None) -> int:
                     f'{100 * r["early_same_cycle"]:.2f} %, {fmt(r["early_wire_ms"][:2])} | '
                     f'graph {100 * total:.0f}: {per} |')
         print(f'{name}: done (frame sent -> /legs/force published p50 / p99 / max '
-              f'{fmt(r["frame_to_publish_ms"])} ms, tick p50 / p99 {fmt(r["tick_ms"])} ms, '
+              f'{fmt(r["frame_to_publish_ms"])} ms, early RPDO what-if (frame sent -> sixth '
+              f'command in) {fmt(r["early_rpdo_ms"])} ms, tick p50 / p99 {fmt(r["tick_ms"])} ms, '
               f'tick interval p99 / max '
               f'{r["period_p99_ms"]:.2f} / {r["period_max_ms"]:.2f} ms, SYNCs lost '
               f'{r["syncs_lost"]}, RPDO values checked {r["value_checked"]}, mismatched '

@@ -150,4 +150,5 @@ def test_the_sense_phase_layout_is_one_period_from_frame_to_actuation():
     for figure in r['wire_ms'] + r['wire_all6_ms']:
         assert figure == pytest.approx(expected_ms, abs=1e-6)
     assert r['frame_to_publish_ms'][1] == pytest.approx(sense_s * 1e3, abs=1e-6)
+    assert r['early_rpdo_ms'][1] == pytest.approx((sense_s + COMMAND_AFTER_S) * 1e3, abs=1e-6)
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
