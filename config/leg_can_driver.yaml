@@ -24,3 +24,7 @@ leg_can_driver:
     # > 0: SCHED_FIFO priority of the cycle thread; on the robot 80 with CAP_SYS_NICE or an
     # rtprio limit (docs/leg_can_driver.md), else a warning and normal scheduling.
     cycle_thread_priority: 0
+    # A managed node: true (the default) configures (retried until the buses open) and
+    # activates by itself; false leaves it unconfigured for an orchestrator
+    # (`ros2 lifecycle set /leg_can_driver configure`, then `activate`).
+    autostart: true
