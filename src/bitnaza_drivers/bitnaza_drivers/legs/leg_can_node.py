@@ -53,6 +53,7 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      STOP_RULE_PARAMS, STOP_RULE_SOURCES,
                                                      TARE, TARE_PARAMS, TARE_SOURCES,
                                                      tare_diagnostics)
+from bitnaza_drivers.legs.slcan_bus import SlcanBus
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
                                              transition_result)
@@ -309,7 +310,9 @@ class LegCanDriverNode(LifecycleNode):
         v = self.params.values
         kwargs = dict(interface=v['interface'], channel=channel, bitrate=v['bitrate'])
         if v['interface'] == 'slcan':
-            kwargs['sleep_after_open'] = 0.0
+            # python-can's slcan reads a byte per call and falls behind (docs/latency.md).
+            bitrate = v['bitrate']
+            return lambda: SlcanBus(channel, bitrate=bitrate)
         if v['interface'] == 'virtual':
             kwargs = dict(interface='virtual', channel=channel, receive_own_messages=False)
         return lambda: can.Bus(**kwargs)
