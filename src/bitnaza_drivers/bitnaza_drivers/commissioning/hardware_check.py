@@ -35,6 +35,7 @@ from bitnaza_drivers.imu import xbus_framing as xbus
 from bitnaza_drivers.imu.xbus_handshake import decode_device_id, decode_firmware_revision
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
+from bitnaza_drivers.legs.slcan_bus import SlcanBus
 from bitnaza_msgs_py import robot
 from bitnaza_msgs_py.contract import LEG_NUMBERS
 
@@ -363,8 +364,7 @@ def open_bus(settings: BusSettings) -> can.BusABC:
         return can.Bus(interface='virtual', channel=settings.channel,
                        receive_own_messages=False)
     if settings.interface == 'slcan':
-        return can.Bus(interface='slcan', channel=settings.channel, bitrate=settings.bitrate,
-                       sleep_after_open=0.0)
+        return SlcanBus(settings.channel, bitrate=settings.bitrate)
     return can.Bus(interface=settings.interface, channel=settings.channel,
                    bitrate=settings.bitrate)
 
