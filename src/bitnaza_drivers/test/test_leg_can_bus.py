@@ -13,6 +13,7 @@ from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
 from bitnaza_drivers.legs.leg_can_bus import (BusLink, DriveInfo, frame_bits, GuardState,
                                               LegCanError, LegCanMaster, LinkState)
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
+from bitnaza_drivers.legs.slcan_bus import SlcanBus
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py.contract import LEG_NUMBERS as LEGS
@@ -29,7 +30,7 @@ class Rig:
         for legs in groups:
             if slcan:
                 ebus = SlcanPtyBus()
-                mbus = can.Bus(interface='slcan', channel=ebus.slave_name, sleep_after_open=0)
+                mbus = SlcanBus(ebus.slave_name, bitrate=1_000_000)
             else:
                 channel = unique_channel()
                 ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)

@@ -18,6 +18,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from bitnaza_drivers.legs import cia402
 from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+from bitnaza_drivers.legs.slcan_bus import SlcanBus
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py import contract, robot
@@ -38,8 +39,7 @@ class Harness:
     def __init__(self, context, slcan=False, overrides=(), emulator_kwargs=None, refuse=None):
         if slcan:
             self.ebus = SlcanPtyBus()
-            self.mbus = can.Bus(interface='slcan', channel=self.ebus.slave_name,
-                                sleep_after_open=0)
+            self.mbus = SlcanBus(self.ebus.slave_name, bitrate=1_000_000)
         else:
             channel = unique_channel()
             self.ebus_channel = channel
@@ -107,7 +107,7 @@ class Harness:
 
     def enable(self):
         # Generous: over slcan on a pty every drive's guards are written and read back by
-        # SDO (one byte per read call in python-can's slcan) before NMT start and forces.
+        # SDO before NMT start and forces.
         assert wait_for(self.executor, lambda: self.forces is not None and all(
             math.isfinite(f) for f in parse_leg_forces(self.forces))
             and self.configured(), 30.0), 'forces or drive configuration incomplete after 30 s'
