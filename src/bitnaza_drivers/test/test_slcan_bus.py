@@ -5,6 +5,7 @@ The test holds the adapter's end of the pty (raw bytes, so that it can send what
 link delivers: bad hex, cut lines, garbage); :class:`SlcanBus` opens the other end as it
 opens a USB adapter's ``/dev/ttyACM0``.
 """
+import math
 import os
 import random
 import re
@@ -17,8 +18,11 @@ import can
 import pytest
 from can_fixtures import no_leaked_buses  # noqa: F401 - fixture
 
-from bitnaza_drivers.legs.leg_can_bus import BusLink, MasterConfig
+from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
+from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig
+from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.legs.slcan_bus import MAX_LINE, SlcanBus
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py.contract import LEG_NUMBERS
 
@@ -338,3 +342,60 @@ def test_max_line_is_above_the_longest_frame():
     longest = SlcanBus.encode(can.Message(arbitration_id=0x1FFFFFFF, data=bytes(8),
                                           is_extended_id=True))
     assert len(longest) - 1 == 26 < MAX_LINE
+
+
+def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
+    # The master over the slcan bus against the emulator, at 250 Hz, moving: corrupt lines,
+    # cut lines and garbage between the emulator's frames are dropped and counted, the bus
+    # stays up, every force stays valid and nothing stops the legs.
+    ebus = SlcanPtyBus()
+    emu = LegCanEmulator(ebus, consumer='off')
+    for leg in LEG_NUMBERS:
+        emu.set_force(leg, 500.0 + leg)
+    emu.start()
+    link = BusLink(None, LEG_NUMBERS, 'slcan0',
+                   factory=lambda: SlcanBus(ebus.slave_name, bitrate=1_000_000))
+    master = LegCanMaster([link], ForceSensorBank(default_dbc_path()), LegSafetySupervisor(
+        SafetyConfig(command_timeout_s=1.0, force_timeout_s=1.0, quick_stop_delay_s=0.0)),
+        owns_buses=True)
+    faults = [b't1918000102', b'\x00\xff#!GH%\r', b't19G6000000000000\r', b'\x80\x81\x82',
+              b't1929' + b'00' * 9 + b'\r']
+    try:
+        master.start(time.monotonic())
+
+        def run(seconds, velocity=None, until=None, inject=False):
+            end, n, result = time.monotonic() + seconds, 0, None
+            while time.monotonic() < end:
+                now = time.monotonic()
+                if velocity is not None:
+                    for leg in LEG_NUMBERS:
+                        master.command(leg, velocity, now)
+                if inject and n % 5 == 0:
+                    ebus.write_raw(faults[(n // 5) % len(faults)])
+                    injected.append(n)
+                result = master.cycle(now)
+                n += 1
+                if until is not None and until(result):
+                    return result
+                assert not inject or not result.decision.quick_stop, result.decision.reasons
+                time.sleep(0.004)
+            return result if until is None else None
+
+        injected = []
+        assert run(10.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n) and all(
+            d.configured for d in master.drives.values())) is not None
+        ok, message = master.enable(True, time.monotonic())
+        assert ok, message
+        assert run(5.0, 0.02, until=lambda r: r.targets_counts == (20000,) * 6) is not None
+        start = [emu.rod_extension_m(leg) for leg in LEG_NUMBERS]
+        result = run(3.0, 0.02, inject=True)
+        assert len(injected) > 50
+        assert result.forces_n == pytest.approx([500.0 + leg for leg in LEG_NUMBERS], abs=0.5)
+        assert result.targets_counts == (20000,) * 6 and not result.decision.quick_stop
+        assert all(emu.rod_extension_m(leg) > s + 0.01 for leg, s in zip(LEG_NUMBERS, start))
+        assert link.up and link.stats.reopens == 0
+        assert link.bus.stats.lines_dropped == len(injected), link.bus.stats
+    finally:
+        master.close()
+        emu.stop()
+        ebus.shutdown()

@@ -50,6 +50,14 @@ class SlcanPtyBus(can.BusABC):
         line = f't{msg.arbitration_id:03X}{len(msg.data)}{bytes(msg.data).hex().upper()}\r'
         self._write(line.encode())
 
+    def write_raw(self, data: bytes) -> None:
+        """
+        Write raw bytes to the driver's end (fault injection: corrupt or cut lines, garbage).
+
+        :raises can.CanOperationError: the pty is full (nothing written) or closed
+        """
+        self._write(bytes(data))
+
     def _write(self, data: bytes) -> None:
         with self._lock:
             self._flush_locked()
