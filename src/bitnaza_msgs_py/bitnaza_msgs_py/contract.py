@@ -123,8 +123,8 @@ DIAGNOSTICS = Topic(
 TOPICS: Tuple[Topic, ...] = (
     IMU_DATA, IMU_RPY, LEGS_FORCE, LEGS_CYLINDER_STATE, LEGS_FORCE_DESIRED,
     LEGS_FOOT_TRAJECTORY, CYLINDER_COMMAND, FUNNEL_STATE, POSTURE_REFERENCE, DIAGNOSTICS)
-SERVICES: Tuple[Topic, ...] = (LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER, LEGS_TARE,
-                                DRIVER_LIFECYCLE)
+SERVICES: Tuple[Topic, ...] = (
+    LEGS_ENABLE, LEGS_STOP, LEGS_RECOVER, LEGS_TARE, DRIVER_LIFECYCLE)
 
 # Node-relative names of the per-leg topics: a controller started with -r __ns:=/leg_3
 # publishes /leg_3/cylinder_command.

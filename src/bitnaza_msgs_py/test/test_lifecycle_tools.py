@@ -103,3 +103,28 @@ def test_an_orchestrator_drives_every_transition_and_a_failing_configure(ros_con
         executor.shutdown()
         node.destroy_node()
         probe.destroy_node()
+
+
+def test_an_invalid_transition_is_refused_not_a_crash(ros_context):
+    from bitnaza_msgs_py.lifecycle_tools import refuse_invalid_transitions
+    node = _Driver(False, context=ros_context)
+    refuse_invalid_transitions(node)
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    try:
+        change = probe.create_client(ChangeState, '/toy_driver/change_state')
+        assert change.wait_for_service(timeout_sec=10.0)
+        reply = _call(executor, change, ChangeState.Request(
+            transition=Transition(id=Transition.TRANSITION_ACTIVATE)))   # unconfigured
+        assert not reply.success
+        assert node.log == [] and node.state is ManagedState.UNCONFIGURED
+        node.device_present = True
+        reply = _call(executor, change, ChangeState.Request(
+            transition=Transition(id=Transition.TRANSITION_CONFIGURE)))
+        assert reply.success, 'the node must still serve transitions after a refusal'
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
