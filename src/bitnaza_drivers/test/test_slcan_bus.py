@@ -20,11 +20,15 @@ from can_fixtures import no_leaked_buses  # noqa: F401 - fixture
 
 from bitnaza_drivers.legs.force_sensor import default_dbc_path, ForceSensorBank
 from bitnaza_drivers.legs.leg_can_bus import BusLink, LegCanMaster, MasterConfig
+from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
 from bitnaza_drivers.legs.leg_safety import LegSafetySupervisor, SafetyConfig
 from bitnaza_drivers.legs.slcan_bus import MAX_LINE, SlcanBus
 from bitnaza_drivers.mock.can_emulator import LegCanEmulator
 from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
 from bitnaza_msgs_py.contract import LEG_NUMBERS
+from bitnaza_msgs_py.messages import Level, LEVELS
+from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.testing import wait_for
 
 SETUP = b'\r\r\rC\rS8\rO\r'
 LINE = re.compile(rb'(t[0-9A-F]{3}[0-8](?:[0-9A-F]{2})*|T[0-9A-F]{8}[0-8](?:[0-9A-F]{2})*|z|)')
@@ -365,6 +369,7 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
 
         def run(seconds, velocity=None, until=None, inject=False):
             end, n, result = time.monotonic() + seconds, 0, None
+            last.clear()
             while time.monotonic() < end:
                 now = time.monotonic()
                 if velocity is not None:
@@ -374,6 +379,7 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
                     ebus.write_raw(faults[(n // 5) % len(faults)])
                     injected.append(n)
                 result = master.cycle(now)
+                last[:] = [result]
                 n += 1
                 if until is not None and until(result):
                     return result
@@ -381,12 +387,18 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
                 time.sleep(0.004)
             return result if until is None else None
 
-        injected = []
+        injected, last = [], []
+
+        def state():
+            return (last[-1].decision.reasons if last else None, link.stats, link.bus.stats,
+                    [(leg, emu.drive_state(leg), d.machine.state, d.machine.error)
+                     for leg, d in master.drives.items()])
         assert run(10.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n) and all(
             d.configured for d in master.drives.values())) is not None
         ok, message = master.enable(True, time.monotonic())
         assert ok, message
-        assert run(5.0, 0.02, until=lambda r: r.targets_counts == (20000,) * 6) is not None
+        assert run(5.0, 0.02, until=lambda r: r.targets_counts == (20000,) * 6) is not None, \
+            state()
         start = [emu.rod_extension_m(leg) for leg in LEG_NUMBERS]
         result = run(3.0, 0.02, inject=True)
         assert len(injected) > 50
@@ -398,4 +410,38 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
     finally:
         master.close()
         emu.stop()
+        ebus.shutdown()
+
+
+def test_driver_node_reports_the_drops_on_diagnostics(ros_context, no_leaked_buses):  # noqa
+    ebus = SlcanPtyBus()
+    emu = LegCanEmulator(ebus, consumer='off')
+    emu.start()
+    bus = SlcanBus(ebus.slave_name, bitrate=1_000_000)
+    node = LegCanDriverNode(bus, context=ros_context)
+    executor = make_executor('single', context=ros_context)
+    executor.add_node(node)
+
+    def bus_status():
+        status = next((s for s in node.diagnostics()
+                       if s.name.startswith('leg_can_driver: bus')), None)
+        return status, {} if status is None else {kv.key: kv.value for kv in status.values}
+
+    try:
+        # autostart (the default) configures and activates on the first spins.
+        assert wait_for(executor, lambda: int(bus_status()[1].get('frames_received', 0)) > 100,
+                        10.0)
+        for fault in (b't19G\r', b'\x00\xff\r', b't1918000102'):
+            ebus.write_raw(fault)
+        assert wait_for(executor, lambda: bus_status()[1]['slcan_lines_dropped'] == '3',
+                        5.0), bus_status()[1]
+        status, values = bus_status()
+        assert status.level == LEVELS[Level.OK] and values['state'] == 'up'
+        assert values['reopens'] == '0' and values['slcan_bytes_dropped'] == str(4 + 2 + 11)
+        assert values['slcan_last_dropped'] == repr(b't1918000102')
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        emu.stop()
+        bus.shutdown()
         ebus.shutdown()

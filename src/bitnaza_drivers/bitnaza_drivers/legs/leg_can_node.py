@@ -53,7 +53,7 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      STOP_RULE_PARAMS, STOP_RULE_SOURCES,
                                                      TARE, TARE_PARAMS, TARE_SOURCES,
                                                      tare_diagnostics)
-from bitnaza_drivers.legs.slcan_bus import SlcanBus
+from bitnaza_drivers.legs.slcan_bus import diagnostic_counts, SlcanBus
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
                                              transition_result)
@@ -590,7 +590,8 @@ class LegCanDriverNode(LifecycleNode):
                  'remote_frames': st.remote_frames, 'bus_off': st.bus_off,
                  'reopens': st.reopens, 'reopen_failures': st.reopen_failures,
                  'bus_load_estimate': f'{loads[link.name]:.3f}',
-                 'last_error': st.last_error}, hardware_id=link.name))
+                 'last_error': st.last_error, **diagnostic_counts(link.bus)},
+                hardware_id=link.name))
         return out
 
     def _publish_diag(self) -> None:

@@ -28,7 +28,7 @@ import select
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Deque, Optional, Tuple
+from typing import Any, Deque, Dict, Optional, Tuple
 
 import can
 
@@ -313,3 +313,13 @@ class SlcanBus(can.BusABC):
             self._port.close()
         except (serial.SerialException, OSError):
             pass
+
+
+def diagnostic_counts(bus: Optional[can.BusABC]) -> Dict[str, object]:
+    """Return an slcan bus's drop and error counters for ``/diagnostics`` ({} for others)."""
+    if not isinstance(bus, SlcanBus):
+        return {}
+    st = bus.stats
+    return {'slcan_lines_dropped': st.lines_dropped, 'slcan_bytes_dropped': st.bytes_dropped,
+            'slcan_error_replies': st.error_replies, 'slcan_partial_writes': st.partial_writes,
+            'slcan_last_dropped': st.last_dropped}
