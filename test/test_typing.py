@@ -29,6 +29,7 @@ CORE_MODULES = [
     'bitnaza_drivers/bitnaza_drivers/mock/sensor_models.py',
     'bitnaza_drivers/bitnaza_drivers/mock/mock_robot.py',
     'bitnaza_drivers/bitnaza_drivers/mock/slcan_pty.py',
+    'bitnaza_drivers/bitnaza_drivers/legs/slcan_bus.py',
     'bitnaza_drivers/bitnaza_drivers/legs/force_sensor.py',
     'bitnaza_drivers/bitnaza_drivers/legs/force_tare.py',
     'bitnaza_drivers/bitnaza_drivers/legs/leg_can_bus.py',

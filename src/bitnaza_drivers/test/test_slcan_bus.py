@@ -383,16 +383,19 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
                 n += 1
                 if until is not None and until(result):
                     return result
-                assert not inject or not result.decision.quick_stop, result.decision.reasons
+                assert not inject or not result.decision.quick_stop, \
+                    f'cycle {n}: {result.force_reasons}\n{state()}'
                 time.sleep(0.004)
             return result if until is None else None
 
         injected, last = [], []
 
         def state():
-            return (last[-1].decision.reasons if last else None, link.stats, link.bus.stats,
-                    [(leg, emu.drive_state(leg), d.machine.state, d.machine.error)
-                     for leg, d in master.drives.items()])
+            return '\n'.join(map(str, (
+                last[-1].decision.reasons if last else None, link.stats, link.bus.stats,
+                f'emulator pty: dropped {ebus.lines_dropped}, pending {ebus.pending_bytes}',
+                [(leg, emu.drive_state(leg).value, d.machine.state.value, d.machine.error)
+                 for leg, d in master.drives.items()])))
         assert run(10.0, until=lambda r: all(math.isfinite(f) for f in r.forces_n) and all(
             d.configured for d in master.drives.values())) is not None
         ok, message = master.enable(True, time.monotonic())

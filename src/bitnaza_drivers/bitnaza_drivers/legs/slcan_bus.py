@@ -192,8 +192,8 @@ class SlcanBus(can.BusABC):
                 self._drop(line[:-1])
             return False
         start = 0
-        for match in _START.finditer(line):
-            start = match.start()
+        for letter in _START.finditer(line):
+            start = letter.start()
         if start > 0:
             self._drop(line[:start])
             line = line[start:]
