@@ -225,11 +225,9 @@ class LegCanDriverNode(LifecycleNode):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = self.create_timer(self._period_s, self._tick, clock=steady)
         self._timer.cancel()
-        # The sense phase (LegCanMaster.sense, publishes /legs/force): woken by the CAN reader
-        # thread (Timer.reset is thread-safe; the EventsExecutor has no guard conditions) once
-        # this SYNC's force frames are in, or at the deadline after the tick when one is not.
-        self._sense_now = self.create_timer(1e-5, self._sense, clock=steady)
-        self._sense_now.cancel()
+        # The sense phase (LegCanMaster.sense, publishes /legs/force): a task handed to the
+        # executor by the CAN reader thread once this SYNC's force frames are in (the
+        # EventsExecutor has no guard conditions), or this deadline timer when one is not.
         self._sense_late = self.create_timer(self.config.sense_deadline_fraction
                                              * self._period_s, self._sense, clock=steady)
         self._sense_late.cancel()
@@ -370,7 +368,7 @@ class LegCanDriverNode(LifecycleNode):
         # Whatever an earlier session left: the legs start disabled, every request stale.
         self.supervisor.set_enabled(False, time.monotonic())
         self.master = master
-        master.on_sensed = self._sense_now.reset
+        master.on_sensed = self._wake_sense
         self.last_result = None
         self._last_tick_s = None
         self._start_s = time.monotonic()
@@ -428,7 +426,7 @@ class LegCanDriverNode(LifecycleNode):
 
     def _stop_timers(self) -> None:
         """Stop the cycle and its sense phase (configure starts the cycle again)."""
-        for timer in (self._timer, self._sense_now, self._sense_late):
+        for timer in (self._timer, self._sense_late):
             timer.cancel()
 
     # -- callbacks ------------------------------------------------------------------------
@@ -488,8 +486,13 @@ class LegCanDriverNode(LifecycleNode):
         self.stats['cycle_time_sum_s'] += elapsed
         self.stats['cycle_time_max_s'] = max(self.stats['cycle_time_max_s'], elapsed)
 
+    def _wake_sense(self) -> None:
+        # CAN reader thread: create_task is thread-safe and wakes the executor.
+        executor = self.executor
+        if executor is not None:
+            executor.create_task(self._sense)
+
     def _sense(self) -> None:
-        self._sense_now.cancel()
         self._sense_late.cancel()
         master = self.master
         sensed = master.sense(time.monotonic()) if master is not None else None
