@@ -1,0 +1,73 @@
+"""
+leg_can_driver's sense phase through its public face: /legs/force carries this SYNC's frames.
+
+The emulated sensors report a force that encodes how many SYNCs they have seen, compared
+with the SYNCs the master has sent (``node.master.cycles``) when the force arrives. A driver
+that publishes from its tick carries the previous SYNC's frames (the answers the tick took
+before sending its own SYNC); the sense phase publishes the answers to the SYNC just sent,
+woken by the CAN reader thread, on both executors the nodes use.
+"""
+import can
+import pytest
+import rclpy
+from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from bitnaza_drivers.legs.leg_can_node import LegCanDriverNode
+from bitnaza_drivers.mock.can_emulator import LegCanEmulator
+from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.lifecycle_tools import ManagedState
+from bitnaza_msgs_py.messages import parse_leg_forces
+from bitnaza_msgs_py.node_tools import make_executor
+from bitnaza_msgs_py.qos import qos_for
+from bitnaza_msgs_py.testing import wait_for
+
+pytestmark = pytest.mark.ros
+
+BASE_N = 100.0
+
+
+@pytest.mark.parametrize('executor_kind', ['auto', 'single'])
+def test_force_published_answers_the_sync_just_sent(
+        executor_kind, ros_context, no_leaked_buses):  # noqa: F811 - fixture
+    channel = unique_channel()
+    ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+    mbus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+    emu = LegCanEmulator(ebus)
+    # The emulator counts the SYNC before its sensors answer it: frame value = that count.
+    emu.force_source = lambda leg, _t: BASE_N + float(emu.sync_count % 1000)
+    emu.start()
+    node = LegCanDriverNode(mbus, context=ros_context, parameter_overrides=[
+        Parameter('force_timeout_s', value=0.4)])
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor = make_executor(executor_kind, context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    lag = []
+
+    def on_force(msg):
+        # The same executor runs the driver: no tick (no SYNC) between publish and here,
+        # unless this callback waited a whole period.
+        forces = parse_leg_forces(msg)
+        if all(f == f for f in forces) and node.master is not None:
+            lag.append((node.master.cycles - round(forces[0] - BASE_N)) % 1000)
+
+    probe.create_subscription(JointState, contract.LEGS_FORCE.name, on_force,
+                              qos_for(contract.LEGS_FORCE))
+    try:
+        assert wait_for(executor, lambda: node.managed_state is ManagedState.ACTIVE, 10.0)
+        assert wait_for(executor, lambda: len(lag) >= 300, 20.0), f'{len(lag)} forces'
+        samples = [d for d in lag[50:] if d in (0, 1)]
+        same = samples.count(0) / max(1, len(samples))
+        # Tick-published forces would give 0 %; the sense phase all but the cycles whose
+        # frames missed the deadline on this loaded machine.
+        assert same >= 0.5, f'{same:.0%} of /legs/force answer the SYNC just sent ({lag[-20:]})'
+        assert len(samples) >= 0.8 * len(lag[50:]), lag[-40:]
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
+        emu.stop()
+        mbus.shutdown()
+        ebus.shutdown()
