@@ -359,9 +359,12 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
     emu.start()
     link = BusLink(None, LEG_NUMBERS, 'slcan0',
                    factory=lambda: SlcanBus(ebus.slave_name, bitrate=1_000_000))
-    master = LegCanMaster([link], ForceSensorBank(default_dbc_path()), LegSafetySupervisor(
-        SafetyConfig(command_timeout_s=1.0, force_timeout_s=1.0, quick_stop_delay_s=0.0)),
-        owns_buses=True)
+    # Generous timeouts: the emulator's thread shares two busy cores with other suites, and
+    # what is tested is the link, not the stale-data rules.
+    master = LegCanMaster([link], ForceSensorBank(default_dbc_path(), timeout_s=1.0),
+                          LegSafetySupervisor(SafetyConfig(
+                              command_timeout_s=1.0, force_timeout_s=1.0,
+                              quick_stop_delay_s=0.0)), owns_buses=True)
     faults = [b't1918000102', b'\x00\xff#!GH%\r', b't19G6000000000000\r', b'\x80\x81\x82',
               b't1929' + b'00' * 9 + b'\r']
     try:
@@ -392,7 +395,8 @@ def test_corrupt_input_never_stops_the_legs(no_leaked_buses):  # noqa: F811
 
         def state():
             return '\n'.join(map(str, (
-                last[-1].decision.reasons if last else None, link.stats, link.bus.stats,
+                last[-1].decision.reasons if last else None, link.stats,
+                getattr(link.bus, 'stats', None),
                 f'emulator pty: dropped {ebus.lines_dropped}, pending {ebus.pending_bytes}',
                 [(leg, emu.drive_state(leg).value, d.machine.state.value, d.machine.error)
                  for leg, d in master.drives.items()])))
