@@ -493,9 +493,11 @@ class LegCanDriverNode(LifecycleNode):
             executor.create_task(self._sense)
 
     def _sense(self) -> None:
-        self._sense_late.cancel()
         master = self.master
-        sensed = master.sense(time.monotonic()) if master is not None else None
+        if master is None:          # released or destroyed: a task queued before is moot
+            return
+        self._sense_late.cancel()
+        sensed = master.sense(time.monotonic())
         if sensed is None:          # this SYNC's phase already ran
             return
         # The offsets apply to what is published only: the stop rules judged the raw value.
