@@ -16,7 +16,7 @@ from typing import Callable, Optional
 
 from lifecycle_msgs.srv import ChangeState
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 
 class ManagedState(str, enum.Enum):
@@ -98,3 +98,34 @@ def refuse_invalid_transitions(node: LifecycleNode) -> None:
                 response.success = False
                 return response
         service.callback = guarded
+
+
+class DeviceDriverNode(LifecycleNode):
+    """
+    A driver whose ``cleanup``, ``shutdown`` and ``error`` transitions all release its devices.
+
+    Subclasses implement ``_release(next_state)`` (stop what the devices do, close them, record
+    ``next_state``) and set ``RELEASED`` to what the release means for the log (``'port
+    closed'``); ``configure``, ``activate`` and ``deactivate`` stay theirs.
+    """
+
+    RELEASED = 'devices released'
+
+    def _release(self, next_state: ManagedState) -> None:
+        raise NotImplementedError
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release the devices; the node is unconfigured again."""
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release the devices (from any state); the node is finalized."""
+        self._release(ManagedState.FINALIZED)
+        return transition_result(True)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release the devices after a transition raised; the node goes back to unconfigured."""
+        self.get_logger().error(f'a transition from {state.label} raised: {self.RELEASED}')
+        self._release(ManagedState.UNCONFIGURED)
+        return transition_result(True)

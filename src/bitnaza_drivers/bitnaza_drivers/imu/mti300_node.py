@@ -26,7 +26,7 @@ from typing import Callable, Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 import serial
 from sensor_msgs.msg import Imu
 
@@ -42,8 +42,8 @@ from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, 
 from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
-from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
-                                             transition_result)
+from bitnaza_msgs_py.lifecycle_tools import (AutoStart, DeviceDriverNode, ManagedState,
+                                             refuse_invalid_transitions, transition_result)
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
                                       ContractError, diagnostic_level, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -120,7 +120,7 @@ def open_serial_port(path: str, baudrate: int) -> serial.Serial:
     return serial.Serial(path, baudrate, timeout=0, write_timeout=0.5)
 
 
-class Mti300DriverNode(LifecycleNode):
+class Mti300DriverNode(DeviceDriverNode):
     """
     The MTi-300 driver, a managed (lifecycle) node.
 
@@ -131,6 +131,8 @@ class Mti300DriverNode(LifecycleNode):
     :param kwargs: forwarded to ``LifecycleNode`` (context, parameter_overrides,
         namespace...)
     """
+
+    RELEASED = 'port closed'
 
     def __init__(self, port=None, port_factory: Optional[PortFactory] = None, **kwargs):
         super().__init__('mti300_driver', **kwargs)
@@ -297,22 +299,6 @@ class Mti300DriverNode(LifecycleNode):
         """Stop publishing; the port stays open, drained and checked."""
         self._managed = ManagedState.INACTIVE
         self.get_logger().info('inactive: not publishing')
-        return transition_result(True)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Close the port."""
-        self._release(ManagedState.UNCONFIGURED)
-        return transition_result(True)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Close the port (from any state)."""
-        self._release(ManagedState.FINALIZED)
-        return transition_result(True)
-
-    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Close the port after a transition raised; the node goes back to unconfigured."""
-        self.get_logger().error(f'a transition from {state.label} raised: port closed')
-        self._release(ManagedState.UNCONFIGURED)
         return transition_result(True)
 
     def _release(self, managed: ManagedState) -> None:

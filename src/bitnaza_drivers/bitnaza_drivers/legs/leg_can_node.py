@@ -36,7 +36,7 @@ from typing import cast, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import can
 from rclpy.clock import Clock, ClockType
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from bitnaza_drivers.legs import cia402
@@ -55,8 +55,8 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      tare_diagnostics)
 from bitnaza_drivers.legs.slcan_bus import diagnostic_counts, SlcanBus
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.lifecycle_tools import (AutoStart, ManagedState, refuse_invalid_transitions,
-                                             transition_result)
+from bitnaza_msgs_py.lifecycle_tools import (AutoStart, DeviceDriverNode, ManagedState,
+                                             refuse_invalid_transitions, transition_result)
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, diagnostic_level, Level)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -168,8 +168,10 @@ def master_config(values: Mapping[str, object]) -> MasterConfig:
         [str(t) for t in values.get('drive_sdo_writes', ())]))
 
 
-class LegCanDriverNode(LifecycleNode):
+class LegCanDriverNode(DeviceDriverNode):
     """CANopen master of the six legs (CiA 402 cylinders + force sensors), a managed node."""
+
+    RELEASED = 'drives stopped, buses released'
 
     def __init__(self, buses: Optional[BusSpec] = None, **kwargs) -> None:
         """
@@ -396,23 +398,6 @@ class LegCanDriverNode(LifecycleNode):
         self.supervisor.quick_stop(time.monotonic())
         self.get_logger().warning('inactive: every drive quick-stopped with target 0; '
                                   'commands ignored (activate, then /legs/enable)')
-        return transition_result(True)
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Quick stop and disable voltage, then release the buses."""
-        self._release(ManagedState.UNCONFIGURED)
-        return transition_result(True)
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Quick stop and disable voltage, then release the buses (from any state)."""
-        self._release(ManagedState.FINALIZED)
-        return transition_result(True)
-
-    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Stop the drives and release the buses after a transition raised (unconfigured)."""
-        self.get_logger().error(f'a transition from {state.label} raised: drives stopped, '
-                                f'buses released')
-        self._release(ManagedState.UNCONFIGURED)
         return transition_result(True)
 
     def _release(self, managed: ManagedState) -> None:
