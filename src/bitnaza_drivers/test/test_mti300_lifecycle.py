@@ -14,7 +14,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 
 from bitnaza_drivers.imu import xbus_framing as framing
-from bitnaza_drivers.imu.mti300_node import (AUTOSTART_RETRY_S, Mti300DriverNode,
+from bitnaza_drivers.imu.mti300_node import (Mti300DriverNode,
                                              open_serial_port)
 from bitnaza_drivers.imu.mti300_settings import Session
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
@@ -302,14 +302,14 @@ def test_autostart_waits_for_the_device_then_reaches_active_and_streams(orchestr
     try:
         # Retried every AUTOSTART_RETRY_S: active without any service call.
         assert rig.wait(lambda: rig.node.managed_state is ManagedState.ACTIVE,
-                        AUTOSTART_RETRY_S + 10.0)
+                        Mti300DriverNode.AUTOSTART_RETRY_S + 10.0)
         assert rig.state() == 'active'
         assert rig.wait(lambda: len(rig.imu) >= 5, 10.0)
         assert parse_imu(rig.imu[-1]).pitch_rad == pytest.approx(0.2, abs=1e-5)
         assert emu.rate_hz == 20
         # An operator's deactivate is not undone by autostart.
         assert rig.transition(_DEACTIVATE)
-        rig.spin_for(AUTOSTART_RETRY_S + 0.5)
+        rig.spin_for(Mti300DriverNode.AUTOSTART_RETRY_S + 0.5)
         assert rig.state() == 'inactive'
         assert rig.values(rig.fresh_status())['lifecycle'] == 'inactive'
     finally:

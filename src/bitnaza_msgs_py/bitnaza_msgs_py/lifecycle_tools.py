@@ -16,6 +16,7 @@ from typing import Callable, Optional
 
 from lifecycle_msgs.srv import ChangeState
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 
@@ -110,6 +111,43 @@ class DeviceDriverNode(LifecycleNode):
     """
 
     RELEASED = 'devices released'
+    AUTOSTART_RETRY_S = 1.0
+
+    def __init__(self, node_name: str, **kwargs):
+        """Create the node unconfigured, touching no device."""
+        super().__init__(node_name, **kwargs)
+        self._managed = ManagedState.UNCONFIGURED
+        self._autostart: Optional[AutoStart] = None
+        self._first_start = None
+
+    @property
+    def managed_state(self) -> ManagedState:
+        """Return the lifecycle state (unconfigured, inactive, active or finalized)."""
+        return self._managed
+
+    @property
+    def autostarting(self) -> bool:
+        """Return whether autostart is still walking the node to active."""
+        return self._autostart is not None and not self._autostart.done
+
+    def start_managing(self, autostart: bool) -> None:
+        """
+        Refuse invalid transitions; with ``autostart``, walk to active from the first spin.
+
+        The first attempt runs on the first spin, not in the constructor, so that building
+        the node never touches the hardware (parameter snapshots, the config-file tests).
+        """
+        refuse_invalid_transitions(self)
+        if autostart:
+            self._autostart = AutoStart(self, lambda: self._managed, self.AUTOSTART_RETRY_S)
+            self._first_start = self.create_timer(0.0, self._start_now,
+                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _start_now(self) -> None:
+        if self._first_start is not None:
+            self._first_start.cancel()
+        if self._autostart is not None:
+            self._autostart.step()
 
     def _release(self, next_state: ManagedState) -> None:
         raise NotImplementedError

@@ -42,8 +42,7 @@ from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, 
 from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
-from bitnaza_msgs_py.lifecycle_tools import (AutoStart, DeviceDriverNode, ManagedState,
-                                             refuse_invalid_transitions, transition_result)
+from bitnaza_msgs_py.lifecycle_tools import DeviceDriverNode, ManagedState, transition_result
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
                                       ContractError, diagnostic_level, time_from_seconds)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -57,7 +56,6 @@ _RPY_TOPIC = contract.IMU_RPY.name.lstrip('/')      # relative: imu/rpy
 _RESEND_S = 0.1             # a request unanswered this long is sent again
 _NOT_IMPLAUSIBLE = ('start', 'no_valid_field')      # rejections that are not a fault
 # Autostart retries ``configure`` (opening the port: it never blocks) this often.
-AUTOSTART_RETRY_S = 1.0
 # Lifecycle states in which the port is open (or being reopened) and drained.
 _CONFIGURED = (ManagedState.INACTIVE, ManagedState.ACTIVE)
 
@@ -140,7 +138,6 @@ class Mti300DriverNode(DeviceDriverNode):
         self._factory = port_factory or open_serial_port
         self._port = None
         self._settings = DriverSettings()
-        self._managed = ManagedState.UNCONFIGURED
         self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._session = Session.DISCONNECTED
         self._handshake: Optional[Handshake] = None
@@ -176,8 +173,6 @@ class Mti300DriverNode(DeviceDriverNode):
         # imu/rpy is for people and plots: skip the second publish while nobody listens
         # (checked once per diagnostics period, not per sample).
         self._rpy_wanted = True
-        self._autostart: Optional[AutoStart] = None      # set below when ``autostart``
-        self._first_start = None                          # its first attempt (one-shot timer)
 
         p = self.params = ParameterSet(self, on_change=self._apply)
         p.declare_table(TABLE)
@@ -200,12 +195,7 @@ class Mti300DriverNode(DeviceDriverNode):
         self._poll_timer.cancel()              # configure starts it, cleanup stops it
         self._diag_timer = self.create_timer(p.values['diagnostics_period_s'],
                                              self.publish_diagnostics)
-        refuse_invalid_transitions(self)
-        if p.values['autostart']:
-            self._autostart = AutoStart(self, lambda: self._managed, AUTOSTART_RETRY_S)
-            # The first attempt on the first spin, not in the constructor: building the
-            # node never touches the hardware.
-            self._first_start = self.create_timer(0.0, self._start_now)
+        self.start_managing(p.values['autostart'])
 
     # -- parameters ------------------------------------------------------------------------
     def _apply(self, values: Dict[str, object]) -> None:
@@ -251,18 +241,7 @@ class Mti300DriverNode(DeviceDriverNode):
         """Return a copy of the plausibility counters: each rule's rejections, accepted..."""
         return dict(self._plausibility.counters)
 
-    @property
-    def managed_state(self) -> ManagedState:
-        """Return the lifecycle state (unconfigured, inactive, active or finalized)."""
-        return self._managed
-
     # -- the lifecycle ---------------------------------------------------------------------
-    def _start_now(self) -> None:
-        if self._first_start is not None:
-            self._first_start.cancel()
-        if self._autostart is not None:
-            self._autostart.step()
-
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Open the port and start the handshake (its outcome goes to /diagnostics)."""
         reason = self._open(time.monotonic())
@@ -272,9 +251,9 @@ class Mti300DriverNode(DeviceDriverNode):
             self._close_port(log=False)
             self._session = Session.DISCONNECTED
             self.last_error = self._configure_error = reason
-            if self._autostart is not None and not self._autostart.done:
+            if self.autostarting:
                 self.get_logger().warning(
-                    f'configure failed: {reason}; retrying in {AUTOSTART_RETRY_S:.1f} s',
+                    f'configure failed: {reason}; retrying in {self.AUTOSTART_RETRY_S:.1f} s',
                     throttle_duration_sec=5.0)
             else:
                 self.get_logger().error(f'configure failed: {reason}')
@@ -645,7 +624,7 @@ class Mti300DriverNode(DeviceDriverNode):
 
     def _unconfigured_status(self) -> Tuple[bool, bool, str]:
         """Return (fault, degraded, message) while unconfigured (the port is closed)."""
-        if self._autostart is not None and not self._autostart.done:
+        if self.autostarting:
             if self._configure_error:
                 return False, True, f'waiting for the device: {self._configure_error}'
             return False, True, 'waiting for the device: starting'

@@ -18,7 +18,7 @@ on ``/legs/force`` or ``/legs/cylinder_state``. ``activate`` starts publishing a
 commands (the legs still need ``/legs/enable``); ``deactivate`` quick-stops every drive with
 target 0 (a later activate needs a new ``/legs/enable``); ``cleanup`` and ``shutdown`` send
 quick stop and disable voltage and release the buses. With ``autostart`` (the default) the
-node configures itself (retried every :data:`AUTOSTART_RETRY_S` until the buses open) and
+node configures itself (retried every ``AUTOSTART_RETRY_S`` until the buses open) and
 activates, so that ``ros2 run`` works unmanaged.
 
 The drives guard themselves (see :mod:`bitnaza_drivers.legs.leg_can_bus`): the heartbeat consumer
@@ -55,8 +55,7 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      tare_diagnostics)
 from bitnaza_drivers.legs.slcan_bus import diagnostic_counts, SlcanBus
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.lifecycle_tools import (AutoStart, DeviceDriverNode, ManagedState,
-                                             refuse_invalid_transitions, transition_result)
+from bitnaza_msgs_py.lifecycle_tools import DeviceDriverNode, ManagedState, transition_result
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, diagnostic_level, Level)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -66,7 +65,6 @@ from bitnaza_msgs_py.qos import qos_for
 BusSpec = Union[can.BusABC, Sequence[Tuple[can.BusABC, Sequence[int]]]]
 MASTER = 'master'
 # Autostart retries ``configure`` (opening the buses: it never waits for a device) this often.
-AUTOSTART_RETRY_S = 1.0
 
 # The node's parameters: the CAN master's settings (defaults from MasterConfig), the
 # stop rules and the tare shared with mock_hardware (operator_interface), and the node's
@@ -203,7 +201,6 @@ class LegCanDriverNode(DeviceDriverNode):
         self.priority_applied: Optional[bool] = None   # None: not asked for
         self.master: Optional[LegCanMaster] = None     # exists from configure to cleanup
         self._given_buses = buses
-        self._managed = ManagedState.UNCONFIGURED
         self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._last_tick_s: Optional[float] = None
         p.finish()
@@ -235,14 +232,7 @@ class LegCanDriverNode(DeviceDriverNode):
         self._sense_late.cancel()
         self._diag_timer = self.create_timer(v['diagnostics_period_s'], self._publish_diag,
                                              clock=steady)
-        refuse_invalid_transitions(self)
-        self._autostart: Optional[AutoStart] = None
-        self._first_start = None
-        if v['autostart']:
-            self._autostart = AutoStart(self, lambda: self._managed, AUTOSTART_RETRY_S)
-            # The first attempt on the first spin, not in the constructor: building the
-            # node never touches the buses (param_snapshot, the config-file tests).
-            self._first_start = self.create_timer(0.0, self._start_now, clock=steady)
+        self.start_managing(v['autostart'])
 
     # -- set-up ---------------------------------------------------------------------------
     @staticmethod
@@ -318,21 +308,11 @@ class LegCanDriverNode(DeviceDriverNode):
         return lambda: can.Bus(**kwargs)
 
     # -- the lifecycle --------------------------------------------------------------------
-    @property
-    def managed_state(self) -> ManagedState:
-        """Return the lifecycle state (unconfigured, inactive, active or finalized)."""
-        return self._managed
 
     @property
     def configure_error(self) -> str:
         """Return why the last ``configure`` failed ('' when it did not)."""
         return self._configure_error
-
-    def _start_now(self) -> None:
-        if self._first_start is not None:
-            self._first_start.cancel()
-        if self._autostart is not None:
-            self._autostart.step()
 
     def _open_master(self) -> Tuple[Optional[LegCanMaster], str]:
         """Open the buses and build the master; return (master, '') or (None, reason)."""
@@ -359,9 +339,9 @@ class LegCanDriverNode(DeviceDriverNode):
         master, reason = self._open_master()
         if master is None:
             self._configure_error = reason
-            if self._autostart is not None and not self._autostart.done:
+            if self.autostarting:
                 self.get_logger().warning(
-                    f'configure failed: {reason}; retrying in {AUTOSTART_RETRY_S:.1f} s',
+                    f'configure failed: {reason}; retrying in {self.AUTOSTART_RETRY_S:.1f} s',
                     throttle_duration_sec=5.0)
             else:
                 self.get_logger().error(f'configure failed: {reason}')
@@ -497,7 +477,7 @@ class LegCanDriverNode(DeviceDriverNode):
         if self._managed is ManagedState.FINALIZED:
             return diagnostic_level(False, degraded=True), 'finalized (shut down): buses released'
         if self._managed is ManagedState.UNCONFIGURED:
-            waiting = self._autostart is not None and not self._autostart.done
+            waiting = self.autostarting
             if self._configure_error:
                 head = 'waiting for the buses' if waiting else 'unconfigured: configure failed'
                 return diagnostic_level(False, degraded=True), f'{head}: {self._configure_error}'
