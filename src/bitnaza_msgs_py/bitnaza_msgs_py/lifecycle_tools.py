@@ -119,6 +119,23 @@ class DeviceDriverNode(LifecycleNode):
         self._managed = ManagedState.UNCONFIGURED
         self._autostart: Optional[AutoStart] = None
         self._first_start = None
+        self._configure_error = ''          # why the last configure failed ('' if it did not)
+
+    @property
+    def configure_error(self) -> str:
+        """Return why the last ``configure`` failed ('' when it did not)."""
+        return self._configure_error
+
+    def _configure_failed(self, reason: str) -> TransitionCallbackReturn:
+        """Record and log why ``configure`` failed; return FAILURE (it stays unconfigured)."""
+        self._configure_error = reason
+        if self.autostarting:
+            self.get_logger().warning(
+                f'configure failed: {reason}; retrying in {self.AUTOSTART_RETRY_S:.1f} s',
+                throttle_duration_sec=5.0)
+        else:
+            self.get_logger().error(f'configure failed: {reason}')
+        return transition_result(False)
 
     @property
     def managed_state(self) -> ManagedState:

@@ -138,7 +138,6 @@ class Mti300DriverNode(DeviceDriverNode):
         self._factory = port_factory or open_serial_port
         self._port = None
         self._settings = DriverSettings()
-        self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._session = Session.DISCONNECTED
         self._handshake: Optional[Handshake] = None
         self._parser = XbusParser()
@@ -250,14 +249,8 @@ class Mti300DriverNode(DeviceDriverNode):
         if reason is not None:
             self._close_port(log=False)
             self._session = Session.DISCONNECTED
-            self.last_error = self._configure_error = reason
-            if self.autostarting:
-                self.get_logger().warning(
-                    f'configure failed: {reason}; retrying in {self.AUTOSTART_RETRY_S:.1f} s',
-                    throttle_duration_sec=5.0)
-            else:
-                self.get_logger().error(f'configure failed: {reason}')
-            return transition_result(False)
+            self.last_error = reason
+            return self._configure_failed(reason)
         self._configure_error = ''
         self._backoff_s = 0.0
         self._managed = ManagedState.INACTIVE

@@ -201,7 +201,6 @@ class LegCanDriverNode(DeviceDriverNode):
         self.priority_applied: Optional[bool] = None   # None: not asked for
         self.master: Optional[LegCanMaster] = None     # exists from configure to cleanup
         self._given_buses = buses
-        self._configure_error = ''          # why the last configure failed ('' if it did not)
         self._last_tick_s: Optional[float] = None
         p.finish()
         v = p.values
@@ -309,11 +308,6 @@ class LegCanDriverNode(DeviceDriverNode):
 
     # -- the lifecycle --------------------------------------------------------------------
 
-    @property
-    def configure_error(self) -> str:
-        """Return why the last ``configure`` failed ('' when it did not)."""
-        return self._configure_error
-
     def _open_master(self) -> Tuple[Optional[LegCanMaster], str]:
         """Open the buses and build the master; return (master, '') or (None, reason)."""
         try:
@@ -338,14 +332,7 @@ class LegCanDriverNode(DeviceDriverNode):
         """Open the buses and start the master; fail with the reason when a bus will not open."""
         master, reason = self._open_master()
         if master is None:
-            self._configure_error = reason
-            if self.autostarting:
-                self.get_logger().warning(
-                    f'configure failed: {reason}; retrying in {self.AUTOSTART_RETRY_S:.1f} s',
-                    throttle_duration_sec=5.0)
-            else:
-                self.get_logger().error(f'configure failed: {reason}')
-            return transition_result(False)
+            return self._configure_failed(reason)
         self._configure_error = ''
         # Whatever an earlier session left: the legs start disabled, every request stale.
         self.supervisor.set_enabled(False, time.monotonic())
