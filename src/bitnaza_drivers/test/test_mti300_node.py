@@ -15,7 +15,6 @@ from sensor_msgs.msg import Imu
 import yaml
 
 from bitnaza_drivers.imu import mtdata2
-from bitnaza_drivers.imu import xbus_framing as framing
 from bitnaza_drivers.imu.mti300_node import Mti300DriverNode, TABLE
 from bitnaza_drivers.imu.mti300_plausibility import PlausibilityLimits
 from bitnaza_drivers.imu.mti300_settings import DriverSettings, Session
@@ -495,15 +494,10 @@ def test_random_parameter_sets_never_crash_or_publish_bad_values(rig_factory):
     assert check() is None
 
 
-class _RefusingEmulator(Mti300Emulator):
-    """A device that answers SetOutputConfiguration with error 0x28 (device error)."""
-
-    def _set_output(self, payload):
-        self._reply(framing.MID_ERROR, b'\x28')
-
-
 def test_device_fault_at_start_up_is_an_error_but_a_silent_port_is_not(rig_factory):
-    rig = rig_factory(_RefusingEmulator())
+    refusing = Mti300Emulator()
+    refusing.refuse_output_configuration = 0x28      # a device error on every configuration
+    rig = rig_factory(refusing)
     assert rig.wait(lambda: rig.node.counters['configuration_failures'] >= 1, 10.0)
     assert rig.wait(lambda: rig.diag and rig.node.session is Session.DISCONNECTED
                     and rig.last_status().level == DiagnosticStatus.ERROR, 5.0)

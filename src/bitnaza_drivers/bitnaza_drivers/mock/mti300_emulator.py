@@ -104,6 +104,8 @@ class Mti300Emulator:
         self.frames_sent = 0
         self.bytes_dropped = 0
         self.received: List[int] = []          # MIDs received, for tests
+        # Fault: answer every SetOutputConfiguration with this device error code (None: no).
+        self.refuse_output_configuration: Optional[int] = None
         self._state = state
         self._lock = threading.RLock()
         self._master: Optional[int] = None
@@ -299,6 +301,9 @@ class Mti300Emulator:
             self._reply(framing.MID_ERROR, b'\x04')
 
     def _set_output(self, payload: bytes) -> None:
+        if self.refuse_output_configuration is not None:
+            self._reply(framing.MID_ERROR, bytes([self.refuse_output_configuration]))
+            return
         try:
             config = mtdata2.decode_output_configuration(payload)
         except framing.PayloadError:
