@@ -6,7 +6,6 @@ import can
 from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
@@ -22,7 +21,7 @@ from bitnaza_msgs_py.lifecycle_tools import ManagedState
 from bitnaza_msgs_py.messages import build_cylinder_command, Level, LEVELS, parse_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
-from bitnaza_msgs_py.testing import wait_for, wait_for_matched
+from bitnaza_msgs_py.testing import call_service, LifecycleClient, wait_for, wait_for_matched
 
 pytestmark = pytest.mark.ros
 LEGS = contract.LEG_NUMBERS
@@ -67,14 +66,13 @@ class Orchestrator:
                      for leg in LEGS}
         self.probe.create_timer(0.01, self._command)
         self.enable_client = self.probe.create_client(SetBool, contract.LEGS_ENABLE.name)
-        self.change = self.probe.create_client(ChangeState, '/leg_can_driver/change_state')
-        self.get = self.probe.create_client(GetState, '/leg_can_driver/get_state')
         # The suite's executor (run_node's): it must answer the lifecycle services.
         self.executor = make_executor('events', context=context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.probe)
-        assert self.change.wait_for_service(timeout_sec=10.0)
-        assert self.get.wait_for_service(timeout_sec=10.0)
+        self.lifecycle = LifecycleClient(self.probe, self.executor, 'leg_can_driver')
+        assert self.lifecycle.change.wait_for_service(timeout_sec=10.0)
+        assert self.lifecycle.get.wait_for_service(timeout_sec=10.0)
         assert wait_for_matched(self.executor, list(self.pubs.values()), 10.0)
 
     def _command(self):
@@ -89,17 +87,13 @@ class Orchestrator:
         wait_for(self.executor, lambda: False, duration_s)
 
     def _call(self, client, request):
-        assert client.wait_for_service(timeout_sec=10.0)
-        future = client.call_async(request)
-        assert self.wait(future.done, 15.0), 'the service did not answer'
-        return future.result()
+        return call_service(self.executor, client, request)
 
     def transition(self, transition_id) -> bool:
-        request = ChangeState.Request(transition=Transition(id=transition_id))
-        return self._call(self.change, request).success
+        return self.lifecycle.transition(transition_id)
 
     def state(self) -> str:
-        return self._call(self.get, GetState.Request()).current_state.label
+        return self.lifecycle.state()
 
     def enable(self):
         return self._call(self.enable_client, SetBool.Request(data=True))

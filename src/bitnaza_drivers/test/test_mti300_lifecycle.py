@@ -7,7 +7,6 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
@@ -22,7 +21,7 @@ from bitnaza_msgs_py.lifecycle_tools import ManagedState
 from bitnaza_msgs_py.messages import parse_imu
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import DIAGNOSTICS_QOS, SENSOR_QOS
-from bitnaza_msgs_py.testing import wait_for
+from bitnaza_msgs_py.testing import call_service, LifecycleClient, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -68,14 +67,13 @@ class Orchestrator:
         self.probe.create_subscription(Imu, '/imu/data', self.imu.append, SENSOR_QOS)
         self.probe.create_subscription(DiagnosticArray, '/diagnostics', self.diag.append,
                                        DIAGNOSTICS_QOS)
-        self.change = self.probe.create_client(ChangeState, '/mti300_driver/change_state')
-        self.get = self.probe.create_client(GetState, '/mti300_driver/get_state')
         # The suite's executor (run_node's): it must answer the lifecycle services.
         self.executor = make_executor('events', context=context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.probe)
-        assert self.change.wait_for_service(timeout_sec=10.0)
-        assert self.get.wait_for_service(timeout_sec=10.0)
+        self.lifecycle = LifecycleClient(self.probe, self.executor, 'mti300_driver')
+        assert self.lifecycle.change.wait_for_service(timeout_sec=10.0)
+        assert self.lifecycle.get.wait_for_service(timeout_sec=10.0)
 
     def wait(self, predicate, timeout_s=10.0):
         return wait_for(self.executor, predicate, timeout_s)
@@ -84,16 +82,13 @@ class Orchestrator:
         wait_for(self.executor, lambda: False, duration_s)
 
     def _call(self, client, request):
-        future = client.call_async(request)
-        assert self.wait(future.done, 15.0), 'the lifecycle service did not answer'
-        return future.result()
+        return call_service(self.executor, client, request)
 
     def transition(self, transition_id) -> bool:
-        request = ChangeState.Request(transition=Transition(id=transition_id))
-        return self._call(self.change, request).success
+        return self.lifecycle.transition(transition_id)
 
     def state(self) -> str:
-        return self._call(self.get, GetState.Request()).current_state.label
+        return self.lifecycle.state()
 
     def status(self, since=0):
         """Wait for a /diagnostics message after the first ``since``; return its status."""

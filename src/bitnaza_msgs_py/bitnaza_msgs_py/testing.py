@@ -55,3 +55,33 @@ def wait_for_matched(executor, endpoints: List, timeout_s: float = 5.0) -> bool:
                 return False
         return True
     return wait_for(executor, matched, timeout_s)
+
+
+def call_service(executor, client, request, timeout_s: float = 15.0):
+    """Call a service, spinning ``executor`` until it answers; assert that it did."""
+    assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'
+    future = client.call_async(request)
+    assert wait_for(executor, future.done, timeout_s), f'{client.srv_name} did not answer'
+    return future.result()
+
+
+class LifecycleClient:
+    """What ``ros2 lifecycle set`` / ``get`` call: ``/<node>/change_state`` and ``get_state``."""
+
+    def __init__(self, probe, executor, node_name: str):
+        from lifecycle_msgs.srv import ChangeState, GetState
+        self._executor = executor
+        self.change = probe.create_client(ChangeState, f'/{node_name}/change_state')
+        self.get = probe.create_client(GetState, f'/{node_name}/get_state')
+
+    def transition(self, transition_id: int) -> bool:
+        """Request one transition; return whether it succeeded."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return call_service(self._executor, self.change, request).success
+
+    def state(self) -> str:
+        """Return the node's current state label ('unconfigured', 'active', ...)."""
+        from lifecycle_msgs.srv import GetState
+        return call_service(self._executor, self.get, GetState.Request()).current_state.label
