@@ -178,7 +178,9 @@ def test_a_stale_sensor_aborts_with_zero_velocity(harness_factory):
     assert h.node.outcome == Outcome.ABORTED
     assert h.node.reason.startswith('stale sensor data: no sample for'), h.node.reason
     stop = h.node.stopped_at_stamp_s
-    assert max(t for t, v in h.commands if v != 0.0) <= stop, 'no motion answered later'
+    # The stamps went through builtin_interfaces/Time (integer ns) and back to float: allow
+    # that rounding (well under a microsecond), nothing more.
+    assert max(t for t, v in h.commands if v != 0.0) <= stop + 1e-6, 'no motion answered later'
     tail = h.commands[[i for i, (_, v) in enumerate(h.commands) if v != 0.0][-1] + 1:]
     assert len(tail) >= 5, 'zero velocity kept being commanded after the abort'
 
