@@ -173,7 +173,7 @@ def test_slcan_over_pty(no_leaked_buses):  # noqa: F811
             x > s + 0.003 for x, s in zip(r.extension_m, start)))
         rig.emu(2).set_sensor_status(2, status_over_range=1)
         assert rig.run(2.0, 0.02, until=lambda r: r.decision.quick_stop)
-        assert 'leg_2: force invalid' in rig.result.decision.reasons
+        assert 'leg_2: force invalid (status_over_range)' in rig.result.decision.reasons
         rig.run(0.2, 0.02)
         assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
         # The samples stay fresh: no backlog behind the slcan acknowledgements.
@@ -408,7 +408,8 @@ def test_sensor_outside_rated_range_stops_the_legs(rig):
     rig.enable_moving()
     rig.emu(2).set_force(2, 20000.0)
     assert rig.run(2.0, 0.02, until=lambda r: r.decision.quick_stop)
-    assert 'leg_2: force invalid' in rig.result.decision.reasons
+    assert any(r.startswith('leg_2: force invalid (out of rated range')
+               for r in rig.result.decision.reasons), rig.result.decision.reasons
     assert math.isnan(rig.result.forces_n[1])
     assert rig.result.force_reasons[1].startswith('out of rated range (2000')
     rig.run(0.1, 0.02)
@@ -505,8 +506,9 @@ def test_a_missing_force_frame_senses_at_the_deadline_and_the_staleness_rule_sto
             break
         time.sleep(max(0.0, 0.004 - (time.monotonic() - start)))
     assert rig.result.decision.stop_all, 'a silent sensor must stop the legs'
-    assert 'leg_3: force invalid' in rig.result.decision.reasons or \
-        'leg_3: force stale' in rig.result.decision.reasons, rig.result.decision.reasons
+    assert 'leg_3: force stale' in rig.result.decision.reasons or \
+        'leg_3: force stale (sensor silent)' in rig.result.decision.reasons, \
+        rig.result.decision.reasons
     # Every cycle still had its sense phase: at the deadline, never complete, leg_3's last
     # value until the timeout, then invalid; the other legs' forces every time.
     assert all(s is not None and not s.complete for s in sensed[1:])

@@ -175,8 +175,10 @@ FAULTS = {
     'heartbeat_loss': lambda h: h.emu.inject_heartbeat_loss(1),
     'legs_stop': lambda h: h.call(h.stop_client, Trigger.Request()),
 }
-EXPECTED = {'stale_command': 'command stale', 'status_bit': 'leg_3: force invalid',
-            'frozen_counter': 'leg_4: force invalid', 'silent_sensor': 'leg_5: force',
+EXPECTED = {'stale_command': 'command stale',
+            'status_bit': 'leg_3: force invalid (status_adc_fault)',
+            'frozen_counter': 'leg_4: force invalid (counter frozen)',
+            'silent_sensor': 'leg_5: force stale',
             'drive_fault_emcy': 'EMCY 0x2310', 'heartbeat_loss': 'leg_1: heartbeat lost',
             'legs_stop': 'quick stop requested'}
 

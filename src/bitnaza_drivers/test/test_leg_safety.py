@@ -3,8 +3,8 @@ import math
 
 import pytest
 
-from bitnaza_drivers.legs.leg_safety import (LEGS, LegSafetySupervisor, SafetyConfig,
-                                             SafetyInputError, SupervisorState)
+from bitnaza_drivers.legs.leg_safety import (LEGS, SILENT, LegSafetySupervisor,
+                                             SafetyConfig, SafetyInputError, SupervisorState)
 
 CFG = SafetyConfig(command_timeout_s=0.1, force_timeout_s=0.05, stroke_min_m=0.01,
                    stroke_max_m=0.15, max_velocity_m_per_s=0.05, quick_stop_delay_s=0.0)
@@ -106,6 +106,24 @@ def test_invalid_force_stops_all():
     d = sup.evaluate(0.002)
     assert d.stop_all and d.velocities_m_per_s == (0.0,) * 6
     assert any('leg_5: force invalid' in r for r in d.reasons)
+
+
+def test_an_invalid_sample_names_the_readers_reason():
+    sup = _enabled()
+    sup.force_sample(2, False, 0.001, reason='counter frozen')
+    d = sup.evaluate(0.002)
+    assert d.stop_all and 'leg_2: force invalid (counter frozen)' in d.reasons
+
+
+def test_a_silent_sensor_is_stale_not_invalid():
+    # The reader's own timeout (no frame) is the same fault as the supervisor's
+    # force_timeout_s rule: both say "stale", so a stop under load reads as missing data.
+    sup = _enabled()
+    sup.force_sample(6, False, 0.001, reason=SILENT)
+    d = sup.evaluate(0.002)
+    assert d.stop_all and d.velocities_m_per_s == (0.0,) * 6
+    assert 'leg_6: force stale (sensor silent)' in d.reasons
+    assert not any('invalid' in r for r in d.reasons), d.reasons
 
 
 def test_drive_fault_latched_until_recover():

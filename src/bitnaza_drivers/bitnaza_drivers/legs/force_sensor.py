@@ -21,6 +21,7 @@ from typing import Dict, Iterable, Optional, Tuple
 import cantools
 
 from bitnaza_drivers.legs import cia402
+from bitnaza_drivers.legs.leg_safety import SILENT
 from bitnaza_msgs_py.config import config_file
 from bitnaza_msgs_py.contract import LEG_NUMBERS
 from bitnaza_msgs_py.robot import FORCE_SENSOR_RANGE_N
@@ -170,7 +171,7 @@ class ForceSensorBank:
         if channel.stamp_s is None:
             return ForceReading(math.nan, False, 'no sample yet', None)
         if now_s - channel.stamp_s > self.timeout_s:
-            return ForceReading(math.nan, False, 'silent', channel.stamp_s)
+            return ForceReading(math.nan, False, SILENT, channel.stamp_s)
         return ForceReading(channel.force_n, not channel.reason, channel.reason,
                             channel.stamp_s)
 

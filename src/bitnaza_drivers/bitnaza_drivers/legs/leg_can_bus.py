@@ -656,7 +656,8 @@ class LegCanMaster:
             reading = self.sensors.reading(leg, now_s)
             self.supervisor.force_sample(leg, reading.valid, reading.stamp_s
                                          if reading.stamp_s is not None else now_s,
-                                         reading.force_n if reading.valid else None)
+                                         reading.force_n if reading.valid else None,
+                                         reason=reading.reason)
             forces.append(reading.force_n if reading.valid else math.nan)
             reasons.append(reading.reason)
         return forces, reasons

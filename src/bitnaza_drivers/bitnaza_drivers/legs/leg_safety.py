@@ -42,6 +42,8 @@ from bitnaza_msgs_py.robot import (CYLINDER_TOP_SPEED_M_PER_S, FORCE_SENSOR_RANG
 # The soft stroke limits sit this far inside the cylinders' stroke: a rod stopped at a soft
 # limit (one cycle of travel at top speed, 1.2 mm at 250 Hz) never reaches the end stop.
 STROKE_MARGIN_M = 0.002
+#: The reason a force reader gives for a sensor with no frame within its timeout.
+SILENT = 'silent'
 
 
 class SafetyInputError(ValueError):
@@ -224,17 +226,22 @@ class LegSafetySupervisor:
         self._commands[leg] = (velocity, _check_finite('now_s', now_s))
 
     def force_sample(self, leg: int, valid: bool, now_s: float,
-                     force_n: Optional[float] = None) -> None:
+                     force_n: Optional[float] = None, reason: str = '') -> None:
         """
         Record a force sample of ``leg`` (valid or not) taken at ``now_s``.
 
         :param force_n: the value [N]; when given, the range and stuck rules apply to it
+        :param reason: why the reader judged an invalid sample invalid (named in the stop
+            reason); ``SILENT`` means no frame within the reader's timeout, which is
+            reported as stale data, like the supervisor's own ``force_timeout_s`` rule
         """
         leg = _check_leg(leg)
         now_s = _check_finite('now_s', now_s)
         rule = ''
         if valid and force_n is not None:
             rule = self._force_rule_of(leg, force_n, now_s)
+        elif not valid:
+            rule = str(reason)
         self._force_rule[leg] = rule
         valid = bool(valid) and not rule
         self._force_valid[leg] = valid
@@ -358,7 +365,9 @@ class LegSafetySupervisor:
             t = self._force_time_s[leg]
             if not self._force_valid[leg]:
                 rule = self._force_rule[leg]
-                if rule:
+                if rule == SILENT:
+                    problems.append(f'{_name(leg)}: force stale (sensor silent)')
+                elif rule:
                     problems.append(f'{_name(leg)}: force invalid ({rule})')
                 else:
                     problems.append(f'{_name(leg)}: force invalid'
