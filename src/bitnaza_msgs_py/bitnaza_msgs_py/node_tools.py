@@ -38,6 +38,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
 from bitnaza_msgs_py import contract
@@ -125,13 +126,19 @@ class ParameterSet:
 
     def declare_string_list(self, name: str, default: List[str], description: str,
                             read_only: bool = False) -> List[str]:
-        """Declare a string-array parameter (a non-empty default: rclpy needs the type)."""
+        """
+        Declare a string-array parameter.
+
+        An empty default is declared by its type: rclpy would take ``[]`` for a byte array
+        and then refuse every string list given for it (an override or ``ros2 param set``).
+        """
         descriptor = ParameterDescriptor(
             name=name, type=ParameterType.PARAMETER_STRING_ARRAY, read_only=read_only,
             description=description)
         self._specs[name] = dict(kind='str_list')
-        value = list(self._node.declare_parameter(name, [str(v) for v in default],
-                                                  descriptor).value)
+        initial = [str(v) for v in default] if default else Parameter.Type.STRING_ARRAY
+        declared = self._node.declare_parameter(name, initial, descriptor).value
+        value = list(declared) if declared is not None else []
         self.values[name] = value
         return value
 
@@ -236,16 +243,22 @@ class ParameterSet:
                 return reason
         return None
 
+    def _own_value(self, parameter):
+        """Return a parameter's value as this set keeps it (floats, lists)."""
+        kind = self._specs[parameter.name]['kind']
+        value = parameter.value
+        if kind == 'float' and isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        if kind == 'str_list' and value is None:
+            return []          # an empty list, declared by its type (declare_string_list)
+        return value
+
     def _validate(self, parameters) -> SetParametersResult:
         proposed = dict(self.values)
         for p in parameters:
             if p.name not in self._specs:
                 continue     # not ours (use_sim_time, ...): leave it to rclpy
-            value = p.value
-            if self._specs[p.name]['kind'] == 'float' and isinstance(value, int) \
-                    and not isinstance(value, bool):
-                value = float(value)
-            proposed[p.name] = value
+            proposed[p.name] = self._own_value(p)
         # While declaring, only per-parameter checks: cross checks need every value.
         try:
             reason = self._check_all(proposed, cross=self._ready)
@@ -260,8 +273,7 @@ class ParameterSet:
         changed = False
         for p in parameters:
             if p.name in self._specs:
-                self.values[p.name] = p.value if self._specs[p.name]['kind'] != 'float' \
-                    else float(p.value)
+                self.values[p.name] = self._own_value(p)
                 changed = True
         if changed and self._ready and self._on_change:
             try:

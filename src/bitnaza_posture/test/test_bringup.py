@@ -471,3 +471,50 @@ def test_sim_time_is_refused_on_the_robot(ros_context):
         Parameter('hardware', value='mock'), Parameter('sim_time', value=True)])
     assert node.value['sim_time'] is True
     node.destroy_node()
+
+
+SITE_FILE = """\
+/**/funnel_controller:
+  ros__parameters:
+    watchdog_timeout_s: 0.077
+    funnel.a: 1.0
+    leg: 5
+posture_planner:
+  ros__parameters:
+    gains.kp_roll: 12.5
+leg_can_driver:
+  ros__parameters:
+    force_offset_n: [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+"""
+
+
+def test_params_files_reach_every_node_and_the_graph_still_wins(ros_context, tmp_path):
+    # The tare offsets (the driver's), leg_identify's controller file (every controller's)
+    # and a planner setting, through bringup's params_files on the wire face, whose drivers
+    # the mock face builds itself.
+    site = tmp_path / 'site.yaml'
+    site.write_text(SITE_FILE)
+    session = bringup.BringupSession(ros_context, [
+        Parameter('hardware', value='mock_wire'), Parameter('progress_period_s', value=0.0),
+        Parameter('params_files', value=[str(site)])])
+    try:
+        for leg in contract.LEG_NUMBERS:
+            controller = session.node('funnel_controller', contract.leg_namespace(leg))
+            assert controller.get_parameter('watchdog_timeout_s').value == 0.077
+            # The graph's own values win: the leg numbers and bringup's funnel set.
+            assert controller.get_parameter('leg').value == leg
+            assert controller.get_parameter('funnel.a').value == \
+                session.bringup.value['funnel.a'] != 1.0
+        assert session.node('posture_planner').get_parameter('gains.kp_roll').value == 12.5
+        driver = session.node('leg_can_driver')
+        assert list(driver.get_parameter('force_offset_n').value) == \
+            [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    finally:
+        session.close()
+
+
+def test_a_missing_params_file_is_refused_with_its_name(ros_context, tmp_path):
+    missing = str(tmp_path / 'nowhere.yaml')
+    with pytest.raises(ValueError, match='params_files: no such file .*nowhere.yaml'):
+        BringupNode(context=ros_context,
+                    parameter_overrides=[Parameter('params_files', value=[missing])])

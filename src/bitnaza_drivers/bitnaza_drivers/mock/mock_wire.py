@@ -298,12 +298,15 @@ class MockWireNode(Node):
         super().destroy_node()
 
 
-def _params_file(name: str) -> List[str]:
-    return ['--ros-args', '--params-file', config_file('bitnaza_drivers', name)]
+def _params_file(name: str, extra: Sequence[str] = ()) -> List[str]:
+    args = ['--ros-args', '--params-file', config_file('bitnaza_drivers', name)]
+    for path in extra:
+        args += ['--params-file', path]
+    return args
 
 
-def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
-                          ) -> List[Node]:
+def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = (),
+                          params_files: Sequence[str] = ()) -> List[Node]:
     """
     Create the wire face: the mock robot, the MTi-300 driver and the leg CAN driver.
 
@@ -314,9 +317,11 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
 
     :param context: the rclpy Context of the nodes (None: the default one)
     :param mock_overrides: parameters (rclpy Parameter) applied to the mock
+    :param params_files: parameter files every node loads after its own (later ones win;
+        a file's sections apply to the nodes they name); the overrides above still win
     :returns: ``[mock, mti300_driver, leg_can_driver]``; destroy every one of them
     """
-    mock = MockWireNode(context=context, cli_args=_params_file('mock_hardware.yaml'),
+    mock = MockWireNode(context=context, cli_args=_params_file('mock_hardware.yaml', params_files),
                         parameter_overrides=list(mock_overrides))
     nodes: List[Node] = [mock]
     try:
@@ -326,12 +331,12 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
         # The drivers stamp on the mock's simulated clock when it publishes one.
         clock = [Parameter('use_sim_time', value=True)] if mock.sim_clock is not None else []
         nodes.append(Mti300DriverNode(
-            context=context, cli_args=_params_file('mti300_driver.yaml'),
+            context=context, cli_args=_params_file('mti300_driver.yaml', params_files),
             parameter_overrides=[Parameter('port', value=mock.imu_port),
                                  Parameter('rate_hz', value=imu_rate)] + clock))
         # The driver opens (and owns) its own Bus object on the emulator's channel.
         driver = LegCanDriverNode(
-            context=context, cli_args=_params_file('leg_can_driver.yaml'),
+            context=context, cli_args=_params_file('leg_can_driver.yaml', params_files),
             parameter_overrides=[
                 Parameter('interface', value='virtual'),
                 Parameter('channel', value=mock.can_channel),

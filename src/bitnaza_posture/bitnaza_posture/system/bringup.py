@@ -78,6 +78,11 @@ TABLE = ParameterTable({'graph': GraphSpec()}, [
           '/clock, one fixed physics step per tick) and every node runs with use_sim_time, '
           'so a starved process slows simulated time instead of starving the controllers; '
           'duration_s then counts simulated time', field='graph.sim_time', read_only=True),
+    Param('params_files', 'parameter files every node of the graph loads after its own '
+          "config file, later ones winning (the robot's buses and ports, the tare offsets, "
+          "leg_identify's controller file); a file's sections apply to the nodes they name; "
+          "bringup's own funnel.* and the leg numbers still win", field='graph.params_files',
+          kind='str_list', read_only=True),
     Param('progress_period_s', 'progress line period (0: none)', 's', 0.0, 60.0,
           default=1.0),
     Param('executor', 'rclpy executor (auto: the EventsExecutor)', default='auto',

@@ -14,6 +14,7 @@ node, its namespace, its parameter file, its overrides); :func:`build_nodes` cre
 Each node keeps its own parameter file from ``share/<pkg>/config`` and stays runnable alone
 with ``ros2 run``.
 """
+import os
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
@@ -43,6 +44,11 @@ class GraphSpec:
     :param speed_m_per_s: the mock robot's forward speed
     :param seed: the mock's noise seed (and the rough course's)
     :param sim_time: the mock is the graph's clock (/clock, use_sim_time); mock only
+    :param params_files: parameter files every node of the graph loads after its own config
+        file, later ones winning: the robot's bus and port settings, the tare offsets
+        (``/legs/tare``), ``leg_identify``'s controller file. A file's sections apply to the
+        nodes they name (``leg_can_driver``, ``/**/funnel_controller``, ``/**``); the
+        graph's own values (the funnel set, the leg numbers, the mock's course) still win
     """
 
     hardware: str = 'mock'
@@ -55,6 +61,7 @@ class GraphSpec:
     speed_m_per_s: float = 0.3
     seed: int = 1
     sim_time: bool = False
+    params_files: Tuple[str, ...] = ()
 
     @property
     def funnel(self) -> Tuple[float, float, float]:
@@ -74,6 +81,9 @@ class GraphSpec:
             return f'controller must be funnel or impedance, got {self.controller!r}'
         if self.sim_time and not self.mock:
             return 'sim_time needs mock hardware (mock or mock_wire)'
+        for path in self.params_files:
+            if not os.path.isfile(path):
+                return f'params_files: no such file {path!r}'
         return None
 
     def validate(self) -> None:
@@ -202,10 +212,12 @@ def build_nodes(spec: GraphSpec, context=None) -> list:
         factory = _node_class(row.node)
         overrides = [Parameter(name, value=value) for name, value in row.overrides]
         if row.node.endswith(':build_mock_wire_graph'):
-            nodes += factory(context=context, mock_overrides=overrides)
+            nodes += factory(context=context, mock_overrides=overrides,
+                             params_files=spec.params_files)
             continue
-        nodes.append(factory(context=context, namespace=row.namespace,
-                             cli_args=['--ros-args', '--params-file',
-                                       config_file(row.package, row.params_file)],
+        cli_args = ['--ros-args', '--params-file', config_file(row.package, row.params_file)]
+        for path in spec.params_files:
+            cli_args += ['--params-file', path]
+        nodes.append(factory(context=context, namespace=row.namespace, cli_args=cli_args,
                              parameter_overrides=overrides))
     return nodes
