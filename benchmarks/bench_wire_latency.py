@@ -73,7 +73,8 @@ class Case:
 
 
 CASES = (Case('nodes', 250.0, 1), Case('nodes', 500.0, 2),
-         Case('bringup', 250.0, 1), Case('bringup', 500.0, 1))
+         Case('bringup', 250.0, 1), Case('bringup', 500.0, 1),
+         Case('robot', 250.0, 1), Case('robot', 500.0, 2))
 
 
 # -- analysis (pure: records in, figures out) ---------------------------------------------
@@ -434,38 +435,62 @@ def whole_line_pty():
     return WholeLinePty()
 
 
+class Emulators:
+    """The devices in this process: a CAN emulator per bus behind slcan on a pty, an IMU."""
+
+    def __init__(self, case: Case, opts, tmp: str) -> None:
+        """Start the emulators of ``case`` (one bus at 250 Hz, two at 500 Hz)."""
+        from bitnaza_drivers.mock.can_emulator import LegCanEmulator
+        from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
+        from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
+        from bitnaza_msgs_py import robot
+        stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
+        self.groups = [(1, 2, 3, 4, 5, 6)] if case.buses == 1 else [(1, 2, 3), (4, 5, 6)]
+        self.recorders, self.emulators, self.ptys = [], [], []
+        for legs in self.groups:
+            pty = whole_line_pty() if opts.whole_lines else SlcanPtyBus()
+            rec = RecordingBus(pty)
+            holder = {}
+
+            def spring(leg, _t, holder=holder):
+                drive = holder['emu'].drives[leg]
+                return robot.STATIC_LEG_FORCE_N + stiffness * (drive.extension_m - 0.08)
+            # 2 N of noise (a load cell's, at 10 kN range): every sample traceable by value.
+            emu = LegCanEmulator(rec, legs=legs, force_source=spring, force_noise_n=2.0)
+            holder['emu'] = emu
+            emu.start()
+            self.recorders.append(rec)
+            self.emulators.append(emu)
+            self.ptys.append(pty)
+        self.imu = Mti300Emulator(os.path.join(tmp, 'ttyMTi300'), state=ImuState()).start()
+        self.channels = '[' + ','.join(f"'{p.slave_name}'" for p in self.ptys) + ']'
+        self.legs_param = '[' + ','.join("'" + ','.join(map(str, g)) + "'"
+                                         for g in self.groups) + ']'
+
+    def driver_settings(self, rate_hz: float, priority: int) -> Dict[str, object]:
+        """Return the CAN driver's parameters that point it at these emulators."""
+        return {'interface': 'slcan', 'buses.channels': [p.slave_name for p in self.ptys],
+                'buses.legs': [','.join(map(str, g)) for g in self.groups],
+                'cycle_rate_hz': float(rate_hz), 'cycle_thread_priority': int(priority)}
+
+    def stop(self) -> None:
+        """Stop every emulator and close the ptys."""
+        self.imu.stop()
+        for emu in self.emulators:
+            emu.stop()
+        for pty in self.ptys:
+            pty.shutdown()
+
+
 def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     """Run one process per node against the emulators in this process."""
-    import can  # noqa: F401 - python-can is what the emulators speak
-    from bitnaza_drivers.mock.can_emulator import LegCanEmulator
-    from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
-    from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
-    from bitnaza_msgs_py import robot
-    stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
-    groups = [(1, 2, 3, 4, 5, 6)] if case.buses == 1 else [(1, 2, 3), (4, 5, 6)]
-    recorders, emulators, ptys = [], [], []
-    for legs in groups:
-        pty = whole_line_pty() if opts.whole_lines else SlcanPtyBus()
-        rec = RecordingBus(pty)
-        holder = {}
-
-        def spring(leg, _t, holder=holder):
-            drive = holder['emu'].drives[leg]
-            return robot.STATIC_LEG_FORCE_N + stiffness * (drive.extension_m - 0.08)
-        # 2 N of noise (a load cell's, at 10 kN range): every sample is traceable by value.
-        emu = LegCanEmulator(rec, legs=legs, force_source=spring, force_noise_n=2.0)
-        holder['emu'] = emu
-        emu.start()
-        recorders.append(rec)
-        emulators.append(emu)
-        ptys.append(pty)
-    imu = Mti300Emulator(os.path.join(tmp, 'ttyMTi300'), state=ImuState()).start()
+    emus = Emulators(case, opts, tmp)
+    groups, recorders, imu = emus.groups, emus.recorders, emus.imu
+    channels, legs_param = emus.channels, emus.legs_param
     env = child_env(domain, opts.fastdds_xml)
     record = os.path.join(tmp, 'driver.json')
     prof = (lambda name: os.path.join(opts.profile, f'{case.name}-{name}.prof')) \
         if opts.profile else (lambda name: '')
-    channels = '[' + ','.join(f"'{p.slave_name}'" for p in ptys) + ']'
-    legs_param = '[' + ','.join("'" + ','.join(map(str, g)) + "'" for g in groups) + ']'
     driver_args = ['--ros-args', '--params-file', os.path.join(CONFIG, 'leg_can_driver.yaml'),
                    '-p', 'interface:=slcan', '-p', f'buses.channels:={channels}',
                    '-p', f'buses.legs:={legs_param}', '-p', f'cycle_rate_hz:={case.rate_hz}',
@@ -512,11 +537,7 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
         stop_processes(procs)
         for log in logs:
             log.close()
-        imu.stop()
-        for emu in emulators:
-            emu.stop()
-        for pty in ptys:
-            pty.shutdown()
+        emus.stop()
     with open(record) as handle:
         data = json.load(handle)
     buses = [r.records() for r in recorders]
@@ -560,6 +581,61 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
     window = (t0, t0 + opts.duration_s)
     keep(opts, case, dict(data, window=window, groups=[(1, 2, 3, 4, 5, 6)]), tmp)
     result = analyse(data['driver'], [bus], [(1, 2, 3, 4, 5, 6)], case.rate_hz, 1e6, window)
+    result.update(enabled=enabled, cpu=sampler.share(window))
+    return result
+
+
+def run_robot(case: Case, opts, domain: int, tmp: str) -> dict:
+    """
+    Run bringup as on the robot (``hardware:=robot``) against the emulators in this process.
+
+    The process is what a robot runs: the two drivers, the planner and six controllers on one
+    executor, with no mock robot in it; the devices are the emulators here, over slcan on a
+    pty per bus and the IMU's pty, given to the drivers through bringup's ``params_files``.
+    """
+    emus = Emulators(case, opts, tmp)
+    try:
+        site = os.path.join(tmp, 'site.yaml')
+        with open(site, 'w', encoding='utf-8') as handle:
+            # YAML's flow style is JSON: the parameter file of the two drivers.
+            json.dump({'leg_can_driver': {'ros__parameters': emus.driver_settings(
+                case.rate_hz, opts.priority)},
+                'mti300_driver': {'ros__parameters': {'port': emus.imu.link_path}}}, handle)
+        env = child_env(domain, opts.fastdds_xml)
+        record = os.path.join(tmp, 'bringup.json')
+        total_s = opts.warmup_s + opts.duration_s + 25.0
+        cmd = probe_command('bitnaza_posture.system.bringup:main', record,
+                            os.path.join(opts.profile, f'{case.name}-bringup.prof')
+                            if opts.profile else '')
+        cmd += ['--ros-args', '--params-file', os.path.join(CONFIG, 'bringup.yaml'),
+                '-p', 'hardware:=robot', '-p', 'auto_enable_on_robot:=true',
+                '-p', f"params_files:=['{site}']", '-p', f'duration_s:={total_s}',
+                '-p', 'progress_period_s:=0.0']
+        if opts.executor:
+            cmd += ['-p', f'executor:={opts.executor}']
+        with open(os.path.join(tmp, 'bringup.log'), 'w') as log:
+            proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    cwd=TOP)
+            sampler = CpuSampler({'bringup': proc.pid, 'emulators (this process)':
+                                  os.getpid()}, main_threads=['bringup'])
+            try:
+                proc.wait(total_s + 60.0)
+            except subprocess.TimeoutExpired:
+                stop_processes({'bringup': proc})
+            sampler.stop()
+    finally:
+        emus.stop()
+    with open(record) as handle:
+        data = json.load(handle)
+    buses = [r.records() for r in emus.recorders]
+    enabled_t = [t for _tag, _leg, cw, _target, t, _sent in buses[0]['rpdos']
+                 if cw & 0x0F == CW_ENABLE_OPERATION]
+    enabled = bool(enabled_t)
+    t0 = (enabled_t[0] if enabled else data['driver']['ticks'][0][0]) + opts.warmup_s
+    window = (t0, t0 + opts.duration_s)
+    keep(opts, case, {'driver': data['driver'], 'buses': buses, 'window': window,
+                      'groups': emus.groups}, tmp)
+    result = analyse(data['driver'], buses, emus.groups, case.rate_hz, 1e6, window)
     result.update(enabled=enabled, cpu=sampler.share(window))
     return result
 
@@ -609,7 +685,8 @@ def main(argv=None) -> int:
     for i, name in enumerate(opts.cases):
         case = by_name[name]
         with tempfile.TemporaryDirectory(prefix='bench_wire_') as tmp:
-            runner = run_nodes if case.deployment == 'nodes' else run_bringup
+            runner = {'nodes': run_nodes, 'bringup': run_bringup,
+                      'robot': run_robot}[case.deployment]
             try:
                 r = runner(case, opts, opts.domain + i % 5, tmp)
             except (OSError, ValueError, KeyError, IndexError, subprocess.SubprocessError) as exc:
