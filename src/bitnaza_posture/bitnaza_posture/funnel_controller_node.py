@@ -23,7 +23,7 @@ ERROR.
 import enum
 import math
 import sys
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -136,6 +136,8 @@ class FunnelControllerNode(Node):
         self.stops = 0
         self.commands_published = 0
         self.desired_updates = 0
+        self._state_listeners: List[Callable[[Dict[str, float]], None]] = []
+        self.state_listener_errors = 0
 
         self.params = ParameterSet(self, on_change=self._apply)
         self.leg = self.params.declare_table(TABLE)['leg']
@@ -196,6 +198,18 @@ class FunnelControllerNode(Node):
         return self._stop_kind
 
     # -- parameters ----------------------------------------------------------------------
+    def add_state_listener(self, listener: Callable[[Dict[str, float]], None]) -> None:
+        """
+        Call ``listener(record)`` with every funnel state this node publishes.
+
+        For an observer in the same process (bringup's posture report): the record (the
+        ``FUNNEL_STATE_NAMES`` keys, as ``parse_funnel_state`` returns them) without a DDS
+        hop, whose deserialising and dispatch cost the 250 Hz loop as much as the
+        controllers' own work. ``funnel_state`` is still published. A listener that raises
+        is counted (``state_listener_errors``) and logged; the control goes on.
+        """
+        self._state_listeners.append(listener)
+
     def _check_funnel(self, values: Dict[str, object]) -> Optional[str]:
         """Return why a would-be parameter set is rejected (None: accepted); never raises."""
         try:
@@ -361,11 +375,24 @@ class FunnelControllerNode(Node):
         state = self._state_msg
         state.data = [float(getattr(step, n)) for n in contract.FUNNEL_STATE_NAMES]
         self._state_pub.publish(state)
+        if self._state_listeners:
+            self._notify_listeners(state.data)
         if self._stop_reason is not None:
             self.get_logger().info(f'{self._leg_name}: control running')
             self._stop_reason = None
             self._stop_kind = None
             self._publish_diagnostics()
+
+    def _notify_listeners(self, values) -> None:
+        record = dict(zip(contract.FUNNEL_STATE_NAMES, values))
+        for listener in self._state_listeners:
+            try:
+                listener(record)
+            except Exception as exc:  # noqa: B902 - an observer must not stop the control
+                self.state_listener_errors += 1
+                self.get_logger().error(f'{self._leg_name}: funnel-state listener failed: '
+                                        f'{type(exc).__name__}: {exc}',
+                                        throttle_duration_sec=LOG_THROTTLE_S)
 
     def _stop(self, kind: StopKind, reason: str, stamp) -> None:
         """

@@ -518,3 +518,30 @@ def test_a_missing_params_file_is_refused_with_its_name(ros_context, tmp_path):
     with pytest.raises(ValueError, match='params_files: no such file .*nowhere.yaml'):
         BringupNode(context=ros_context,
                     parameter_overrides=[Parameter('params_files', value=[missing])])
+
+
+@pytest.mark.parametrize('controller', ['funnel', 'impedance'])
+def test_the_report_takes_the_funnel_states_in_process(ros_context, controller):
+    # The six 250 Hz funnel_state subscriptions cost the loop's process a tenth of a core:
+    # bringup's own controllers hand their records over directly; the topic stays.
+    session = bringup.BringupSession(ros_context, [
+        Parameter('controller', value=controller), Parameter('progress_period_s', value=0.0),
+        Parameter('course', value='flat'), Parameter('speed_m_per_s', value=0.0),
+        Parameter('duration_s', value=60.0)])
+    try:
+        monitor = session.bringup.monitor
+        assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
+        session.spin_for(1.0)
+        subscribed = [session.bringup.count_subscribers(contract.funnel_state_topic(leg))
+                      for leg in contract.LEG_NUMBERS]
+        if controller == 'funnel':
+            assert session.bringup.funnel_states_in_process == [1, 2, 3, 4, 5, 6]
+            assert all(n >= 100 for n in monitor.funnel_ticks), monitor.funnel_ticks
+            assert subscribed == [0] * 6
+        else:
+            # Impedance controllers have no funnel state: bringup listens on the topics.
+            assert session.bringup.funnel_states_in_process == []
+            assert monitor.funnel_ticks == [0] * 6
+            assert subscribed == [1] * 6
+    finally:
+        session.close()

@@ -155,6 +155,26 @@ def test_command_sign_value_and_funnel_state(harness):
     assert h.node.stop_reason is None
 
 
+def test_state_listener_gets_what_is_published_and_cannot_stop_the_control(harness):
+    h = harness
+    got = []
+    h.node.add_state_listener(got.append)
+
+    def broken(_record):
+        raise RuntimeError('observer bug')
+    h.node.add_state_listener(broken)
+    h.send_desired(900.0)
+    h.send_force(800.0)
+    cmd = h.send_force(850.0)                      # the control goes on past the bad listener
+    assert _velocity(cmd) > 0.0 and h.node.stop_reason is None
+    assert h.node.state_listener_errors == 2
+    assert wait_for(h.executor, lambda: len(h.states) >= 2, 5.0)
+    # The listener's records are the published messages, value for value.
+    assert [list(r.values()) for r in got] == [list(m.data) for m in h.states[-2:]]
+    assert list(got[-1]) == list(contract.FUNNEL_STATE_NAMES)
+    assert got[-1]['error_n'] == pytest.approx(50.0)
+
+
 def test_parameter_changes_through_the_service(harness):
     h = harness
     h.send_desired(900.0)

@@ -144,6 +144,7 @@ class BringupNode(Node):
         # Every parameter the graph depends on is read-only: the graph is fixed from here.
         self.graph: GraphSpec = TABLE.build(p.values)['graph']
         self.monitor = PostureMonitor()
+        self.funnel_states_in_process: List[int] = []   # see observe_funnel_states
         self.enable_state = EnableState.WAITING
         self._start_wall_s = time.monotonic()
         self.enabled_wall_s: Optional[float] = None
@@ -157,11 +158,6 @@ class BringupNode(Node):
                                  qos_for(contract.LEGS_FORCE))
         self.create_subscription(DiagnosticArray, contract.DIAGNOSTICS.name,
                                  self._on_diagnostics, qos_for(contract.DIAGNOSTICS))
-        for leg in contract.LEG_NUMBERS:
-            self.create_subscription(
-                Float64MultiArray, contract.funnel_state_topic(leg),
-                lambda msg, leg=leg: self._on_funnel_state(leg, msg),
-                qos_for(contract.FUNNEL_STATE))
         if not self.graph.mock:
             self.get_logger().info(
                 'legs stay disabled until an operator enables them: ros2 service call '
@@ -240,6 +236,32 @@ class BringupNode(Node):
                 self.get_logger().warning(f'legs enable refused: {result.message}; retrying')
             self.enable_state = EnableState.WAITING     # try again on the next force sample
 
+    def observe_funnel_states(self, nodes: Sequence[Node]) -> List[int]:
+        """
+        Feed the report every leg's funnel state; return the legs observed in-process.
+
+        A controller of this process (``add_state_listener``) hands each record over
+        directly: six 250 Hz subscriptions in the loop's own process cost it a tenth of a
+        core and a share of its cycles (docs/latency.md). The other legs' states come
+        through ``/leg_<i>/funnel_state``.
+        """
+        direct = []
+        for node in nodes:
+            add = getattr(node, 'add_state_listener', None)
+            leg = _leg_of(node)
+            if add is not None and leg is not None and leg not in direct:
+                add(lambda record, leg=leg: self.monitor.add_funnel_state(
+                    leg, record, self._settled()))
+                direct.append(leg)
+        for leg in contract.LEG_NUMBERS:
+            if leg not in direct:
+                self.create_subscription(
+                    Float64MultiArray, contract.funnel_state_topic(leg),
+                    lambda msg, leg=leg: self._on_funnel_state(leg, msg),
+                    qos_for(contract.FUNNEL_STATE))
+        self.funnel_states_in_process = sorted(direct)
+        return self.funnel_states_in_process
+
     def _on_funnel_state(self, leg: int, msg: Float64MultiArray) -> None:
         try:
             record = parse_funnel_state(msg)
@@ -307,6 +329,14 @@ def progress_line(t_s: float, enabled: bool, roll_rad: Optional[float],
             f'stops {stops}')
 
 
+def _leg_of(node: Node) -> Optional[int]:
+    """Return the leg number of a controller node (its ``leg`` parameter), else None."""
+    if not node.has_parameter('leg'):
+        return None
+    value = node.get_parameter('leg').value
+    return value if isinstance(value, int) and value in contract.LEG_NUMBERS else None
+
+
 def build_graph(bringup: BringupNode, context=None) -> List[Node]:
     """Create the hardware, planner and controller nodes of bringup's graph."""
     return build_nodes(bringup.graph, context)
@@ -341,6 +371,7 @@ class BringupSession:
         self.bringup = BringupNode(context=context, cli_args=cli_args,
                                    parameter_overrides=parameter_overrides or [])
         self.nodes = build_graph(self.bringup, context)
+        self.bringup.observe_funnel_states(self.nodes)
         self.executor = make_executor(self.bringup.value['executor'], context=context)
         for node in [self.bringup, *self.nodes]:
             self.executor.add_node(node)
