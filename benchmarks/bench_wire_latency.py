@@ -364,10 +364,17 @@ def stop_processes(procs: Dict[str, subprocess.Popen], timeout_s: float = 15.0) 
 
 
 def enable_legs(domain: int, timeout_s: float) -> bool:
-    """Call /legs/enable until it is accepted (the sensors must report first)."""
+    """
+    Call /legs/enable until it is accepted (the sensors must report first).
+
+    A drive fault refuses the enable until /legs/recover, as for an operator: ten processes
+    starting at once on two cores can hold the driver's heartbeat past the drives' consumer
+    time (0.3 s), and every drive then latches EMCY 0x8130. The benchmark recovers once per
+    refusal that names a drive fault, then asks again.
+    """
     import rclpy
     from rclpy.context import Context
-    from std_srvs.srv import SetBool
+    from std_srvs.srv import SetBool, Trigger
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     context = Context()
     rclpy.init(context=context)
@@ -377,6 +384,7 @@ def enable_legs(domain: int, timeout_s: float) -> bool:
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         client = node.create_client(SetBool, '/legs/enable')
+        recover = node.create_client(Trigger, '/legs/recover')
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if client.wait_for_service(timeout_sec=0.5):
@@ -384,6 +392,12 @@ def enable_legs(domain: int, timeout_s: float) -> bool:
                 executor.spin_until_future_complete(future, timeout_sec=2.0)
                 if future.done() and future.result().success:
                     return True
+                if future.done() and 'drive fault' in future.result().message \
+                        and recover.wait_for_service(timeout_sec=0.5):
+                    print(f'enable refused ({future.result().message[:80]}...): '
+                          '/legs/recover', flush=True)
+                    executor.spin_until_future_complete(
+                        recover.call_async(Trigger.Request()), timeout_sec=2.0)
             time.sleep(0.5)
         return False
     finally:
