@@ -6,12 +6,15 @@ of 1 and the wire-to-wire latency the schedule implies; each way a cycle can go 
 frame after the tick that should take it, a command after the tick that should send it, an
 RPDO whose value is not the command's) must be counted as such, exactly once.
 """
+import json
 import os
+import subprocess
 import sys
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'benchmarks'))
+BENCHMARKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'benchmarks')
+sys.path.insert(0, BENCHMARKS)
 
 import bench_wire_latency as bench  # noqa: E402
 
@@ -152,3 +155,25 @@ def test_the_sense_phase_layout_is_one_period_from_frame_to_actuation():
     assert r['frame_to_publish_ms'][1] == pytest.approx(sense_s * 1e3, abs=1e-6)
     assert r['early_rpdo_ms'][1] == pytest.approx((sense_s + COMMAND_AFTER_S) * 1e3, abs=1e-6)
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
+
+
+@pytest.mark.ros
+def test_the_robot_case_records_the_loop_end_to_end(ros_domain, tmp_path):
+    # The benchmark hooks into the nodes by name (docs/latency.md, "What the benchmark
+    # relies on"): a rename would leave it recording nothing. A short run of the robot's
+    # process must trace samples from the sensors' frames to the RPDOs; no figure is judged.
+    out = tmp_path / 'wire.json'
+    done = subprocess.run(
+        [sys.executable, os.path.join(BENCHMARKS, 'bench_wire_latency.py'), '--cases',
+         'robot-250', '--duration-s', '3', '--warmup-s', '1', '--domain', str(ros_domain),
+         '--json', str(out)], capture_output=True, text=True, timeout=300,
+        env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    result = json.loads(out.read_text())['robot-250']
+    assert result['enabled'] and result['enabled_share'] > 0.0, result['enabled_share']
+    assert result['cycles'] > 100, result['cycles']
+    # Commands computed from traced samples went out, with the values the controllers sent.
+    assert result['value_checked'] > 50 and result['value_mismatch'] < result['value_checked']
+    p50, p99, worst = result['wire_ms']
+    assert 0.0 < p50 <= p99 <= worst < 1000.0, result['wire_ms']
+    assert 0.0 < result['same_cycle'] <= 1.0
