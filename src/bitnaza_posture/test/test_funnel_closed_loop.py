@@ -109,9 +109,28 @@ def test_property_no_breach_for_bounded_force_rate(
     assert not r.breach.any()
     assert np.all(np.abs(r.error_n) < params.psi0_n)
     assert np.all(np.abs(r.error_n) < r.funnel_n)
-    assert _consecutive_events(r) == 0
+    if rate_hz >= 100.0:
+        # At 20 Hz psi shrinks by 23 % in one tick and an event may fire on the next one
+        # (test_events_on_consecutive_ticks_at_20_hz): Theorem 2's dwell time (0.5 ms) does
+        # not forbid it. From 100 Hz on the tick is short enough that none fired.
+        assert _consecutive_events(r) == 0
     assert r.event.sum() <= 30
     assert np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= params.u_max)
+
+
+def test_events_on_consecutive_ticks_at_20_hz():
+    # Found by the property test above: a 388 N start error, 20 N of noise, a 208 N sine at
+    # 1 Hz, sampled at 20 Hz. psi(50 ms) = 773 N: the gain jumps by a fifth in one tick and the
+    # trigger fires on ticks 1 and 2. Allowed: the corrected Theorem 2 bounds the time between
+    # events below by delta = 0.53 ms only, far under one tick. The funnel still holds.
+    params = make_parameters(750.0, 7.2, 250.0)
+    profile = _sine(208.0, 1.0)
+    r = run_single_leg(params, 20.0, 1.5, profile, noise_std_n=20.0, seed=113,
+                       initial_force_n=profile(0.0) - 388.0, substeps=2)
+    assert feasibility(params).delta_s < 1e-3 < 1.0 / 20.0
+    assert _consecutive_events(r) == 1 and r.event[1] and r.event[2]
+    assert not r.violation.any() and not r.breach.any()
+    assert np.all(np.abs(r.error_n) < r.funnel_n)
 
 
 def test_leg_demo_figure(tmp_path):
