@@ -55,7 +55,7 @@ from bitnaza_drivers.mock.mock_robot import build_simulator, MockRobot, MockRobo
 from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
 from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.config import config_file
+from bitnaza_msgs_py.config import node_cli_args
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_foot_trajectory,
                                       diagnostic_level)
 from bitnaza_msgs_py.node_tools import (destroy_nodes, DiagnosticsPublisher, init_process,
@@ -298,13 +298,6 @@ class MockWireNode(Node):
         super().destroy_node()
 
 
-def _params_file(name: str, extra: Sequence[str] = ()) -> List[str]:
-    args = ['--ros-args', '--params-file', config_file('bitnaza_drivers', name)]
-    for path in extra:
-        args += ['--params-file', path]
-    return args
-
-
 def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = (),
                           params_files: Sequence[str] = ()) -> List[Node]:
     """
@@ -321,7 +314,9 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
         a file's sections apply to the nodes they name); the overrides above still win
     :returns: ``[mock, mti300_driver, leg_can_driver]``; destroy every one of them
     """
-    mock = MockWireNode(context=context, cli_args=_params_file('mock_hardware.yaml', params_files),
+    def cli_args(name: str) -> List[str]:
+        return node_cli_args('bitnaza_drivers', name, params_files)
+    mock = MockWireNode(context=context, cli_args=cli_args('mock_hardware.yaml'),
                         parameter_overrides=list(mock_overrides))
     nodes: List[Node] = [mock]
     try:
@@ -331,12 +326,12 @@ def build_mock_wire_graph(context=None, mock_overrides: Sequence[Parameter] = ()
         # The drivers stamp on the mock's simulated clock when it publishes one.
         clock = [Parameter('use_sim_time', value=True)] if mock.sim_clock is not None else []
         nodes.append(Mti300DriverNode(
-            context=context, cli_args=_params_file('mti300_driver.yaml', params_files),
+            context=context, cli_args=cli_args('mti300_driver.yaml'),
             parameter_overrides=[Parameter('port', value=mock.imu_port),
                                  Parameter('rate_hz', value=imu_rate)] + clock))
         # The driver opens (and owns) its own Bus object on the emulator's channel.
         driver = LegCanDriverNode(
-            context=context, cli_args=_params_file('leg_can_driver.yaml', params_files),
+            context=context, cli_args=cli_args('leg_can_driver.yaml'),
             parameter_overrides=[
                 Parameter('interface', value='virtual'),
                 Parameter('channel', value=mock.can_channel),

@@ -206,7 +206,7 @@ def build_nodes(spec: GraphSpec, context=None) -> list:
     """Create the nodes of :func:`describe` (rclpy Nodes) in the given rclpy context."""
     from rclpy.parameter import Parameter
 
-    from bitnaza_msgs_py.config import config_file
+    from bitnaza_msgs_py.config import node_cli_args
     nodes = []
     for row in describe(spec):
         factory = _node_class(row.node)
@@ -215,9 +215,8 @@ def build_nodes(spec: GraphSpec, context=None) -> list:
             nodes += factory(context=context, mock_overrides=overrides,
                              params_files=spec.params_files)
             continue
-        cli_args = ['--ros-args', '--params-file', config_file(row.package, row.params_file)]
-        for path in spec.params_files:
-            cli_args += ['--params-file', path]
-        nodes.append(factory(context=context, namespace=row.namespace, cli_args=cli_args,
+        nodes.append(factory(context=context, namespace=row.namespace,
+                             cli_args=node_cli_args(row.package, row.params_file,
+                                                    spec.params_files),
                              parameter_overrides=overrides))
     return nodes
