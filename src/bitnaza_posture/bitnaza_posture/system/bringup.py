@@ -247,12 +247,11 @@ class BringupNode(Node):
         """
         direct = []
         for node in nodes:
-            add = getattr(node, 'add_state_listener', None)
-            leg = _leg_of(node)
-            if add is not None and leg is not None and leg not in direct:
-                add(lambda record, leg=leg: self.monitor.add_funnel_state(
+            add = getattr(node, 'add_state_listener', None)      # a funnel controller
+            if add is not None:
+                add(lambda record, leg=node.leg: self.monitor.add_funnel_state(
                     leg, record, self._settled()))
-                direct.append(leg)
+                direct.append(node.leg)
         for leg in contract.LEG_NUMBERS:
             if leg not in direct:
                 self.create_subscription(
@@ -327,14 +326,6 @@ def progress_line(t_s: float, enabled: bool, roll_rad: Optional[float],
     return (f'[bringup] t {t_s:6.1f} s  {"enabled " if enabled else "disabled"}  '
             f'{angles}  |e|max {worst}  events {events:4d}  violations {violations}  '
             f'stops {stops}')
-
-
-def _leg_of(node: Node) -> Optional[int]:
-    """Return the leg number of a controller node (its ``leg`` parameter), else None."""
-    if not node.has_parameter('leg'):
-        return None
-    value = node.get_parameter('leg').value
-    return value if isinstance(value, int) and value in contract.LEG_NUMBERS else None
 
 
 def build_graph(bringup: BringupNode, context=None) -> List[Node]:
