@@ -477,9 +477,6 @@ class Emulators:
             self.emulators.append(emu)
             self.ptys.append(pty)
         self.imu = Mti300Emulator(os.path.join(tmp, 'ttyMTi300'), state=ImuState()).start()
-        self.channels = '[' + ','.join(f"'{p.slave_name}'" for p in self.ptys) + ']'
-        self.legs_param = '[' + ','.join("'" + ','.join(map(str, g)) + "'"
-                                         for g in self.groups) + ']'
 
     def driver_settings(self, rate_hz: float, priority: int) -> Dict[str, object]:
         """Return the CAN driver's parameters that point it at these emulators."""
@@ -500,15 +497,14 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     """Run one process per node against the emulators in this process."""
     emus = Emulators(case, opts, tmp)
     groups, recorders, imu = emus.groups, emus.recorders, emus.imu
-    channels, legs_param = emus.channels, emus.legs_param
     env = child_env(domain, opts.fastdds_xml)
     record = os.path.join(tmp, 'driver.json')
     prof = (lambda name: os.path.join(opts.profile, f'{case.name}-{name}.prof')) \
         if opts.profile else (lambda name: '')
-    driver_args = ['--ros-args', '--params-file', os.path.join(CONFIG, 'leg_can_driver.yaml'),
-                   '-p', 'interface:=slcan', '-p', f'buses.channels:={channels}',
-                   '-p', f'buses.legs:={legs_param}', '-p', f'cycle_rate_hz:={case.rate_hz}',
-                   '-p', f'cycle_thread_priority:={opts.priority}']
+    driver_args = ['--ros-args', '--params-file', os.path.join(CONFIG, 'leg_can_driver.yaml')]
+    for name, value in emus.driver_settings(case.rate_hz, opts.priority).items():
+        # A JSON list is a YAML list: what `-p name:=[...]` parses.
+        driver_args += ['-p', f'{name}:={json.dumps(value) if isinstance(value, list) else value}']
     commands = {
         'leg_can_driver': probe_command('bitnaza_drivers.legs.leg_can_node:main', record,
                                         prof('leg_can_driver'), opts.executor) + driver_args}
@@ -587,14 +583,26 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
         sampler.stop()
     with open(record) as handle:
         data = json.load(handle)
-    bus = data['buses'][0]
-    enabled_t = [t for _tag, _leg, cw, _target, t, _sent in bus['rpdos']
+    return analyse_one_process(case, opts, data['driver'], data['buses'][:1],
+                               [(1, 2, 3, 4, 5, 6)], sampler, tmp)
+
+
+def analyse_one_process(case: Case, opts, driver: Dict[str, list], buses: List[Dict[str, list]],
+                        groups: List[Tuple[int, ...]], sampler, tmp: str) -> dict:
+    """
+    Analyse a run of one process whose legs bringup enabled itself.
+
+    The window starts ``opts.warmup_s`` after the first RPDO with operation enabled (after
+    the first tick when none was).
+    """
+    enabled_t = [t for _tag, _leg, cw, _target, t, _sent in buses[0]['rpdos']
                  if cw & 0x0F == CW_ENABLE_OPERATION]
     enabled = bool(enabled_t)
-    t0 = (enabled_t[0] if enabled else data['driver']['ticks'][0][0]) + opts.warmup_s
+    t0 = (enabled_t[0] if enabled else driver['ticks'][0][0]) + opts.warmup_s
     window = (t0, t0 + opts.duration_s)
-    keep(opts, case, dict(data, window=window, groups=[(1, 2, 3, 4, 5, 6)]), tmp)
-    result = analyse(data['driver'], [bus], [(1, 2, 3, 4, 5, 6)], case.rate_hz, 1e6, window)
+    keep(opts, case, {'driver': driver, 'buses': buses, 'window': window, 'groups': groups},
+         tmp)
+    result = analyse(driver, buses, groups, case.rate_hz, 1e6, window)
     result.update(enabled=enabled, cpu=sampler.share(window))
     return result
 
@@ -641,17 +649,8 @@ def run_robot(case: Case, opts, domain: int, tmp: str) -> dict:
         emus.stop()
     with open(record) as handle:
         data = json.load(handle)
-    buses = [r.records() for r in emus.recorders]
-    enabled_t = [t for _tag, _leg, cw, _target, t, _sent in buses[0]['rpdos']
-                 if cw & 0x0F == CW_ENABLE_OPERATION]
-    enabled = bool(enabled_t)
-    t0 = (enabled_t[0] if enabled else data['driver']['ticks'][0][0]) + opts.warmup_s
-    window = (t0, t0 + opts.duration_s)
-    keep(opts, case, {'driver': data['driver'], 'buses': buses, 'window': window,
-                      'groups': emus.groups}, tmp)
-    result = analyse(data['driver'], buses, emus.groups, case.rate_hz, 1e6, window)
-    result.update(enabled=enabled, cpu=sampler.share(window))
-    return result
+    return analyse_one_process(case, opts, data['driver'],
+                               [r.records() for r in emus.recorders], emus.groups, sampler, tmp)
 
 
 def fmt(values: Sequence[float]) -> str:
