@@ -57,6 +57,27 @@ def wait_for_matched(executor, endpoints: List, timeout_s: float = 5.0) -> bool:
     return wait_for(executor, matched, timeout_s)
 
 
+@contextlib.contextmanager
+def node_with_probe(node, context, executor: str = 'single'):
+    """
+    Yield ``(executor, probe)``: ``node`` and a probe node of its own on one executor.
+
+    The probe holds the test's clients and subscriptions; the executor is shut down and both
+    nodes destroyed afterwards, whatever the test did.
+    """
+    from bitnaza_msgs_py.node_tools import make_executor
+    probe = rclpy.create_node('probe', context=context)
+    spinner = make_executor(executor, context=context)
+    spinner.add_node(node)
+    spinner.add_node(probe)
+    try:
+        yield spinner, probe
+    finally:
+        spinner.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
+
+
 def call_service(executor, client, request, timeout_s: float = 15.0):
     """Call a service, spinning ``executor`` until it answers; assert that it did."""
     assert client.wait_for_service(timeout_sec=10.0), f'{client.srv_name} not available'

@@ -1,13 +1,11 @@
 """AutoStart walks a lifecycle node to active, retrying configure; services drive the rest."""
 import pytest
-import rclpy
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.lifecycle import LifecycleNode
 
 from bitnaza_msgs_py.lifecycle_tools import AutoStart, ManagedState, transition_result
-from bitnaza_msgs_py.node_tools import make_executor
-from bitnaza_msgs_py.testing import wait_for
+from bitnaza_msgs_py.testing import call_service, node_with_probe, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -43,19 +41,9 @@ class _Driver(LifecycleNode):
         return transition_result(True)
 
 
-def _call(executor, client, request):
-    future = client.call_async(request)
-    assert wait_for(executor, future.done, 10.0), 'lifecycle service did not answer'
-    return future.result()
-
-
 def test_autostart_waits_for_the_device_then_activates_once(ros_context):
     node = _Driver(True, context=ros_context)
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         assert wait_for(executor, lambda: node.autostart.attempts >= 3, 10.0)
         assert node.state is ManagedState.UNCONFIGURED
         node.device_present = True
@@ -63,24 +51,16 @@ def test_autostart_waits_for_the_device_then_activates_once(ros_context):
         assert node.autostart.done
         change = probe.create_client(ChangeState, '/toy_driver/change_state')
         assert change.wait_for_service(timeout_sec=10.0)
-        reply = _call(executor, change, ChangeState.Request(
+        reply = call_service(executor, change, ChangeState.Request(
             transition=Transition(id=Transition.TRANSITION_DEACTIVATE)))
         assert reply.success and node.state is ManagedState.INACTIVE
         executor.spin_once(timeout_sec=0.3)
         assert node.state is ManagedState.INACTIVE, 'autostart undid an operator deactivate'
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
 
 
 def test_an_orchestrator_drives_every_transition_and_a_failing_configure(ros_context):
     node = _Driver(False, context=ros_context)
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         change = probe.create_client(ChangeState, '/toy_driver/change_state')
         get = probe.create_client(GetState, '/toy_driver/get_state')
         assert change.wait_for_service(timeout_sec=10.0) and get.wait_for_service(10.0)
@@ -88,43 +68,33 @@ def test_an_orchestrator_drives_every_transition_and_a_failing_configure(ros_con
         assert node.log == [], 'without autostart nothing may happen by itself'
 
         def transition(tid):
-            return _call(executor, change, ChangeState.Request(transition=Transition(id=tid)))
+            return call_service(executor, change,
+                                ChangeState.Request(transition=Transition(id=tid)))
 
         assert not transition(Transition.TRANSITION_CONFIGURE).success   # no device
-        assert _call(executor, get, GetState.Request()).current_state.label == 'unconfigured'
+        state = call_service(executor, get, GetState.Request()).current_state
+        assert state.label == 'unconfigured'
         node.device_present = True
         assert transition(Transition.TRANSITION_CONFIGURE).success
         assert transition(Transition.TRANSITION_ACTIVATE).success
-        assert _call(executor, get, GetState.Request()).current_state.label == 'active'
+        assert call_service(executor, get, GetState.Request()).current_state.label == 'active'
         assert transition(Transition.TRANSITION_DEACTIVATE).success
         assert transition(Transition.TRANSITION_CLEANUP).success
         assert node.log == ['configure', 'configure', 'activate', 'deactivate', 'cleanup']
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
 
 
 def test_an_invalid_transition_is_refused_not_a_crash(ros_context):
     from bitnaza_msgs_py.lifecycle_tools import refuse_invalid_transitions
     node = _Driver(False, context=ros_context)
     refuse_invalid_transitions(node)
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         change = probe.create_client(ChangeState, '/toy_driver/change_state')
         assert change.wait_for_service(timeout_sec=10.0)
-        reply = _call(executor, change, ChangeState.Request(
+        reply = call_service(executor, change, ChangeState.Request(
             transition=Transition(id=Transition.TRANSITION_ACTIVATE)))   # unconfigured
         assert not reply.success
         assert node.log == [] and node.state is ManagedState.UNCONFIGURED
         node.device_present = True
-        reply = _call(executor, change, ChangeState.Request(
+        reply = call_service(executor, change, ChangeState.Request(
             transition=Transition(id=Transition.TRANSITION_CONFIGURE)))
         assert reply.success, 'the node must still serve transitions after a refusal'
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()

@@ -1,12 +1,11 @@
 """ParameterSet through the real parameter services (what ros2 param set calls)."""
 import pytest
-import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from bitnaza_msgs_py.node_tools import make_executor, ParameterSet
-from bitnaza_msgs_py.testing import wait_for
+from bitnaza_msgs_py.testing import node_with_probe, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -33,11 +32,7 @@ def _set(executor, client, node, name, value):
 
 def test_parameter_service_validation(ros_context):
     node = _Tunable(context=ros_context)
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         client = probe.create_client(SetParameters, '/tunable/set_parameters')
         assert client.wait_for_service(timeout_sec=10.0)
         assert node.applied == [{'gain': 1.0, 'limit': 5.0, 'mode': 'a'}]
@@ -54,10 +49,6 @@ def test_parameter_service_validation(ros_context):
         assert node.get_parameter('gain').value == 4.0
         result = _set(executor, client, node, 'limit', 3)     # an int for a double
         assert not result.successful or node.params.values['limit'] == 3.0
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
 
 
 def test_invalid_startup_value_raises(ros_context):
@@ -96,11 +87,7 @@ class _RawCallbackRaises(Node):
 
 def test_a_check_that_raises_rejects_instead_of_crashing(ros_context):
     node = _Fragile(context=ros_context)
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         client = probe.create_client(SetParameters, '/fragile/set_parameters')
         assert client.wait_for_service(timeout_sec=10.0)
         assert _set(executor, client, node, 'a', 1e-300).successful
@@ -109,10 +96,6 @@ def test_a_check_that_raises_rejects_instead_of_crashing(ros_context):
         assert 'ZeroDivisionError' in result.reason and 'cannot be checked' in result.reason
         assert node.params.values['b'] == 1.0
         assert _set(executor, client, node, 'b', 2.0).successful   # still alive and answering
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
 
 
 def test_fuzz_parameters_survives_a_validated_node_and_counts(ros_context):
@@ -172,11 +155,7 @@ class _TableNode(Node):
 def test_declare_table_declares_every_row_and_maps_values_back(ros_context):
     node = _TableNode(context=ros_context, parameter_overrides=[
         Parameter('core.gain', value=3.0)])
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('single', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    try:
+    with node_with_probe(node, ros_context) as (executor, probe):
         assert node.cores[-1].gain == 3.0 and node.cores[-1].mode == 'a'
         descriptor = node.describe_parameter('core.gain')
         assert descriptor.floating_point_range[0].to_value == 10.0
@@ -190,7 +169,3 @@ def test_declare_table_declares_every_row_and_maps_values_back(ros_context):
         assert result.successful, result.reason
         assert wait_for(executor, lambda: node.cores[-1].mode == 'b', 10.0)
         assert node.cores[-1].gain == 3.0
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
