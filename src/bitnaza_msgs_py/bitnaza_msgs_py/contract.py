@@ -142,6 +142,12 @@ def funnel_state_topic(leg: int) -> str:
     return f'{leg_namespace(leg)}/{FUNNEL_STATE_RELATIVE}'
 
 
+def force_loop_topics() -> Tuple[str, ...]:
+    """Return the force loop's topics, sample to command (bringup links them in-process)."""
+    return (LEGS_FORCE.name, LEGS_FORCE_DESIRED.name,
+            *(cylinder_command_topic(leg) for leg in LEG_NUMBERS))
+
+
 # The funnel state record, (field, unit, meaning), in the order of Float64MultiArray.data.
 FUNNEL_STATE_FIELDS: Tuple[Tuple[str, str, str], ...] = (
     ('time_s', 's', 'stamp of the force sample this tick answers'),

@@ -30,6 +30,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.messages import (build_cylinder_command, build_diagnostic_status,
                                       build_funnel_state, ContractError, diagnostic_level,
                                       parse_leg_forces, seconds_from_time)
@@ -145,8 +146,9 @@ class FunnelControllerNode(Node):
         self._index = self.leg - 1
         self._leg_name = contract.leg_name(self.leg)
 
-        self._command_pub = self.create_publisher(
-            JointState, contract.CYLINDER_COMMAND_RELATIVE, qos_for(contract.CYLINDER_COMMAND))
+        self._command_pub = create_linked_publisher(
+            self, JointState, contract.CYLINDER_COMMAND_RELATIVE,
+            qos_for(contract.CYLINDER_COMMAND))
         self._state_pub = self.create_publisher(
             Float64MultiArray, contract.FUNNEL_STATE_RELATIVE, qos_for(contract.FUNNEL_STATE))
         self._diagnostics = DiagnosticsPublisher(self)

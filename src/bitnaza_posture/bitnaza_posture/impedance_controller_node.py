@@ -31,6 +31,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from bitnaza_msgs_py import contract, messages, robot
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
@@ -116,8 +117,9 @@ class ImpedanceControllerNode(Node):
         self.params = ParameterSet(self, on_change=self._apply)
         self.leg = self.params.declare_table(TABLE)['leg']
         self._name = contract.leg_name(self.leg)
-        self._cmd_pub = self.create_publisher(JointState, contract.CYLINDER_COMMAND_RELATIVE,
-                                              qos_for(contract.CYLINDER_COMMAND))
+        self._cmd_pub = create_linked_publisher(self, JointState,
+                                                contract.CYLINDER_COMMAND_RELATIVE,
+                                                qos_for(contract.CYLINDER_COMMAND))
         self._diagnostics = DiagnosticsPublisher(self)
         self.create_subscription(JointState, contract.LEGS_FORCE.name, self._on_force,
                                  qos_for(contract.LEGS_FORCE))

@@ -25,6 +25,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from bitnaza_msgs_py import contract, messages, robot
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.messages import diagnostic_level, Level
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.parameter_table import Param, ParameterTable
@@ -174,8 +175,8 @@ class PosturePlannerNode(Node):
                                                  contract.POSTURE_REFERENCE.name,
                                                  self._on_reference,
                                                  qos_for(contract.POSTURE_REFERENCE))
-        self._pub = self.create_publisher(JointState, contract.LEGS_FORCE_DESIRED.name,
-                                          qos_for(contract.LEGS_FORCE_DESIRED))
+        self._pub = create_linked_publisher(self, JointState, contract.LEGS_FORCE_DESIRED.name,
+                                            qos_for(contract.LEGS_FORCE_DESIRED))
         self._diagnostics = DiagnosticsPublisher(self)
         self.params.finish()
 

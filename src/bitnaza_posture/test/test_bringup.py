@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.messages import build_leg_forces
+from bitnaza_msgs_py.messages import build_cylinder_command, build_leg_forces
 from bitnaza_msgs_py.node_tools import make_executor
 from bitnaza_msgs_py.qos import qos_for
 from bitnaza_msgs_py.testing import wait_for
@@ -543,5 +543,111 @@ def test_the_report_takes_the_funnel_states_in_process(ros_context, controller):
             assert session.bringup.funnel_states_in_process == []
             assert monitor.funnel_ticks == [0] * 6
             assert subscribed == [1] * 6
+    finally:
+        session.close()
+
+
+# -- the force loop in-process (docs/latency.md) -----------------------------------------
+def _wire_session(ros_context, *extra):
+    return bringup.BringupSession(ros_context, [
+        Parameter('hardware', value='mock_wire'), Parameter('progress_period_s', value=0.0),
+        Parameter('course', value='flat'), Parameter('speed_m_per_s', value=0.0),
+        Parameter('duration_s', value=60.0), *extra])
+
+
+def _publisher(node, topic):
+    (pub,) = [p for p in node.publishers if p.topic_name == topic]
+    return pub
+
+
+def _spy_commands(driver):
+    # The supervisor's intake is where every accepted command ends (the node's checks done).
+    calls = []
+    original = driver.supervisor.command
+
+    def command(leg, velocity, now_s):
+        calls.append((leg, velocity))
+        return original(leg, velocity, now_s)
+    driver.supervisor.command = command
+    return calls
+
+
+def test_the_force_loop_runs_inside_the_drivers_publish(ros_context):
+    session = _wire_session(ros_context)
+    try:
+        links = session.in_process.linked
+        assert sorted(links) == sorted(contract.force_loop_topics()), session.in_process.kept
+        controllers = [f'{contract.leg_namespace(leg)}/funnel_controller'
+                       for leg in contract.LEG_NUMBERS]
+        # The planner before the controllers, bringup's report last.
+        assert links[contract.LEGS_FORCE.name] == ['/posture_planner', *controllers,
+                                                   '/bringup']
+        assert links[contract.LEGS_FORCE_DESIRED.name] == controllers
+        for leg in contract.LEG_NUMBERS:
+            assert links[contract.cylinder_command_topic(leg)] == ['/leg_can_driver']
+        assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
+        session.spin_for(1.0)
+        driver = session.node('leg_can_driver')
+        calls = _spy_commands(driver)
+        planner = session.node('posture_planner')
+        published = planner.published_count
+        stamp = driver.get_clock().now().to_msg()
+        _publisher(driver, contract.LEGS_FORCE.name).publish(
+            build_leg_forces(stamp, driver.tare.corrected(driver.last_result.forces_n)))
+        # Sample -> planner -> six controllers -> six commands in the driver's intake, all
+        # before publish() returned: no executor turn, no DDS hop.
+        assert sorted(leg for leg, _ in calls) == list(contract.LEG_NUMBERS)
+        assert planner.published_count == published + 1
+        assert session.bringup.monitor.force_samples > 0
+    finally:
+        session.close()
+
+
+def test_without_the_in_process_loop_the_commands_come_over_dds(ros_context):
+    session = _wire_session(ros_context, Parameter('in_process_loop', value=False))
+    try:
+        assert session.in_process.linked == {}
+        assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
+        driver = session.node('leg_can_driver')
+        calls = _spy_commands(driver)
+        stamp = driver.get_clock().now().to_msg()
+        _publisher(driver, contract.LEGS_FORCE.name).publish(
+            build_leg_forces(stamp, driver.tare.corrected(driver.last_result.forces_n)))
+        assert calls == []                       # not yet: they need the executor
+        assert session.spin_for(5.0, until=lambda: len(calls) >= 6)
+    finally:
+        session.close()
+
+
+OUTSIDER_VELOCITY = 0.0123456
+
+
+def test_a_linked_command_gets_every_check_and_outsiders_are_not_heard(ros_context):
+    session = _wire_session(ros_context)
+    try:
+        assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
+        driver = session.node('leg_can_driver')
+        controller = session.node('funnel_controller', contract.leg_namespace(2))
+        bad = build_cylinder_command(driver.get_clock().now().to_msg(), 2, 0.0)
+        bad.velocity = [math.nan]
+        before = driver.intake.total()
+        _publisher(controller, contract.cylinder_command_topic(2)).publish(bad)
+        assert driver.intake.total() == before + 1
+        assert driver.intake.rejected[2] == {'contract': 1}
+        # A second publisher on a linked command topic, from another node: the driver
+        # listens to its own process's controller only.
+        calls = _spy_commands(driver)
+        outsider = session.bringup.create_publisher(
+            JointState, contract.cylinder_command_topic(3), qos_for(contract.CYLINDER_COMMAND))
+        for _ in range(20):
+            outsider.publish(build_cylinder_command(driver.get_clock().now().to_msg(), 3,
+                                                    OUTSIDER_VELOCITY))
+            session.spin_for(0.02)
+        assert driver.intake.rejected[3] == {}
+        # Leg 3's commands in the meantime all came from its controller, at the loop's rate.
+        leg_3 = [velocity for leg, velocity in calls if leg == 3]
+        assert len(leg_3) >= 5 and OUTSIDER_VELOCITY not in leg_3
+        controller_3 = session.node('funnel_controller', contract.leg_namespace(3))
+        assert controller_3.commands_published > 0
     finally:
         session.close()

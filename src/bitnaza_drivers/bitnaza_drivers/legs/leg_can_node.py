@@ -55,6 +55,7 @@ from bitnaza_drivers.legs.operator_interface import (check_stop_rules, check_tar
                                                      tare_diagnostics)
 from bitnaza_drivers.legs.slcan_bus import diagnostic_counts, SlcanBus
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.lifecycle_tools import DeviceDriverNode, ManagedState, transition_result
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_leg_forces, diagnostic_level, Level)
@@ -209,8 +210,9 @@ class LegCanDriverNode(DeviceDriverNode):
         self._start_s = time.monotonic()
         # Plain publishers gated by the node (a LifecyclePublisher drops silently, and
         # /diagnostics goes out in every state).
-        self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
-                                                qos_for(contract.LEGS_FORCE))
+        # /legs/force is the loop's first hop: linked in bringup's process (in_process).
+        self._force_pub = create_linked_publisher(self, JointState, contract.LEGS_FORCE.name,
+                                                  qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                 qos_for(contract.LEGS_CYLINDER_STATE))
         self.intake = create_command_subscriptions(self, self._command,

@@ -48,6 +48,7 @@ from bitnaza_drivers.mock.mock_robot import (fault_conflict, MockRobot, MockRobo
                                              SimClock)
 from bitnaza_drivers.mock.physics import RobotSimulator
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
                                       build_foot_trajectory, build_imu_from_rpy,
                                       build_leg_forces, build_rpy, diagnostic_level, Level)
@@ -251,8 +252,9 @@ class MockHardwareNode(Node):
         self._imu_stddev = (max(imu.orientation_stddev_rad(), 1e-6),
                             max(imu.gyro_stddev_rad_per_s(), 1e-6),
                             max(imu.accel_stddev_m_per_s2(), 1e-6))
-        self._force_pub = self.create_publisher(JointState, contract.LEGS_FORCE.name,
-                                                qos_for(contract.LEGS_FORCE))
+        # The driver's first hop of the loop, linked in bringup's process as the driver's is.
+        self._force_pub = create_linked_publisher(self, JointState, contract.LEGS_FORCE.name,
+                                                  qos_for(contract.LEGS_FORCE))
         self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
                                                 qos_for(contract.LEGS_CYLINDER_STATE))
         self._foot_pub = self.create_publisher(JointState, contract.LEGS_FOOT_TRAJECTORY.name,

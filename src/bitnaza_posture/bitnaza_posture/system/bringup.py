@@ -34,6 +34,7 @@ from std_srvs.srv import SetBool
 
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.config import config_file  # noqa: F401 (scripts/demo.py imports it here)
+from bitnaza_msgs_py.in_process import InProcessLinks, link_in_process
 from bitnaza_msgs_py.messages import (ContractError, joint_values, parse_funnel_state,
                                       parse_imu)
 from bitnaza_msgs_py.node_tools import (init_process, make_executor, ParameterSet,
@@ -87,6 +88,10 @@ TABLE = ParameterTable({'graph': GraphSpec()}, [
           default=1.0),
     Param('executor', 'rclpy executor (auto: the EventsExecutor)', default='auto',
           choices=EXECUTORS, read_only=True),
+    Param('in_process_loop', 'deliver the force loop (/legs/force, /legs/force_desired, '
+          '/leg_<i>/cylinder_command) between the nodes of this process by direct call '
+          'instead of DDS (still published for other processes; docs/latency.md)',
+          default=True, read_only=True),
     Param('report_json', 'write the posture report here (empty: no file)', default=''),
 ])
 
@@ -363,6 +368,13 @@ class BringupSession:
                                    parameter_overrides=parameter_overrides or [])
         self.nodes = build_graph(self.bringup, context)
         self.bringup.observe_funnel_states(self.nodes)
+        # Before the executor takes the nodes: linking destroys the DDS subscriptions it
+        # replaces. Bringup's own node last: the loop first, the report after it.
+        self.in_process = InProcessLinks()
+        if self.bringup.value['in_process_loop']:
+            self.in_process = link_in_process([*self.nodes, self.bringup],
+                                              contract.force_loop_topics())
+            self.bringup.get_logger().info(f'in-process loop: {self.in_process.summary()}')
         self.executor = make_executor(self.bringup.value['executor'], context=context)
         for node in [self.bringup, *self.nodes]:
             self.executor.add_node(node)
