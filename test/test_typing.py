@@ -40,8 +40,10 @@ CORE_MODULES = [
 
 
 def test_mypy_core_modules():
+    # No cache: an incremental cache left by an earlier run once reported a module attribute
+    # missing after that module had changed (src/.mypy_cache, not in git).
     result = subprocess.run(
         [sys.executable, '-m', 'mypy', '--ignore-missing-imports', '--follow-imports=silent',
-         *CORE_MODULES],
+         '--cache-dir=/dev/null', *CORE_MODULES],
         cwd=SRC, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
