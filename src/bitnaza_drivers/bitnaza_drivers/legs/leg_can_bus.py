@@ -102,7 +102,9 @@ class MasterConfig:
         starts again after this long (an abort or a wrong read-back waits for recover)
     :param close_stop_time_s: time between the quick stop and the disable voltage on close
     :param sense_deadline_fraction: the sense phase runs at the latest this fraction of the
-        period after the tick when a force frame is missing (the caller's fallback timer)
+        period after the tick when a force frame is missing (the caller's fallback timer);
+        0.6 leaves an in-process loop (0.5 ms p50, 1.1 ms p99) its time and lets frames
+        that come late over a slow adapter still count (docs/latency.md)
     """
 
     counts_per_metre: float = 1_000_000.0
@@ -127,7 +129,7 @@ class MasterConfig:
     sdo_retries: int = 3
     sdo_silence_retry_s: float = 2.0
     close_stop_time_s: float = 0.1
-    sense_deadline_fraction: float = 0.4
+    sense_deadline_fraction: float = 0.6
 
     @property
     def consumer_time_s(self) -> float:

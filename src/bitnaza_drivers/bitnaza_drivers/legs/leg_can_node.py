@@ -123,6 +123,10 @@ TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES, **TARE_SOUR
     Param('cycle_thread_priority', 'SCHED_FIFO priority of the thread running the control '
           'cycle (0: normal scheduling; needs CAP_SYS_NICE or an rtprio limit, else a '
           'warning) (read-only after start-up)', '', 0, 99, default=0, read_only=True),
+    Param('sense_deadline_fraction', 'when a force frame of this SYNC is missing, the sense '
+          'phase publishes /legs/force this fraction of the cycle after the tick (the last '
+          'valid values); the loop has the rest of the cycle to get the commands in',
+          '1', 0.1, 0.9, field='master.sense_deadline_fraction', read_only=True),
     Param('enable_timeout_s', 'no enable progress this long is a fault', 's', 0.05, 30.0,
           field='master.enable_timeout_s', read_only=True),
     Param('rated_torque_nm', 'rated torque (torque actual is per mille)', 'N m', 0.0, 1e4,
