@@ -50,7 +50,6 @@ PROBE = os.path.join(HERE, 'wire_probe.py')
 CONFIG = os.path.join(TOP, 'config')
 CLOCK_TICK = os.sysconf('SC_CLK_TCK')
 CW_ENABLE_OPERATION = 0x0F
-EARLY_PUBLISH_S = 0.0002    # what-if layout: frames in -> /legs/force published
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
@@ -98,19 +97,27 @@ def _syncs_lost(ticks: Sequence[float], syncs: Sequence[float],
 
 
 def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List[Tuple[int, ...]],
-            rate_hz: float, counts_per_metre: float, window: Tuple[float, float]) -> dict:
+            rate_hz: float, counts_per_metre: float, window: Tuple[float, float],
+            sense_deadline_fraction: float = 0.6) -> dict:
     """
     Return the figures of one run from the driver's and the emulators' records.
 
     A publish belongs to tick n, the last tick (the driver's n-th cycle, 0-based) started
     before it: the sense phase after tick n (``LegCanMaster.sense``) publishes the answers to
-    the SYNC of tick n, a driver that publishes from the tick itself the answers to the SYNC
-    of tick n - 1; in time means the freshest sample is no older than the SYNC of tick n - 1,
-    and the commands computed from it go out in the RPDOs of tick n + 1. A published value is
+    the SYNC of tick n. In time means every published value is a frame sent after tick n
+    started (a value of the SYNC before, published again at the sense deadline, is not; until
+    2026-12-15 the analysis still accepted it, from the layout before the sense phase) and the
+    commands computed from it go out in the RPDOs of tick n + 1. A published value is
     traced back to its frame by value (0.01 N; the sensors' noise makes them distinct) among
     the frames sent before the publish; the RPDO of tick k for a leg is the first one sent
     after tick k started (python-can's stamp: the send on the virtual bus, the adapter's
     parse on slcan). Every time is ``time.monotonic`` (one clock for every process).
+
+    A tick whose SYNC some sensor answered only after the driver's sense deadline
+    (``sense_deadline_fraction`` of the period after the tick started; the driver's default)
+    is *device late*: no graph can carry that sample in its cycle. ``same_cycle_devices_in_time``
+    is the ratio over the other ticks: the graph's own share, apart from emulators that share
+    the machine's two cores with it (on the robot the devices are hardware).
     """
     period_s = 1.0 / rate_hz
     for key in ('ticks', 'forces', 'commands'):
@@ -174,22 +181,30 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         if n is not None and (n, leg) not in produced:
             produced[(n, leg)] = t
     lo, hi = window
-    wire, wire_all6, loop, slack, early_wire, waited = [], [], [], [], [], []
+    wire, wire_all6, loop, slack, waited = [], [], [], [], []
     early_rpdo = []
-    early_same = early_counted = 0
     same = late = reused = input_late = lost = counted = 0
+    device_late = same_in_time = 0
+    deadline_s = sense_deadline_fraction * period_s
     value_checked = value_mismatch = 0
     for n, start in enumerate(ticks):
         if not lo <= start <= hi or n < 1 or n + 6 >= len(ticks):
             continue
         counted += 1
-        # In time: every published value is a frame answering the SYNC of tick n - 1 (a
-        # driver publishing from its tick) or of tick n (from the sense phase).
+        # In time: every published value is a frame answering the SYNC of tick n, sent after
+        # tick n started (the sense phase publishes this SYNC's answers; a value of the SYNC
+        # before, published again at the deadline, is a sample of the cycle before).
         published = force_time.get(n, start)
-        ok = all(ticks[n - 1] <= sample.get((n, leg), -math.inf) < published
+        ok = all(start <= sample.get((n, leg), -math.inf) < published
                  for leg in range(1, 7))
         if not ok:
             input_late += 1
+        answered = True
+        for leg in range(1, 7):
+            i = bisect.bisect_left(frame_t[leg], start)
+            if i >= len(frame_t[leg]) or frame_t[leg][i] > start + deadline_s:
+                answered = False
+        device_late += not answered
         worst = -math.inf
         if n in force_time:
             waited.extend(force_time[n] - sample[(n, leg)] for leg in range(1, 7)
@@ -231,22 +246,9 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
                               if (n, leg) in sample)
         if ok:
             same += 1
+            same_in_time += answered
         if worst > -math.inf:
             wire_all6.append(worst)
-        # Early publish (what-if): /legs/force as soon as the six frames answering the SYNC
-        # of tick n - 1 are in, the commands the same loop time later; in the cycle if they
-        # are in before tick n starts (its RPDOs, applied at the SYNC of tick n: one period
-        # from sample to actuation instead of two).
-        sent = []
-        for leg in range(1, 7):
-            i = bisect.bisect_left(frame_t[leg], ticks[n - 1])
-            sent.append(frame_t[leg][i] if i < len(frame_t[leg]) else None)
-        if all(t is not None for t in sent + took) and n in force_time:
-            early_counted += 1
-            ready = max(sent) + EARLY_PUBLISH_S + max(took) - force_time[n]
-            out = start if ready < start else ticks[n + 1]
-            early_same += ready < start
-            early_wire.extend(out - t for t in sent)
 
     window_rpdos = [r for leg in rpdos for r in rpdos[leg] if lo <= r[0] <= hi]
     enabled_share = sum(1 for r in window_rpdos if r[1] & 0x0F == CW_ENABLE_OPERATION) \
@@ -257,6 +259,9 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'cycles': counted, 'rate_hz': len(inside) / max(1e-9, hi - lo),
         'enabled_share': enabled_share, 'same_cycle': same / counted if counted else math.nan,
         'input_late': input_late, 'late': late, 'reused': reused, 'lost': lost,
+        'device_late': device_late,
+        'same_cycle_devices_in_time': same_in_time / (counted - device_late)
+        if counted > device_late else math.nan,
         'syncs_lost': _syncs_lost(ticks, syncs, window),
         'wire_ms': [1e3 * percentile(wire, q) for q in (50, 99, 100)],
         'wire_all6_ms': [1e3 * percentile(wire_all6, q) for q in (50, 99, 100)],
@@ -268,8 +273,6 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'period_max_ms': 1e3 * max(intervals) if intervals else math.nan,
         'value_checked': value_checked, 'value_mismatch': value_mismatch,
         'period_s': period_s,
-        'early_same_cycle': early_same / early_counted if early_counted else math.nan,
-        'early_wire_ms': [1e3 * percentile(early_wire, q) for q in (50, 99, 100)],
         'early_rpdo_ms': [1e3 * percentile(early_rpdo, q) for q in (50, 99, 100)],
     }
 
@@ -454,11 +457,26 @@ class Emulators:
 
     def __init__(self, case: Case, opts, tmp: str) -> None:
         """Start the emulators of ``case`` (one bus at 250 Hz, two at 500 Hz)."""
+        stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
+        # The devices answer a SYNC in hardware time on the robot; here they are threads of
+        # this process. --device-priority gives them SCHED_FIFO (threads inherit the policy
+        # of the thread that starts them), so a starved emulator does not count as a late
+        # graph; the main thread goes back to normal once they run.
+        restore = None
+        if opts.device_priority > 0:
+            restore = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.device_priority))
+        try:
+            self._start(case, opts, tmp, stiffness)
+        finally:
+            if restore is not None:
+                os.sched_setscheduler(0, restore[0], restore[1])
+
+    def _start(self, case: Case, opts, tmp: str, stiffness: float) -> None:
         from bitnaza_drivers.mock.can_emulator import LegCanEmulator
         from bitnaza_drivers.mock.mti300_emulator import ImuState, Mti300Emulator
         from bitnaza_drivers.mock.slcan_pty import SlcanPtyBus
         from bitnaza_msgs_py import robot
-        stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
         self.groups = [(1, 2, 3, 4, 5, 6)] if case.buses == 1 else [(1, 2, 3), (4, 5, 6)]
         self.recorders, self.emulators, self.ptys = [], [], []
         for legs in self.groups:
@@ -673,6 +691,8 @@ def main(argv=None) -> int:
                         help="override every node's executor (default: the nodes' own)")
     parser.add_argument('--priority', type=int, default=0,
                         help="the driver's cycle_thread_priority (SCHED_FIFO; 0: normal)")
+    parser.add_argument('--device-priority', type=int, default=0,
+                        help="the emulators' threads' SCHED_FIFO priority (0: normal)")
     parser.add_argument('--profile', default='', help='cProfile every process into this dir')
     parser.add_argument('--domain', type=int, default=int(os.environ.get(
         'BENCH_WIRE_DOMAIN_ID', '55')))
@@ -689,10 +709,10 @@ def main(argv=None) -> int:
           f'{f", cycle_thread_priority {opts.priority}" if opts.priority else ""}'
           f'{", PROFILED (cProfile: latencies are not representative)" if opts.profile else ""}',
           flush=True)
-    header = ('| case | buses | cycles (Hz) | legs enabled | same-cycle | wire-to-wire p50 / p99 '
-              '/ max [ms] | all six p50 / p99 / max | loop force->intake p50 / p99 / max | '
-              'slack p1 / p50 | input late / late / reused / lost | early publish (what-if): '
-              'same-cycle, wire p50 / p99 | CPU per process (% of a core) |')
+    header = ('| case | buses | cycles (Hz) | legs enabled | same-cycle (devices in time; '
+              'device late) | wire-to-wire p50 / p99 / max [ms] | all six p50 / p99 / max | '
+              'loop force->intake p50 / p99 / max | slack p1 / p50 | '
+              'input late / late / reused / lost | CPU per process (% of a core) |')
     rows, results, failed = [], {}, []
     by_name = {c.name: c for c in CASES}
     for i, name in enumerate(opts.cases):
@@ -716,10 +736,11 @@ def main(argv=None) -> int:
         per = ', '.join(f'{n} {100 * v:.0f}' for n, v in cpu.items())
         rows.append(f'| {name}{"" if r["enabled"] else " (NOT ENABLED)"} | {case.buses} | '
                     f'{r["cycles"]} ({r["rate_hz"]:.0f}) | {100 * r["enabled_share"]:.0f} % | '
-                    f'{100 * r["same_cycle"]:.2f} % | {fmt(r["wire_ms"])} | '
-                    f'{fmt(r["wire_all6_ms"])} | {fmt(r["loop_ms"])} | {fmt(r["slack_ms"])} | '
+                    f'{100 * r["same_cycle"]:.2f} % '
+                    f'({100 * r["same_cycle_devices_in_time"]:.2f} %; {r["device_late"]}) | '
+                    f'{fmt(r["wire_ms"])} | {fmt(r["wire_all6_ms"])} | {fmt(r["loop_ms"])} | '
+                    f'{fmt(r["slack_ms"])} | '
                     f'{r["input_late"]} / {r["late"]} / {r["reused"]} / {r["lost"]} | '
-                    f'{100 * r["early_same_cycle"]:.2f} %, {fmt(r["early_wire_ms"][:2])} | '
                     f'graph {100 * total:.0f}: {per} |')
         print(f'{name}: done (frame sent -> /legs/force published p50 / p99 / max '
               f'{fmt(r["frame_to_publish_ms"])} ms, early RPDO what-if (frame sent -> sixth '

@@ -23,13 +23,13 @@ CYCLES = 200
 LEGS = (1, 2, 3, 4, 5, 6)
 SYNC_AFTER_S = 0.0003       # tick start -> SYNC at the drives
 FRAME_AFTER_S = 0.0005      # tick start -> force frames sent by the sensors
-PUBLISH_AFTER_S = 0.0002    # tick start -> /legs/force published
+PUBLISH_AFTER_S = 0.0002    # the last frame -> /legs/force published (the sense phase)
 COMMAND_AFTER_S = 0.0012    # publish -> command in the driver's intake
 RPDO_AFTER_S = 0.0001       # tick start -> RPDO at the drive
 
 
 def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
-             publish_after_s=PUBLISH_AFTER_S):
+             publish_after_s=FRAME_AFTER_S + PUBLISH_AFTER_S):
     """
     Return (driver, bus) records of a run in which every step is on time except as asked.
 
@@ -37,8 +37,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
     :param late_command: (tick, leg): the command computed from that tick's publish arrives
         after the next tick started
     :param wrong_rpdo: (tick, leg): that RPDO carries another value than the command
-    :param publish_after_s: tick start -> /legs/force published (after FRAME_AFTER_S: the
-        sense phase publishes this tick's SYNC's frames)
+    :param publish_after_s: tick start -> /legs/force published (the sense phase, after the
+        frames of this tick's SYNC)
     """
     ticks = [(1.0 + n * PERIOD_S, 1.0 + n * PERIOD_S + 0.0004) for n in range(CYCLES)]
     frames, rpdos, syncs, forces, commands = [], [], [], [], []
@@ -60,7 +60,7 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
         start = ticks[n][0]
         t_pub = start + publish_after_s
         # What the driver publishes: the newest frame sent before it took them.
-        taken = min(t_pub, start) if publish_after_s < FRAME_AFTER_S else t_pub
+        taken = t_pub
         efforts = []
         for leg in LEGS:
             newest = max((f for f in frames if f[1] == leg and f[3] < taken),
@@ -97,38 +97,43 @@ def analyse(driver, bus):
 def test_perfect_schedule_is_all_same_cycle_with_the_implied_latency():
     r = analyse(*schedule())
     assert r['cycles'] > 150
-    assert r['same_cycle'] == 1.0
+    assert r['same_cycle'] == 1.0 == r['same_cycle_devices_in_time']
     assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
-    # Frame at tick n - 1 + 0.5 ms, carried by the RPDO of tick n + 1 at + 0.1 ms.
-    expected_ms = (2 * PERIOD_S - FRAME_AFTER_S + RPDO_AFTER_S) * 1e3
+    assert r['device_late'] == 0
+    # The sense phase: frame at tick n + 0.5 ms, carried by the RPDO of tick n + 1 at
+    # + 0.1 ms: one period from sample to actuation.
+    expected_ms = (PERIOD_S - FRAME_AFTER_S + RPDO_AFTER_S) * 1e3
     for figure in r['wire_ms'] + r['wire_all6_ms']:
         assert figure == pytest.approx(expected_ms, abs=1e-6)
     assert r['loop_ms'][1] == pytest.approx(COMMAND_AFTER_S * 1e3, abs=1e-6)
     assert r['slack_ms'][0] == pytest.approx(
-        (PERIOD_S - PUBLISH_AFTER_S - COMMAND_AFTER_S) * 1e3, abs=1e-6)
+        (PERIOD_S - FRAME_AFTER_S - PUBLISH_AFTER_S - COMMAND_AFTER_S) * 1e3, abs=1e-6)
+    assert r['frame_to_publish_ms'][1] == pytest.approx(PUBLISH_AFTER_S * 1e3, abs=1e-6)
+    assert r['early_rpdo_ms'][1] == pytest.approx((PUBLISH_AFTER_S + COMMAND_AFTER_S) * 1e3,
+                                                  abs=1e-6)
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
     assert r['syncs_lost'] == 0
-    # What-if early publish: ready 1.9 ms after tick n - 1, out with tick n's RPDOs.
-    assert r['early_same_cycle'] == 1.0
-    assert r['early_wire_ms'][1] == pytest.approx((PERIOD_S - FRAME_AFTER_S) * 1e3, abs=1e-6)
 
 
 def test_a_late_command_costs_its_cycle():
     r = analyse(*schedule(late_command=(100, 3)))
     assert r['cycles'] - round(r['same_cycle'] * r['cycles']) == 1
+    # The devices answered in time: the miss is the graph's.
+    assert r['device_late'] == 0 and r['same_cycle_devices_in_time'] == r['same_cycle'] < 1.0
     # Tick 101 sends leg 3's older command again (reused); by tick 102 the command of the
     # next sample has arrived, so the late one never goes out (lost).
     assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 1, 1)
-    # Early publish would have missed tick 101 with it too (2.3 ms loop after 0.5 + 0.2 ms).
-    assert r['early_same_cycle'] < 1.0
 
 
-def test_a_frame_after_its_tick_is_an_input_miss():
+def test_a_frame_after_the_sense_deadline_is_an_input_miss_of_the_device():
     r = analyse(*schedule(late_frame=(100, 2)))
-    # Tick 101 republishes leg 2's older frame (input late); tick 102 publishes it.
+    # The sense phase of tick 100 publishes leg 2's value of SYNC 99 again: a sample of the
+    # cycle before (input late; the rule before 2026-12-15 let it pass, it was sent after
+    # tick 99 started). The sensor answered after the driver's deadline: the device's miss.
     assert r['input_late'] == 1
     assert r['cycles'] - round(r['same_cycle'] * r['cycles']) == 1
     assert r['late'] == 0
+    assert r['device_late'] == 1 and r['same_cycle_devices_in_time'] == 1.0
 
 
 def test_an_rpdo_with_another_value_than_its_command_is_counted():
@@ -141,20 +146,6 @@ def test_a_driver_record_without_commands_fails_with_the_reason():
     driver['commands'] = []
     with pytest.raises(ValueError, match='no commands of leg_can_driver'):
         analyse(driver, bus)
-
-
-def test_the_sense_phase_layout_is_one_period_from_frame_to_actuation():
-    sense_s = 0.0002                # the last frame -> the sense phase publishes
-    r = analyse(*schedule(publish_after_s=FRAME_AFTER_S + sense_s))
-    assert r['same_cycle'] == 1.0
-    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
-    # Frame at tick n + 0.5 ms, carried by the RPDO of tick n + 1 at + 0.1 ms.
-    expected_ms = (PERIOD_S - FRAME_AFTER_S + RPDO_AFTER_S) * 1e3
-    for figure in r['wire_ms'] + r['wire_all6_ms']:
-        assert figure == pytest.approx(expected_ms, abs=1e-6)
-    assert r['frame_to_publish_ms'][1] == pytest.approx(sense_s * 1e3, abs=1e-6)
-    assert r['early_rpdo_ms'][1] == pytest.approx((sense_s + COMMAND_AFTER_S) * 1e3, abs=1e-6)
-    assert r['value_checked'] > 900 and r['value_mismatch'] == 0
 
 
 @pytest.mark.ros
