@@ -143,9 +143,13 @@ def funnel_state_topic(leg: int) -> str:
 
 
 def force_loop_topics() -> Tuple[str, ...]:
-    """Return the force loop's topics, sample to command (bringup links them in-process)."""
+    """
+    Return the force loop's topics, sample to command, and the planner's rod state.
+
+    Bringup delivers them between its own nodes by direct call (``in_process``).
+    """
     return (LEGS_FORCE.name, LEGS_FORCE_DESIRED.name,
-            *(cylinder_command_topic(leg) for leg in LEG_NUMBERS))
+            *(cylinder_command_topic(leg) for leg in LEG_NUMBERS), LEGS_CYLINDER_STATE.name)
 
 
 # The funnel state record, (field, unit, meaning), in the order of Float64MultiArray.data.

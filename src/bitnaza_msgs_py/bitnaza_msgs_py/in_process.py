@@ -33,16 +33,28 @@ from typing import Callable, Dict, Iterable, List, Sequence
 
 from rclpy.node import Node
 from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy
 from rclpy.subscription import Subscription
 
 
 class LinkedPublisher(Publisher):
-    """A publisher that also calls its in-process subscribers' callbacks with each message."""
+    """
+    A publisher that also calls its in-process subscribers' callbacks with each message.
+
+    It serialises and writes a message to DDS only while a DDS subscription is matched (in
+    another process, or one not linked here): a volatile topic's message with no reader is
+    dropped by DDS anyway, and the write costs 5 to 25 us of the loop's thread per message.
+    A publisher whose durability keeps messages for late joiners (transient local) always
+    writes. ``dds_skipped`` counts the messages not written.
+    """
 
     def __init__(self, *args, **kwargs) -> None:
         """Create the publisher (``Node.create_publisher(..., publisher_class=...)``)."""
         super().__init__(*args, **kwargs)
         self._local: List[Callable[[object], None]] = []
+        self._keeps_for_late_joiners = \
+            self.qos_profile.durability != DurabilityPolicy.VOLATILE
+        self.dds_skipped = 0
 
     @property
     def local_subscriber_count(self) -> int:
@@ -54,8 +66,11 @@ class LinkedPublisher(Publisher):
         self._local.append(callback)
 
     def publish(self, msg) -> None:
-        """Publish ``msg`` over DDS, then hand it to every in-process subscriber."""
-        super().publish(msg)
+        """Publish ``msg`` over DDS (if read there), then hand it to every in-process one."""
+        if self._keeps_for_late_joiners or self.get_subscription_count():
+            super().publish(msg)
+        else:
+            self.dds_skipped += 1
         for deliver in self._local:
             deliver(msg)
 

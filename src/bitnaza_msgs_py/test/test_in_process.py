@@ -117,3 +117,40 @@ def test_a_linked_callback_that_raises_leaves_the_publish_call(ros_context):
             pub.publish(Float64(data=0.0))
     finally:
         _destroy(source, sink)
+
+
+def test_no_dds_write_without_a_dds_reader_but_one_as_soon_as_a_reader_matches(ros_context):
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    source, outside = _nodes(ros_context, 'source', 'outside')
+    try:
+        pub = create_linked_publisher(source, Float64, '/loop/value', QOS)
+        latched = create_linked_publisher(
+            source, Float64, '/loop/latched',
+            QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        local = []
+        source.create_subscription(Float64, '/loop/value', lambda m: local.append(m.data), QOS)
+        link_in_process([source], ['/loop/value'])
+        for value in (1.0, 2.0):
+            pub.publish(Float64(data=value))
+            latched.publish(Float64(data=value))
+        # The in-process subscriber has every message; DDS had no reader: nothing written.
+        assert local == [1.0, 2.0] and pub.dds_skipped == 2
+        assert latched.dds_skipped == 0           # kept for late joiners: always written
+        remote = []
+        sub = outside.create_subscription(Float64, '/loop/value',
+                                          lambda m: remote.append(m.data), QOS)
+        late = []
+        outside.create_subscription(
+            Float64, '/loop/latched', lambda m: late.append(m.data),
+            QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        executor = make_executor('single', context=ros_context)
+        executor.add_node(source)
+        executor.add_node(outside)
+        assert wait_for_matched(executor, [pub, sub])
+        pub.publish(Float64(data=3.0))
+        assert wait_for(executor, lambda: remote == [3.0] and late == [2.0], 5.0), \
+            (remote, late)
+        assert pub.dds_skipped == 2 and local == [1.0, 2.0, 3.0]
+        executor.shutdown()
+    finally:
+        _destroy(source, outside)

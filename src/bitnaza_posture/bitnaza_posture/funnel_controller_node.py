@@ -149,8 +149,11 @@ class FunnelControllerNode(Node):
         self._command_pub = create_linked_publisher(
             self, JointState, contract.CYLINDER_COMMAND_RELATIVE,
             qos_for(contract.CYLINDER_COMMAND))
-        self._state_pub = self.create_publisher(
-            Float64MultiArray, contract.FUNNEL_STATE_RELATIVE, qos_for(contract.FUNNEL_STATE))
+        # Linked for its DDS skip: bringup takes the states in-process (add_state_listener),
+        # and without another reader the 250 Hz write is dropped by DDS anyway.
+        self._state_pub = create_linked_publisher(
+            self, Float64MultiArray, contract.FUNNEL_STATE_RELATIVE,
+            qos_for(contract.FUNNEL_STATE))
         self._diagnostics = DiagnosticsPublisher(self)
         self._clock = self.get_clock()
         # Latency: the messages are built once by the contract helpers and then only their

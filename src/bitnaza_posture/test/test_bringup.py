@@ -585,6 +585,7 @@ def test_the_force_loop_runs_inside_the_drivers_publish(ros_context):
         assert links[contract.LEGS_FORCE_DESIRED.name] == controllers
         for leg in contract.LEG_NUMBERS:
             assert links[contract.cylinder_command_topic(leg)] == ['/leg_can_driver']
+        assert links[contract.LEGS_CYLINDER_STATE.name] == ['/posture_planner']
         assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
         session.spin_for(1.0)
         driver = session.node('leg_can_driver')

@@ -217,8 +217,9 @@ class LegCanDriverNode(DeviceDriverNode):
         # /legs/force is the loop's first hop: linked in bringup's process (in_process).
         self._force_pub = create_linked_publisher(self, JointState, contract.LEGS_FORCE.name,
                                                   qos_for(contract.LEGS_FORCE))
-        self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
-                                                qos_for(contract.LEGS_CYLINDER_STATE))
+        self._state_pub = create_linked_publisher(self, JointState,
+                                                  contract.LEGS_CYLINDER_STATE.name,
+                                                  qos_for(contract.LEGS_CYLINDER_STATE))
         self.intake = create_command_subscriptions(self, self._command,
                                                    self._count_bad_command)
         create_leg_services(self, self._enable, self._quick_stop, self._recover)

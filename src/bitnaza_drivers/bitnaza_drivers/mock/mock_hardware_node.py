@@ -255,8 +255,9 @@ class MockHardwareNode(Node):
         # The driver's first hop of the loop, linked in bringup's process as the driver's is.
         self._force_pub = create_linked_publisher(self, JointState, contract.LEGS_FORCE.name,
                                                   qos_for(contract.LEGS_FORCE))
-        self._state_pub = self.create_publisher(JointState, contract.LEGS_CYLINDER_STATE.name,
-                                                qos_for(contract.LEGS_CYLINDER_STATE))
+        self._state_pub = create_linked_publisher(self, JointState,
+                                                  contract.LEGS_CYLINDER_STATE.name,
+                                                  qos_for(contract.LEGS_CYLINDER_STATE))
         self._foot_pub = self.create_publisher(JointState, contract.LEGS_FOOT_TRAJECTORY.name,
                                                qos_for(contract.LEGS_FOOT_TRAJECTORY))
         self._imu_pub = self.create_publisher(Imu, contract.IMU_DATA.name,
