@@ -473,10 +473,11 @@ def test_config_file_values_are_valid(ros_context, config_dir, config,
 def test_cycle_thread_priority(ros_context, monkeypatch, permitted,
                                no_leaked_buses):  # noqa: F811
     import threading
-    calls = []
+    calls, readers = [], []
 
     def fake_setscheduler(pid, policy, param):
         calls.append((pid, policy, param.sched_priority, threading.get_ident()))
+        readers.append([t.name for t in threading.enumerate() if t.name.startswith('can-rx')])
         if not permitted:
             raise PermissionError(1, 'Operation not permitted')
     monkeypatch.setattr(os, 'sched_setscheduler', fake_setscheduler)
@@ -484,6 +485,9 @@ def test_cycle_thread_priority(ros_context, monkeypatch, permitted,
     try:
         assert wait_for(h.executor, lambda: h.node.priority_applied is not None, 5.0)
         assert calls == [(0, os.SCHED_FIFO, 80, threading.get_ident())]  # the cycle's thread
+        # Before the bus's reader started: it inherits the policy.
+        assert readers == [[]]
+        assert [t.name for t in threading.enumerate() if t.name.startswith('can-rx')]
         assert h.node.priority_applied is permitted
         values = {kv.key: kv.value for kv in h.node.diagnostics()[0].values}
         assert values['priority_applied'] == str(permitted)

@@ -121,8 +121,9 @@ TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES, **TARE_SOUR
           'unconfigurable (it cannot be enabled)', '', 0, 20, field='master.sdo_retries',
           read_only=True),
     Param('cycle_thread_priority', 'SCHED_FIFO priority of the thread running the control '
-          'cycle (0: normal scheduling; needs CAP_SYS_NICE or an rtprio limit, else a '
-          'warning) (read-only after start-up)', '', 0, 99, default=0, read_only=True),
+          'cycle and of the CAN reader threads it starts (0: normal scheduling; needs '
+          'CAP_SYS_NICE or an rtprio limit, else a warning) (read-only after start-up)', '',
+          0, 99, default=0, read_only=True),
     Param('sense_deadline_fraction', 'when a force frame of this SYNC is missing, the sense '
           'phase publishes /legs/force this fraction of the cycle after the tick (the last '
           'valid values); the loop has the rest of the cycle to get the commands in',
@@ -337,6 +338,11 @@ class LegCanDriverNode(DeviceDriverNode):
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Open the buses and start the master; fail with the reason when a bus will not open."""
+        if self.priority_applied is None and self.params.values['cycle_thread_priority'] > 0:
+            # Before the buses open: their reader threads inherit the policy of the thread
+            # that starts them (Linux), so a frame is taken off the bus as soon as it is in,
+            # not after the normal-priority threads of the machine.
+            self._apply_priority()
         master, reason = self._open_master()
         if master is None:
             return self._configure_failed(reason)
