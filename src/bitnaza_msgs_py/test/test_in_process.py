@@ -49,29 +49,6 @@ def test_a_linked_topic_is_delivered_in_the_publish_call_once_in_node_order(ros_
         _destroy(source, first, second)
 
 
-def test_a_linked_topic_still_reaches_another_process_over_dds(ros_context):
-    source, outside = _nodes(ros_context, 'source', 'outside')
-    try:
-        pub = create_linked_publisher(source, Float64, '/loop/value', QOS)
-        local = []
-        source.create_subscription(Float64, '/loop/value', lambda m: local.append(m.data), QOS)
-        assert link_in_process([source], ['/loop/value']).linked == {'/loop/value': ['/source']}
-        # "outside" stands for another process: it is not given to link_in_process.
-        remote = []
-        sub = outside.create_subscription(Float64, '/loop/value',
-                                          lambda m: remote.append(m.data), QOS)
-        executor = make_executor('single', context=ros_context)
-        executor.add_node(source)
-        executor.add_node(outside)
-        assert wait_for_matched(executor, [pub, sub])
-        pub.publish(Float64(data=2.0))
-        assert wait_for(executor, lambda: remote == [2.0], 5.0), remote
-        assert local == [2.0]
-        executor.shutdown()
-    finally:
-        _destroy(source, outside)
-
-
 def test_a_topic_stays_on_dds_with_the_reason(ros_context):
     linked_src, plain_src, sink = _nodes(ros_context, 'linked_src', 'plain_src', 'sink')
     try:
@@ -119,7 +96,7 @@ def test_a_linked_callback_that_raises_leaves_the_publish_call(ros_context):
         _destroy(source, sink)
 
 
-def test_no_dds_write_without_a_dds_reader_but_one_as_soon_as_a_reader_matches(ros_context):
+def test_dds_gets_the_topic_once_a_reader_matches_and_no_write_before(ros_context):
     from rclpy.qos import DurabilityPolicy, QoSProfile
     source, outside = _nodes(ros_context, 'source', 'outside')
     try:
@@ -136,6 +113,7 @@ def test_no_dds_write_without_a_dds_reader_but_one_as_soon_as_a_reader_matches(r
         # The in-process subscriber has every message; DDS had no reader: nothing written.
         assert local == [1.0, 2.0] and pub.dds_skipped == 2
         assert latched.dds_skipped == 0           # kept for late joiners: always written
+        # "outside" stands for another process: it is not given to link_in_process.
         remote = []
         sub = outside.create_subscription(Float64, '/loop/value',
                                           lambda m: remote.append(m.data), QOS)
