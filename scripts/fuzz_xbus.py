@@ -339,6 +339,8 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
     from sensor_msgs.msg import Imu
 
     from bitnaza_drivers.imu.mti300_node import Mti300DriverNode
+    from bitnaza_msgs_py import contract
+    from bitnaza_msgs_py.in_process import LinkedPublisher
     from bitnaza_msgs_py.node_tools import make_executor
 
     own_context = context is None
@@ -368,13 +370,11 @@ def run(cases: int, seed: int, context=None, probe: bool = True,
     checker = Checker(node)
     remote = Checker(node)
     # Every message is checked against the truth of its case as it is published (DDS may
-    # drop some on the way to the probe): the one private hook of the run.
-    publish = node._imu_pub.publish
-
-    def spy(msg) -> None:
-        checker.check(msg)
-        publish(msg)
-    node._imu_pub.publish = spy
+    # drop some on the way to the probe): the node's /imu/data publisher is linked, so the
+    # checker connects to it like an in-process subscriber.
+    (imu_pub,) = [pub for pub in node.publishers if pub.topic_name == contract.IMU_DATA.name
+                  and isinstance(pub, LinkedPublisher)]
+    imu_pub.connect(checker.check)
     executor = make_executor('events', context=context)
     executor.add_node(node)
     probe_node = None

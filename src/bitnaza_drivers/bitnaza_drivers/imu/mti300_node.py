@@ -42,6 +42,7 @@ from bitnaza_drivers.imu.xbus_framing import (DeviceError, error_name, Message, 
 from bitnaza_drivers.imu.xbus_handshake import ConfigurationMismatchError, Handshake
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy
+from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.lifecycle_tools import DeviceDriverNode, ManagedState, transition_result
 from bitnaza_msgs_py.messages import (build_diagnostic_status, build_imu, build_rpy,
                                       ContractError, diagnostic_level, time_from_seconds)
@@ -183,7 +184,10 @@ class Mti300DriverNode(DeviceDriverNode):
         p.add_check(lambda v: frame_id_error(v['frame_id']))
         p.finish()
 
-        self._imu_pub = self.create_publisher(Imu, _IMU_TOPIC, qos_for(contract.IMU_DATA))
+        # Linked: a caller in the process can take every published sample (connect), e.g.
+        # scripts/fuzz_xbus.py's checker; and no DDS write while nobody reads /imu/data.
+        self._imu_pub = create_linked_publisher(self, Imu, _IMU_TOPIC,
+                                                qos_for(contract.IMU_DATA))
         self._rpy_pub = self.create_publisher(Vector3Stamped, _RPY_TOPIC,
                                               qos_for(contract.IMU_RPY))
         self._diagnostics = DiagnosticsPublisher(self)
