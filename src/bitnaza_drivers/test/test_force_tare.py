@@ -233,8 +233,10 @@ class DriverRig:
         self.io.wait_all_valid()
         assert wait_for(self.io.executor, lambda: all(
             d.configured for d in self.node.master.drives.values()), 30.0)
-        # A full window of 50 samples, however slowly a loaded machine runs the cycle.
-        self.io.wait_cycles(60, lambda: self.node.stats['cycles'])
+        # A full window of 50 samples, however slowly a loaded machine runs the cycle: the
+        # tare takes one sample per sense phase, and a starved executor can run the next
+        # tick before a SYNC's sense phase (that SYNC gives no sample).
+        self.io.wait_cycles(60, lambda: self.node.stats['sense_phases'])
 
     def close(self):
         self.io.close()

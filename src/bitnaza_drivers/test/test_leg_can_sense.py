@@ -64,6 +64,11 @@ def test_force_published_answers_the_sync_just_sent(
         # frames missed the deadline on this loaded machine.
         assert same >= 0.5, f'{same:.0%} of /legs/force answer the SYNC just sent ({lag[-20:]})'
         assert len(samples) >= 0.8 * len(lag[50:]), lag[-40:]
+        # One /legs/force per sense phase, at most one sense phase per cycle.
+        stats = node.stats
+        assert len(lag) <= stats['sense_phases'] <= stats['cycles'], stats
+        values = {kv.key: kv.value for kv in node.diagnostics()[0].values}
+        assert int(values['sense_phases']) == stats['sense_phases']
     finally:
         executor.shutdown()
         node.destroy_node()

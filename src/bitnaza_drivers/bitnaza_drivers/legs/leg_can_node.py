@@ -200,7 +200,11 @@ class LegCanDriverNode(DeviceDriverNode):
         self.supervisor = LegSafetySupervisor()
         self.sensors = ForceSensorBank(str(v['dbc_file']) or default_dbc_path())
         self.tare = ForceTare()
-        self.stats: Dict[str, float] = dict(cycles=0, overruns=0, cycle_time_max_s=0.0,
+        # sense_phases: SYNCs whose answers were published; fewer than cycles when the
+        # executor ran the next tick before a SYNC's sense phase (that SYNC then publishes
+        # nothing; the tick still judges its frames).
+        self.stats: Dict[str, float] = dict(cycles=0, sense_phases=0, overruns=0,
+                                            cycle_time_max_s=0.0,
                                             cycle_time_sum_s=0.0, bad_commands=0,
                                             ignored_commands=0)
         self.last_result = None
@@ -465,6 +469,7 @@ class LegCanDriverNode(DeviceDriverNode):
         sensed = master.sense(time.monotonic())
         if sensed is None:          # this SYNC's phase already ran
             return
+        self.stats['sense_phases'] += 1
         # The offsets apply to what is published only: the stop rules judged the raw value.
         self.tare.feed(sensed.forces_n, self.supervisor.enabled)
         if self._managed is ManagedState.ACTIVE:
@@ -506,7 +511,8 @@ class LegCanDriverNode(DeviceDriverNode):
         out = [build_diagnostic_status(
             'leg_can_driver', level, message,
             {'lifecycle': self._managed.value, 'configure_error': self._configure_error,
-             'cycles': s['cycles'], 'overruns': s['overruns'],
+             'cycles': s['cycles'], 'sense_phases': s['sense_phases'],
+             'overruns': s['overruns'],
              'cycle_time_mean_s': f'{s["cycle_time_sum_s"] / cycles:.6f}',
              'cycle_time_max_s': f'{s["cycle_time_max_s"]:.6f}',
              'bad_commands': s['bad_commands'],
