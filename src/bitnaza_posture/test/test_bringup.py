@@ -652,3 +652,36 @@ def test_a_linked_command_gets_every_check_and_outsiders_are_not_heard(ros_conte
         assert controller_3.commands_published > 0
     finally:
         session.close()
+
+
+def test_an_error_in_a_linked_controller_ends_the_run_in_stopped_drives(
+        ros_context, monkeypatch):
+    # In-process, a controller's force callback runs inside the leg driver's sense phase:
+    # its exception must still end the spin, and closing the graph must still stop every
+    # drive (quick stop, then disable voltage) while the devices still listen.
+    from bitnaza_posture.funnel_controller_node import FunnelControllerNode
+    original = FunnelControllerNode._on_force
+    calls = []
+
+    def failing(self, msg):
+        calls.append(1)
+        if len(calls) == 1500:
+            raise ZeroDivisionError('injected in a linked controller')
+        original(self, msg)
+
+    monkeypatch.setattr(FunnelControllerNode, '_on_force', failing)
+    session = _wire_session(ros_context)
+    emulator = session.node('mock_hardware').can_emulator
+    try:
+        assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
+        with pytest.raises(ZeroDivisionError, match='injected in a linked controller'):
+            session.spin_for(30.0)
+        assert len(calls) == 1500
+    finally:
+        session.close()
+    assert '/leg_can_driver' in session.destroyed
+    for leg in contract.LEG_NUMBERS:
+        drive = emulator.drives[leg]
+        assert drive.quick_stop_cw_s is not None and drive.disable_cw_s is not None, leg
+        assert drive.disable_cw_s >= drive.quick_stop_cw_s
+        assert emulator.last_rpdo(leg)[1] == 0

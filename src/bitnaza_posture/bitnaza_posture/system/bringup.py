@@ -450,10 +450,16 @@ class BringupSession:
         return summary
 
     def close(self) -> None:
-        """Stop the executor and destroy every node (each one, even if another fails)."""
+        """
+        Stop the executor and destroy every node (each one, even if another fails).
+
+        In reverse order of creation: the controllers and the planner first, the drivers
+        (which stop the drives in ``destroy_node``) before what stands for the robot, so
+        that on the wire face the emulated drives still receive the drivers' stop.
+        """
         self.executor.shutdown()
         destroyed, failed = [], []
-        for node in [*self.nodes, self.bringup]:
+        for node in [*reversed(self.nodes), self.bringup]:
             name = node.get_fully_qualified_name()
             try:
                 node.destroy_node()
