@@ -17,10 +17,12 @@ The driver runs under ``wire_probe.py`` (hooks that only record, see there), the
 bus is a :class:`wire_probe.RecordingBus`. From the records:
 
 * wire-to-wire: force frame sent by the sensor (emulator) -> the RPDO1 of the same leg that
-  carries the command computed from that sample, received by the drive (emulator);
-* same-cycle ratio: share of SYNCs k whose six force frames the driver published at tick
-  k + 1 and whose six commands went out in the RPDOs of tick k + 2 (the next cycle), none
-  late (arrived after that tick started), none reused (the older command sent again);
+  carries the command computed from that sample, received by the drive (emulator): written
+  ahead of the tick by the driver (``early_rpdo``, the default), else by the next tick;
+* same-cycle ratio: share of SYNCs k whose six force frames the driver published in that
+  SYNC's sense phase and whose six commands were in before the next tick, so that the
+  drives apply them at the next SYNC, none late (arrived after that tick started), none
+  reused (the older command sent again);
 * loop: ``/legs/force`` publish -> command in the driver's intake (DDS hop, controller,
   DDS hop) and the slack left before the tick that sends it;
 * CPU of every process over the measured window, from ``/proc/<pid>/stat``.
@@ -109,9 +111,12 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     2026-12-15 the analysis still accepted it, from the layout before the sense phase) and the
     commands computed from it go out in the RPDOs of tick n + 1. A published value is
     traced back to its frame by value (0.01 N; the sensors' noise makes them distinct) among
-    the frames sent before the publish; the RPDO of tick k for a leg is the first one sent
-    after tick k started (python-can's stamp: the send on the virtual bus, the adapter's
-    parse on slcan). Every time is ``time.monotonic`` (one clock for every process).
+    the frames sent before the publish; the RPDO that carries a command is the leg's first
+    one sent after the command reached the driver's intake (python-can's stamp: the send on
+    the virtual bus, the adapter's parse on slcan): the driver's RPDO written ahead
+    (``early_rpdo``), else the one of the tick that sends it. ``ahead_share`` is the share
+    of commands carried by an RPDO sent before that tick. Every time is ``time.monotonic``
+    (one clock for every process).
 
     A tick whose SYNC some sensor answered only after the driver's sense deadline
     (``sense_deadline_fraction`` of the period after the tick started; the driver's default)
@@ -174,16 +179,9 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if i >= 0:
                 t, stamp, velocity = per_leg[leg][i]
                 in_force[(n, leg)] = (pub_tick.get(stamp, -1), velocity, t)
-    # The command each publish produced per leg: its arrival in the driver's intake.
-    produced: Dict[Tuple[int, int], float] = {}
-    for leg, stamp, _velocity, t in driver['commands']:
-        n = pub_tick.get(stamp)
-        if n is not None and (n, leg) not in produced:
-            produced[(n, leg)] = t
     lo, hi = window
     wire, wire_all6, loop, slack, waited = [], [], [], [], []
-    early_rpdo = []
-    same = late = reused = input_late = lost = counted = 0
+    same = late = reused = input_late = lost = counted = ahead = 0
     device_late = same_in_time = 0
     deadline_s = sense_deadline_fraction * period_s
     value_checked = value_mismatch = 0
@@ -223,14 +221,15 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if carried > n + 1:
                 late += 1
             t_frame = sample.get((n, leg))
-            i = bisect.bisect_left(rpdo_t[leg], ticks[carried])
+            velocity, cmd_t = in_force[(carried, leg)][1:]
+            i = bisect.bisect_left(rpdo_t[leg], cmd_t)
             if t_frame is None or i >= len(rpdos[leg]):
                 continue
             t_rpdo, cw, target = rpdos[leg][i]
+            ahead += t_rpdo < ticks[carried]
             latency = t_rpdo - t_frame
             wire.append(latency)
             worst = max(worst, latency)
-            velocity, cmd_t = in_force[(carried, leg)][1:]
             if cw & 0x0F == CW_ENABLE_OPERATION and target != 0:
                 value_checked += 1
                 if abs(target - round(velocity * counts_per_metre)) > 1:
@@ -238,12 +237,6 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
             if n in force_time:
                 loop.append(cmd_t - force_time[n])
                 slack.append(ticks[n + 1] - cmd_t)
-        # Early RPDO (what-if): the six RPDOs written as soon as the sixth command computed
-        # from this sample is in (before their send cost); the tick would still resend them.
-        took = [produced.get((n, leg)) for leg in range(1, 7)]
-        if all(t is not None for t in took):
-            early_rpdo.extend(max(took) - sample[(n, leg)] for leg in range(1, 7)
-                              if (n, leg) in sample)
         if ok:
             same += 1
             same_in_time += answered
@@ -273,7 +266,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'period_max_ms': 1e3 * max(intervals) if intervals else math.nan,
         'value_checked': value_checked, 'value_mismatch': value_mismatch,
         'period_s': period_s,
-        'early_rpdo_ms': [1e3 * percentile(early_rpdo, q) for q in (50, 99, 100)],
+        'ahead_share': ahead / len(wire) if wire else math.nan,
     }
 
 
@@ -743,8 +736,8 @@ def main(argv=None) -> int:
                     f'{r["input_late"]} / {r["late"]} / {r["reused"]} / {r["lost"]} | '
                     f'graph {100 * total:.0f}: {per} |')
         print(f'{name}: done (frame sent -> /legs/force published p50 / p99 / max '
-              f'{fmt(r["frame_to_publish_ms"])} ms, early RPDO what-if (frame sent -> sixth '
-              f'command in) {fmt(r["early_rpdo_ms"])} ms, tick p50 / p99 {fmt(r["tick_ms"])} ms, '
+              f'{fmt(r["frame_to_publish_ms"])} ms, RPDOs written ahead of the tick '
+              f'{100 * r["ahead_share"]:.1f} %, tick p50 / p99 {fmt(r["tick_ms"])} ms, '
               f'tick interval p99 / max '
               f'{r["period_p99_ms"]:.2f} / {r["period_max_ms"]:.2f} ms, SYNCs lost '
               f'{r["syncs_lost"]}, RPDO values checked {r["value_checked"]}, mismatched '

@@ -26,10 +26,11 @@ FRAME_AFTER_S = 0.0005      # tick start -> force frames sent by the sensors
 PUBLISH_AFTER_S = 0.0002    # the last frame -> /legs/force published (the sense phase)
 COMMAND_AFTER_S = 0.0012    # publish -> command in the driver's intake
 RPDO_AFTER_S = 0.0001       # tick start -> RPDO at the drive
+AHEAD_AFTER_S = 0.00015     # command in the intake -> its RPDO written ahead, at the drive
 
 
 def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
-             publish_after_s=FRAME_AFTER_S + PUBLISH_AFTER_S):
+             publish_after_s=FRAME_AFTER_S + PUBLISH_AFTER_S, ahead=False):
     """
     Return (driver, bus) records of a run in which every step is on time except as asked.
 
@@ -39,6 +40,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
     :param wrong_rpdo: (tick, leg): that RPDO carries another value than the command
     :param publish_after_s: tick start -> /legs/force published (the sense phase, after the
         frames of this tick's SYNC)
+    :param ahead: the driver writes each command's RPDO as soon as it is in (``early_rpdo``)
+        and the tick does not write it again (its decision is the same)
     """
     ticks = [(1.0 + n * PERIOD_S, 1.0 + n * PERIOD_S + 0.0004) for n in range(CYCLES)]
     frames, rpdos, syncs, forces, commands = [], [], [], [], []
@@ -74,6 +77,14 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
                 t_cmd = start + PERIOD_S + 0.0008
             commands.append((leg, stamp, velocity(n, leg), t_cmd))
     commands.sort(key=lambda c: c[3])
+    written = set()
+    if ahead:
+        for leg, stamp, velocity, t_cmd in commands:
+            k = next((k for k, tick in enumerate(ticks) if tick[0] > t_cmd), CYCLES)
+            if (k, leg) not in written and k < CYCLES:
+                written.add((k, leg))
+                t = t_cmd + AHEAD_AFTER_S
+                rpdos.append((k, leg, 0x0F, int(round(velocity * 1e6)), t + 1e-5, t))
     for k in range(2, CYCLES):
         start = ticks[k][0]
         for leg in LEGS:
@@ -82,6 +93,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
             target = int(round(latest[2] * 1e6))
             if wrong_rpdo == (k, leg):
                 target += 50
+            if (k, leg) in written:
+                continue
             rpdos.append((k, leg, 0x0F, target, start + RPDO_AFTER_S + 1e-5, start + RPDO_AFTER_S))
     driver = {'ticks': ticks, 'forces': forces, 'commands': commands}
     bus = {'syncs': syncs, 'frames': frames, 'rpdos': rpdos}
@@ -109,10 +122,30 @@ def test_perfect_schedule_is_all_same_cycle_with_the_implied_latency():
     assert r['slack_ms'][0] == pytest.approx(
         (PERIOD_S - FRAME_AFTER_S - PUBLISH_AFTER_S - COMMAND_AFTER_S) * 1e3, abs=1e-6)
     assert r['frame_to_publish_ms'][1] == pytest.approx(PUBLISH_AFTER_S * 1e3, abs=1e-6)
-    assert r['early_rpdo_ms'][1] == pytest.approx((PUBLISH_AFTER_S + COMMAND_AFTER_S) * 1e3,
-                                                  abs=1e-6)
+    assert r['ahead_share'] == 0.0
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
     assert r['syncs_lost'] == 0
+
+
+def test_an_rpdo_written_ahead_carries_its_command_from_its_own_send():
+    r = analyse(*schedule(ahead=True))
+    assert r['same_cycle'] == 1.0
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
+    assert r['ahead_share'] == 1.0
+    # Frame -> publish -> command -> RPDO written ahead: the loop's time, not the cycle's.
+    expected_ms = (PUBLISH_AFTER_S + COMMAND_AFTER_S + AHEAD_AFTER_S) * 1e3
+    for figure in r['wire_ms'] + r['wire_all6_ms']:
+        assert figure == pytest.approx(expected_ms, abs=1e-6)
+    assert r['value_checked'] > 900 and r['value_mismatch'] == 0
+
+
+def test_a_late_command_is_carried_by_its_own_rpdo_written_ahead():
+    r = analyse(*schedule(ahead=True, late_command=(100, 3)))
+    # Leg 3's command of sample 100 came after tick 101 started: tick 101 sent the command
+    # before it again (reused), and the next sample's command superseded it before tick
+    # 102 (lost); written ahead, it was on the wire, but for the SYNC after its own.
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 1, 1)
+    assert r['cycles'] - round(r['same_cycle'] * r['cycles']) == 1
 
 
 def test_a_late_command_costs_its_cycle():

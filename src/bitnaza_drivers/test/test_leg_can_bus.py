@@ -462,7 +462,7 @@ def test_a_command_after_the_sense_phase_goes_out_in_the_next_sync(rig):
     for leg in LEGS:
         rig.master.command(leg, 0.03, time.monotonic())
     time.sleep(0.02)
-    # Nothing goes out between two ticks: the drives still apply the last SYNC's RPDO.
+    # command() only stores (write_commands writes ahead): the drives apply the last RPDO.
     assert all(rig.emu(leg).last_rpdo(leg)[1] == 20000 for leg in LEGS)
     rig.result = rig.master.cycle(time.monotonic())
     assert rig.result.targets_counts == (30000,) * 6
@@ -517,3 +517,131 @@ def test_a_missing_force_frame_senses_at_the_deadline_and_the_staleness_rule_sto
     assert len(sensed) >= 10        # 0.1 s of timeout at 250 Hz, whatever the load
     rig.run(0.1, 0.02)
     assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
+
+
+# -- RPDOs written ahead of the tick (MasterConfig.early_rpdo) ----------------------------
+
+def _rpdos_received(rig):
+    return {leg: rig.emu(leg).drives[leg].rpdo_count for leg in LEGS}
+
+
+def _wait(condition, timeout_s=1.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not condition():
+        time.sleep(0.002)
+    return condition()
+
+
+def _settled_after_sense(rig, velocity=0.02):
+    """Enable, move at ``velocity``; run a tick and its sense phase; let its RPDOs land."""
+    rig.master.sensors.timeout_s = 1.0          # the tests pause between two ticks
+    rig.enable_moving(velocity)
+    woken = rig.phased()
+    assert rig.sync_and_sense(woken, velocity).complete
+    time.sleep(0.02)
+
+
+def test_a_command_written_ahead_waits_for_the_sync_and_the_tick_keeps_it(rig):
+    _settled_after_sense(rig)
+    before = _rpdos_received(rig)
+    for leg in LEGS:
+        rig.master.command(leg, 0.03, time.monotonic())
+    assert rig.master.write_commands(time.monotonic()) == 6
+    assert _wait(lambda: _rpdos_received(rig) == {leg: n + 1 for leg, n in before.items()})
+    # On the wire ahead of the tick, applied only at the SYNC (synchronous RPDO).
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 20000 for leg in LEGS)
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.targets_counts == (30000,) * 6
+    assert _wait(lambda: all(rig.emu(leg).last_rpdo(leg) == (0x0F, 30000) for leg in LEGS))
+    # The tick's decision was the RPDO written ahead: not written again.
+    assert _rpdos_received(rig) == {leg: n + 1 for leg, n in before.items()}
+    assert (rig.master.rpdos_ahead, rig.master.rpdos_ahead_replaced) == (6, 0)
+    # Without a new command the next tick writes every RPDO itself.
+    rig.master.cycle(time.monotonic())
+    assert _wait(lambda: _rpdos_received(rig) == {leg: n + 2 for leg, n in before.items()})
+
+
+def test_the_tick_replaces_an_rpdo_written_ahead_when_a_rule_trips_before_the_sync(rig):
+    _settled_after_sense(rig)
+    for leg in LEGS:
+        rig.master.command(leg, 0.03, time.monotonic())
+    assert rig.master.write_commands(time.monotonic()) == 6
+    rig.emu(4).inject_drive_fault(4, 0x2310)       # its EMCY arrives before the tick
+    time.sleep(0.05)
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.decision.stop_all and rig.result.targets_counts == (0,) * 6
+    assert rig.master.rpdos_ahead_replaced == 6
+    # What the drives applied at the SYNC is the tick's stop, never the command written ahead.
+    assert _wait(lambda: all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS))
+    assert all(rig.emu(leg).last_rpdo(leg)[1] == 0 for leg in LEGS)
+
+
+def test_a_flood_of_commands_writes_one_rpdo_ahead_per_leg_and_sync(rig):
+    _settled_after_sense(rig)
+    before = _rpdos_received(rig)
+    written = 0
+    for i in range(200):
+        for leg in LEGS:
+            rig.master.command(leg, 0.02 + i * 1e-4, time.monotonic())
+        written += rig.master.write_commands(time.monotonic())
+    assert written == 6
+    time.sleep(0.05)
+    assert _rpdos_received(rig) == {leg: n + 1 for leg, n in before.items()}
+    rig.result = rig.master.cycle(time.monotonic())
+    # The tick writes the newest command (it differs from the one written ahead).
+    newest = int(round((0.02 + 199e-4) * 1e6))
+    assert rig.result.targets_counts == (newest,) * 6, rig.result.decision
+    assert _wait(lambda: all(rig.emu(leg).last_rpdo(leg)[1] == newest for leg in LEGS))
+    assert _rpdos_received(rig) == {leg: n + 2 for leg, n in before.items()}
+    assert rig.master.rpdos_ahead_replaced == 6
+
+
+def test_an_rpdo_written_ahead_obeys_the_velocity_clamp(rig):
+    _settled_after_sense(rig)
+    rig.master.command(2, 50.0, time.monotonic())           # far above the cylinders' top
+    assert rig.master.write_commands(time.monotonic()) == 1
+    limit = int(round(SAFETY.max_velocity_m_per_s * 1e6))
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.targets_counts[1] == limit
+    assert rig.master.rpdos_ahead_replaced == 0, "written ahead with the tick's own limits"
+    assert _wait(lambda: rig.emu(2).last_rpdo(2) == (0x0F, limit))
+
+
+def test_nothing_is_written_ahead_unless_the_tick_lets_the_legs_move(rig):
+    assert rig.run(5.0, until=rig.ready)
+    before = _rpdos_received(rig)
+
+    def write_all(velocity=0.02):
+        for leg in LEGS:
+            rig.master.command(leg, velocity, time.monotonic())
+        return rig.master.write_commands(time.monotonic())
+    assert write_all() == 0, 'not enabled'
+    ok, message = rig.master.enable(True, time.monotonic())
+    assert ok, message
+    assert write_all() == 0, 'enabled, but no tick has let the legs move yet'
+    assert rig.run(3.0, 0.02, until=lambda r: all(
+        rig.emu(leg).drive_state(leg) == cia402.State.OPERATION_ENABLED for leg in LEGS))
+    rig.master.quick_stop(time.monotonic())
+    assert write_all() == 0, 'a quick stop between two ticks'
+    rig.result = rig.master.cycle(time.monotonic())
+    assert rig.result.decision.quick_stop
+    assert write_all() == 0, 'stopped'
+    assert rig.master.rpdos_ahead == 0
+    assert all(rig.emu(leg).drives[leg].rpdo_count > before[leg] for leg in LEGS)
+
+
+def test_early_rpdo_off_writes_every_rpdo_at_the_tick(no_leaked_buses):  # noqa: F811
+    from bitnaza_drivers.legs.leg_can_bus import MasterConfig
+    rig = Rig([LEGS], config=MasterConfig(early_rpdo=False))
+    try:
+        _settled_after_sense(rig)
+        before = _rpdos_received(rig)
+        for leg in LEGS:
+            rig.master.command(leg, 0.03, time.monotonic())
+        assert rig.master.write_commands(time.monotonic()) == 0
+        time.sleep(0.05)
+        assert _rpdos_received(rig) == before
+        rig.master.cycle(time.monotonic())
+        assert _wait(lambda: all(rig.emu(leg).last_rpdo(leg)[1] == 30000 for leg in LEGS))
+    finally:
+        rig.close()

@@ -166,6 +166,28 @@ def test_enable_track_publish(harness):
         assert leg_values['configuration_detail'] == 'configured'
 
 
+@pytest.mark.parametrize('early', [True, False])
+def test_commands_over_dds_are_written_ahead_of_the_tick(ros_context, early,
+                                                         no_leaked_buses):  # noqa: F811
+    h = Harness(ros_context, overrides=[('early_rpdo', early)])
+    try:
+        h.enable()
+        h.velocity = 0.02
+        assert wait_for(h.executor, lambda: all(
+            h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+        if early:
+            # The probe commands at 100 Hz: each command is written ahead from its callback.
+            assert wait_for(h.executor, lambda: h.node.master.rpdos_ahead >= 60, 5.0)
+        else:
+            wait_for(h.executor, lambda: False, 0.5)
+            assert h.node.master.rpdos_ahead == 0
+        values = {kv.key: kv.value for kv in h.node.diagnostics()[0].values}
+        assert int(values['rpdos_ahead']) == h.node.master.rpdos_ahead
+        assert int(values['rpdos_ahead_replaced']) <= int(values['rpdos_ahead'])
+    finally:
+        h.close()
+
+
 FAULTS = {
     'stale_command': lambda h: setattr(h, 'commanding', False),
     'status_bit': lambda h: h.emu.set_sensor_status(3, status_adc_fault=1),

@@ -1,4 +1,5 @@
 """Unit tests of the leg-safety supervisor: one test (at least) per rule."""
+import dataclasses
 import math
 
 import pytest
@@ -332,3 +333,65 @@ def test_default_config_is_the_robots_limits():
     assert cfg.max_velocity_m_per_s == robot.CYLINDER_TOP_SPEED_M_PER_S
     assert (cfg.force_min_n, cfg.force_max_n) == robot.FORCE_SENSOR_RANGE_N
     assert robot.STROKE_M[0] < cfg.stroke_min_m < cfg.stroke_max_m < robot.STROKE_M[1]
+
+
+# -- preview: what the CAN master writes ahead of the tick ------------------------------
+
+@pytest.mark.parametrize('rod_m, velocity', [(0.08, 0.01), (0.08, 0.2), (0.08, -0.2),
+                                             (0.15, 0.01), (0.01, -0.01), (0.15, -0.01)])
+def test_preview_gives_the_velocities_evaluate_gives(rod_m, velocity):
+    sup = _enabled()
+    _feed(sup, 0.004, velocity=velocity, rod_m=rod_m)
+    preview = sup.preview(0.006)
+    assert preview == sup.evaluate(0.006).velocities_m_per_s
+    assert all(abs(v) <= CFG.max_velocity_m_per_s for v in preview)
+
+
+def _tripped_by(rule):
+    sup = _enabled()
+    _feed(sup, 0.004)
+    if rule == 'stale force':
+        return sup, 0.004 + CFG.force_timeout_s + 0.001
+    if rule == 'stale command':
+        for leg in LEGS:
+            sup.force_sample(leg, True, 0.2)
+        return sup, 0.2
+    if rule == 'invalid force':
+        sup.force_sample(3, False, 0.005, reason='counter frozen')
+    elif rule == 'drive fault':
+        sup.drive_fault(2, 'EMCY 0x2310')
+    elif rule == 'heartbeat lost':
+        sup.heartbeat_lost(6)
+    return sup, 0.006
+
+
+@pytest.mark.parametrize('rule', ['stale force', 'stale command', 'invalid force',
+                                  'drive fault', 'heartbeat lost'])
+def test_preview_refuses_what_would_trip_and_latches_nothing(rule):
+    sup, now_s = _tripped_by(rule)
+    assert sup.preview(now_s) is None, rule
+    assert sup.preview(now_s) is None
+    # Nothing latched by the previews: the tick's evaluate trips now, with a zero cycle first.
+    assert sup.state is SupervisorState.ENABLED
+    decision = sup.evaluate(now_s)
+    assert decision.stop_all and not decision.quick_stop, rule
+    assert sup.state is SupervisorState.STOPPING
+
+
+def test_preview_refuses_a_disabled_or_stopping_supervisor_and_counts_no_stop_cycle():
+    sup = LegSafetySupervisor(CFG)
+    _feed(sup, 0.0)
+    assert sup.preview(0.001) is None                  # never enabled
+    sup = _enabled()
+    sup.set_enabled(False, 0.001)
+    assert sup.preview(0.002) is None                  # disabled
+    sup = LegSafetySupervisor(dataclasses.replace(CFG, quick_stop_delay_s=0.5))
+    _feed(sup, 0.0)
+    assert sup.set_enabled(True, 0.0)[0]
+    sup.drive_fault(1, 'EMCY 0x2310')
+    assert sup.evaluate(0.004).stop_all                 # tripped: zero first
+    for i in range(100):
+        assert sup.preview(0.005 + i * 1e-4) is None
+    # The quick stop still waits for its delay: previews are not cycles.
+    assert not sup.evaluate(0.3).quick_stop
+    assert sup.evaluate(0.51).quick_stop

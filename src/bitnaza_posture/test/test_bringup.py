@@ -589,6 +589,10 @@ def test_the_force_loop_runs_inside_the_drivers_publish(ros_context):
         assert session.spin_for(30.0, until=lambda: session.bringup.enabled)
         session.spin_for(1.0)
         driver = session.node('leg_can_driver')
+        # The commands computed in the publish are written ahead of the tick (early_rpdo),
+        # and the tick keeps them: its decision is the same.
+        ahead, replaced = driver.master.rpdos_ahead, driver.master.rpdos_ahead_replaced
+        assert ahead >= 60 and replaced <= ahead // 10, (ahead, replaced)
         calls = _spy_commands(driver)
         planner = session.node('posture_planner')
         published = planner.published_count

@@ -21,8 +21,18 @@ this SYNC has arrived (a reader thread sees the last one and calls
 fallback deadline (``MasterConfig.sense_deadline_fraction`` of the period) when one is
 missing: it takes the frames, feeds the force sensors and the supervisor and returns the
 forces to publish. The commands computed from them reach :meth:`LegCanMaster.command` before
-the next tick and go out in the next SYNC's RPDOs: one period from sample to actuation. Every
-safety rule is still judged at every tick, on everything received until then.
+the next tick and are applied by the drives at the next SYNC: one period from sample to
+actuation. Every safety rule is still judged at every tick, on everything received until then.
+
+Ahead of the tick (``MasterConfig.early_rpdo``), :meth:`LegCanMaster.write_commands` writes a
+new command's RPDO1 as soon as it is in, under :meth:`LegSafetySupervisor.preview` (the same
+rules, judged at that moment, nothing latched): only while the last tick let the legs move,
+the drive is in operation enabled and no rule would trip now, and at most once per leg and
+SYNC. The tick stays authoritative: it writes each leg's RPDO again unless the one written
+ahead is exactly its own decision, so the last RPDO before every SYNC, the one a drive
+applies, is always the tick's. The frame leaves the master about a period earlier (the wire
+sees the loop's latency, not the cycle's), with at most one more RPDO per leg and cycle on
+the bus; the drives (synchronous RPDOs) still actuate at the SYNC.
 
 The drives guard themselves: at :meth:`LegCanMaster.start` and after every boot-up frame the
 master writes, reads back and compares (from the cycle, one transfer per drive at a time)
@@ -105,6 +115,9 @@ class MasterConfig:
         period after the tick when a force frame is missing (the caller's fallback timer);
         0.6 leaves an in-process loop (0.5 ms p50, 1.1 ms p99) its time and lets frames
         that come late over a slow adapter still count (docs/latency.md)
+    :param early_rpdo: :meth:`LegCanMaster.write_commands` writes a new command's RPDO
+        ahead of the tick (the tick resends it only when its decision differs); False:
+        every RPDO goes out at the tick
     """
 
     counts_per_metre: float = 1_000_000.0
@@ -130,6 +143,7 @@ class MasterConfig:
     sdo_silence_retry_s: float = 2.0
     close_stop_time_s: float = 0.1
     sense_deadline_fraction: float = 0.6
+    early_rpdo: bool = True
 
     @property
     def consumer_time_s(self) -> float:
@@ -190,6 +204,8 @@ class DriveInfo:
     last_controlword: int = 0
     in_fault: bool = False
     config: Optional[cia402.SdoConfigurator] = None
+    # The RPDO1 (controlword, target) written ahead of the tick since the last SYNC.
+    ahead: Optional[Tuple[int, int]] = None
 
     @property
     def configured(self) -> bool:
@@ -470,6 +486,13 @@ class LegCanMaster:
         self._sense_events: List[str] = []
         for link in self.links:
             link.on_frame = self._on_frame
+        # Ahead of the tick: the legs commanded since the last write_commands, whether the
+        # last tick let the legs move, and the RPDOs written ahead (kept by the tick as its
+        # own decision, or replaced by it).
+        self._commanded: Set[int] = set()
+        self._moving = False
+        self.rpdos_ahead = 0
+        self.rpdos_ahead_replaced = 0
 
     # -- requests (called from service callbacks, same thread as cycle) -----------------
     def start(self, now_s: float) -> None:
@@ -494,8 +517,44 @@ class LegCanMaster:
             link.send(*cia402.nmt(cia402.NMT_START, 0), self.config.send_timeout_s)
 
     def command(self, leg: int, velocity_m_per_s: float, now_s: float) -> None:
-        """Store a velocity command [m/s] of ``leg`` (raises SafetyInputError if bad)."""
+        """
+        Store a velocity command [m/s] of ``leg`` (raises SafetyInputError if bad).
+
+        It goes out at the next tick, or earlier from :meth:`write_commands`.
+        """
         self.supervisor.command(leg, velocity_m_per_s, now_s)
+        self._commanded.add(leg)
+
+    def write_commands(self, now_s: float) -> int:
+        """
+        Write the RPDO1 of each leg commanded since the last call, ahead of the tick.
+
+        Only with ``early_rpdo``, while the last tick let the legs move and
+        :meth:`LegSafetySupervisor.preview` lets them move now (the same limits as the tick),
+        to a drive in operation enabled with the controlword the tick last sent, and once
+        per leg and SYNC (a later command waits for the tick: a flood of commands never
+        floods the bus). Returns the number of RPDOs written.
+        """
+        commanded, self._commanded = self._commanded, set()
+        if not (commanded and self.config.early_rpdo and self._moving):
+            return 0
+        velocities = self.supervisor.preview(now_s)
+        if velocities is None:
+            return 0
+        cfg = self.config
+        written = 0
+        for leg in sorted(commanded):
+            drive = self.drives[leg]
+            if drive.ahead is not None or not drive.machine.operation_enabled \
+                    or drive.last_controlword != cia402.CW_ENABLE_OPERATION:
+                continue
+            ahead = (drive.last_controlword,
+                     int(round(velocities[leg - 1] * cfg.counts_per_metre)))
+            if self._link_of[leg].send(*cia402.rpdo1(leg, *ahead), cfg.send_timeout_s):
+                drive.ahead = ahead
+                written += 1
+        self.rpdos_ahead += written
+        return written
 
     def enable(self, enabled: bool, now_s: float) -> Tuple[bool, str]:
         """Request enable/disable; returns the supervisor's (accepted, message)."""
@@ -575,10 +634,18 @@ class LegCanMaster:
                 request = drive.config.step(now_s)
                 if request is not None:
                     link.send(*request, cfg.send_timeout_s)
-            link.send(*cia402.rpdo1(leg, controlword, target), cfg.send_timeout_s)
+            # The tick's decision is what the drive applies at this SYNC: the RPDO written
+            # ahead stands only when it is exactly that.
+            if drive.ahead != (controlword, target):
+                if drive.ahead is not None:
+                    self.rpdos_ahead_replaced += 1
+                link.send(*cia402.rpdo1(leg, controlword, target), cfg.send_timeout_s)
+            drive.ahead = None
             drive.last_target_counts = target
             drive.last_controlword = controlword
             targets.append(target)
+        self._moving = not decision.stop_all
+        self._commanded.clear()        # the tick sent them: write ahead only newer ones
         if self._recover and all(d.machine.goal != cia402.Goal.FAULT_RESET
                                  for d in self.drives.values()):
             self._recover = False

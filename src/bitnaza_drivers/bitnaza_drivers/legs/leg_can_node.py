@@ -128,6 +128,11 @@ TABLE = ParameterTable({MASTER: MasterConfig(), **STOP_RULE_SOURCES, **TARE_SOUR
           'phase publishes /legs/force this fraction of the cycle after the tick (the last '
           'valid values); the loop has the rest of the cycle to get the commands in',
           '1', 0.1, 0.9, field='master.sense_deadline_fraction', read_only=True),
+    Param('early_rpdo', 'write the RPDO of a command as soon as it is in, under the same '
+          'safety rules judged at that moment (once per leg and cycle); the tick writes it '
+          'again only when its own decision differs, so the drives apply the decision of the '
+          'tick at SYNC either way; false: every RPDO at the tick',
+          field='master.early_rpdo', read_only=True),
     Param('enable_timeout_s', 'no enable progress this long is a fault', 's', 0.05, 30.0,
           field='master.enable_timeout_s', read_only=True),
     Param('rated_torque_nm', 'rated torque (torque actual is per mille)', 'N m', 0.0, 1e4,
@@ -212,6 +217,9 @@ class LegCanDriverNode(DeviceDriverNode):
         self.master: Optional[LegCanMaster] = None     # exists from configure to cleanup
         self._given_buses = buses
         self._last_tick_s: Optional[float] = None
+        # True while the sense phase publishes: the commands computed from it (in bringup's
+        # process, inside that call) are written ahead in one go after it.
+        self._sensing = False
         p.finish()
         v = p.values
         self.config = master_config(v)
@@ -409,6 +417,8 @@ class LegCanDriverNode(DeviceDriverNode):
             self.stats['ignored_commands'] += 1
             return
         self.master.command(leg, velocity_m_per_s, now_s)
+        if not self._sensing:
+            self.master.write_commands(now_s)
 
     def _enable(self, enabled: bool, now_s: float) -> Tuple[bool, str]:
         if not enabled or self.master is None:
@@ -473,8 +483,14 @@ class LegCanDriverNode(DeviceDriverNode):
         # The offsets apply to what is published only: the stop rules judged the raw value.
         self.tare.feed(sensed.forces_n, self.supervisor.enabled)
         if self._managed is ManagedState.ACTIVE:
-            self._force_pub.publish(build_leg_forces(self.get_clock().now().to_msg(),
-                                                     self.tare.corrected(sensed.forces_n)))
+            self._sensing = True
+            try:
+                self._force_pub.publish(build_leg_forces(self.get_clock().now().to_msg(),
+                                                         self.tare.corrected(sensed.forces_n)))
+            finally:
+                self._sensing = False
+            if self.master is not None:      # a linked callback may have released it
+                self.master.write_commands(time.monotonic())
 
     def _overall(self, decision) -> Tuple[Level, str]:
         """Return the overall (level, message) in this lifecycle state."""
@@ -512,6 +528,8 @@ class LegCanDriverNode(DeviceDriverNode):
             'leg_can_driver', level, message,
             {'lifecycle': self._managed.value, 'configure_error': self._configure_error,
              'cycles': s['cycles'], 'sense_phases': s['sense_phases'],
+             'rpdos_ahead': self.master.rpdos_ahead if self.master else 0,
+             'rpdos_ahead_replaced': self.master.rpdos_ahead_replaced if self.master else 0,
              'overruns': s['overruns'],
              'cycle_time_mean_s': f'{s["cycle_time_sum_s"] / cycles:.6f}',
              'cycle_time_max_s': f'{s["cycle_time_max_s"]:.6f}',

@@ -333,6 +333,26 @@ class LegSafetySupervisor:
             return SafetyDecision(_ZERO, True, quick, latched)
         if not self._enabled:
             return SafetyDecision(_ZERO, True, False, ['not enabled'] + self._fault_reasons())
+        velocities, reasons = self._limited_velocities(now_s)
+        return SafetyDecision(velocities, False, False, reasons, enabled=True)
+
+    def preview(self, now_s: float) -> Optional[Tuple[float, ...]]:
+        """
+        Return the velocities :meth:`evaluate` would return at ``now_s``, changing nothing.
+
+        None when evaluate would stop the legs: not enabled, a stop latched, or a rule that
+        would trip now (a fault, a stale or invalid force, a stale command). Nothing is
+        latched or counted: the next :meth:`evaluate` judges every rule as if this call had
+        not been made. The CAN master writes a command's RPDO ahead of the tick with it.
+        """
+        now_s = _check_finite('now_s', now_s)
+        if not self._enabled or self._stop_reasons or self._fault_reasons() \
+                or self._force_problems(now_s) or self._command_problems(now_s):
+            return None
+        return self._limited_velocities(now_s)[0]
+
+    def _limited_velocities(self, now_s: float) -> Tuple[Tuple[float, ...], List[str]]:
+        """Return the commands under the velocity clamp and the soft stroke limits."""
         velocities = []
         reasons: List[str] = []
         limit = self.config.max_velocity_m_per_s
@@ -353,7 +373,7 @@ class LegSafetySupervisor:
                 reasons.append(f'{_name(leg)}: at lower soft stroke limit')
                 velocity = 0.0
             velocities.append(velocity)
-        return SafetyDecision(tuple(velocities), False, False, reasons, enabled=True)
+        return tuple(velocities), reasons
 
     # -- internals -----------------------------------------------------------------------
     def _fault_reasons(self) -> List[str]:
