@@ -185,6 +185,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     device_late = same_in_time = 0
     deadline_s = sense_deadline_fraction * period_s
     value_checked = value_mismatch = 0
+    mismatches: List[dict] = []
     for n, start in enumerate(ticks):
         if not lo <= start <= hi or n < 1 or n + 6 >= len(ticks):
             continue
@@ -234,6 +235,11 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
                 value_checked += 1
                 if abs(target - round(velocity * counts_per_metre)) > 1:
                     value_mismatch += 1
+                    if len(mismatches) < 10:      # in the --json output, to look into
+                        mismatches.append({'tick': n, 'leg': leg, 'carried_by_tick': carried,
+                                           'tick_start': start, 'frame': t_frame,
+                                           'command': cmd_t, 'rpdo': t_rpdo,
+                                           'target': target, 'velocity': velocity})
             if n in force_time:
                 loop.append(cmd_t - force_time[n])
                 slack.append(ticks[n + 1] - cmd_t)
@@ -265,6 +271,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
         'period_p99_ms': 1e3 * percentile(intervals, 99),
         'period_max_ms': 1e3 * max(intervals) if intervals else math.nan,
         'value_checked': value_checked, 'value_mismatch': value_mismatch,
+        'mismatch_examples': mismatches,
         'period_s': period_s,
         'ahead_share': ahead / len(wire) if wire else math.nan,
     }
@@ -489,11 +496,16 @@ class Emulators:
             self.ptys.append(pty)
         self.imu = Mti300Emulator(os.path.join(tmp, 'ttyMTi300'), state=ImuState()).start()
 
-    def driver_settings(self, rate_hz: float, priority: int) -> Dict[str, object]:
+    def driver_settings(self, rate_hz: float, priority: int,
+                        early_rpdo: str = '') -> Dict[str, object]:
         """Return the CAN driver's parameters that point it at these emulators."""
-        return {'interface': 'slcan', 'buses.channels': [p.slave_name for p in self.ptys],
-                'buses.legs': [','.join(map(str, g)) for g in self.groups],
-                'cycle_rate_hz': float(rate_hz), 'cycle_thread_priority': int(priority)}
+        settings: Dict[str, object] = {
+            'interface': 'slcan', 'buses.channels': [p.slave_name for p in self.ptys],
+            'buses.legs': [','.join(map(str, g)) for g in self.groups],
+            'cycle_rate_hz': float(rate_hz), 'cycle_thread_priority': int(priority)}
+        if early_rpdo:
+            settings['early_rpdo'] = early_rpdo == 'on'
+        return settings
 
     def stop(self) -> None:
         """Stop every emulator and close the ptys."""
@@ -513,7 +525,8 @@ def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
     prof = (lambda name: os.path.join(opts.profile, f'{case.name}-{name}.prof')) \
         if opts.profile else (lambda name: '')
     driver_args = ['--ros-args', '--params-file', os.path.join(CONFIG, 'leg_can_driver.yaml')]
-    for name, value in emus.driver_settings(case.rate_hz, opts.priority).items():
+    for name, value in emus.driver_settings(case.rate_hz, opts.priority,
+                                            opts.early_rpdo).items():
         # A JSON list is a YAML list: what `-p name:=[...]` parses.
         driver_args += ['-p', f'{name}:={json.dumps(value) if isinstance(value, list) else value}']
     commands = {
@@ -575,7 +588,7 @@ def run_bringup(case: Case, opts, domain: int, tmp: str) -> dict:
     record = os.path.join(tmp, 'bringup.json')
     total_s = opts.warmup_s + opts.duration_s + 25.0
     extra = ['--wrap-emulator', '--driver-rate', str(case.rate_hz),
-             '--driver-priority', str(opts.priority)]
+             '--driver-priority', str(opts.priority), '--driver-early-rpdo', opts.early_rpdo]
     cmd = probe_command('bitnaza_posture.system.bringup:main', record,
                         os.path.join(opts.profile, f'{case.name}-bringup.prof')
                         if opts.profile else '', '', extra)
@@ -632,7 +645,7 @@ def run_robot(case: Case, opts, domain: int, tmp: str) -> dict:
         with open(site, 'w', encoding='utf-8') as handle:
             # YAML's flow style is JSON: the parameter file of the two drivers.
             json.dump({'leg_can_driver': {'ros__parameters': emus.driver_settings(
-                case.rate_hz, opts.priority)},
+                case.rate_hz, opts.priority, opts.early_rpdo)},
                 'mti300_driver': {'ros__parameters': {'port': emus.imu.link_path}}}, handle)
         env = child_env(domain, opts.fastdds_xml)
         record = os.path.join(tmp, 'bringup.json')
@@ -686,6 +699,8 @@ def main(argv=None) -> int:
                         help="the driver's cycle_thread_priority (SCHED_FIFO; 0: normal)")
     parser.add_argument('--device-priority', type=int, default=0,
                         help="the emulators' threads' SCHED_FIFO priority (0: normal)")
+    parser.add_argument('--early-rpdo', default='', choices=['', 'on', 'off'],
+                        help="the driver's early_rpdo (default: its own, on)")
     parser.add_argument('--profile', default='', help='cProfile every process into this dir')
     parser.add_argument('--domain', type=int, default=int(os.environ.get(
         'BENCH_WIRE_DOMAIN_ID', '55')))
@@ -700,6 +715,7 @@ def main(argv=None) -> int:
           f'{", Fast DDS profile " + opts.fastdds_xml if opts.fastdds_xml else ""}'
           f'{", executor " + opts.executor if opts.executor else ""}'
           f'{f", cycle_thread_priority {opts.priority}" if opts.priority else ""}'
+          f'{f", early_rpdo {opts.early_rpdo}" if opts.early_rpdo else ""}'
           f'{", PROFILED (cProfile: latencies are not representative)" if opts.profile else ""}',
           flush=True)
     header = ('| case | buses | cycles (Hz) | legs enabled | same-cycle (devices in time; '

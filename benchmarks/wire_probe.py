@@ -94,10 +94,11 @@ class DriverRecorder:
     """Hooks on ``rclpy.node.Node`` that record the driver node's ticks, forces, commands."""
 
     def __init__(self, driver_rate_hz: Optional[float] = None,
-                 driver_priority: int = 0) -> None:
+                 driver_priority: int = 0, early_rpdo: Optional[bool] = None) -> None:
         """Create an empty record; :meth:`install` patches the Node class."""
         self.driver_rate_hz = driver_rate_hz
         self.driver_priority = driver_priority
+        self.early_rpdo = early_rpdo
         self.ticks: List[tuple] = []      # (start, end) monotonic
         self.forces: List[tuple] = []     # (stamp ns, t, efforts)
         self.commands: List[tuple] = []   # (leg, stamp ns, velocity, t)
@@ -122,6 +123,8 @@ class DriverRecorder:
                 if recorder.driver_priority:
                     overrides.append(Parameter('cycle_thread_priority',
                                                value=int(recorder.driver_priority)))
+                if recorder.early_rpdo is not None:
+                    overrides.append(Parameter('early_rpdo', value=recorder.early_rpdo))
                 kwargs['parameter_overrides'] = overrides
             original_init(node, node_name, *args, **kwargs)
 
@@ -210,10 +213,13 @@ def main(argv=None) -> int:
     parser.add_argument('--driver-rate', type=float, default=0.0)
     parser.add_argument('--driver-priority', type=int, default=0,
                         help="the driver's cycle_thread_priority (SCHED_FIFO)")
+    parser.add_argument('--driver-early-rpdo', default='', choices=['', 'on', 'off'],
+                        help="the driver's early_rpdo (default: its own)")
     parser.add_argument('entry', help='MODULE:FUNC')
     parser.add_argument('args', nargs=argparse.REMAINDER)
     opts = parser.parse_args(argv)
-    recorder = DriverRecorder(opts.driver_rate or None, opts.driver_priority)
+    recorder = DriverRecorder(opts.driver_rate or None, opts.driver_priority,
+                              {'': None, 'on': True, 'off': False}[opts.driver_early_rpdo])
     recorder.install()
     buses: List[RecordingBus] = []
     if opts.wrap_emulator:

@@ -74,15 +74,20 @@ class _Fuzzer:
         self.velocity = 0.0
         self.enables = 0
         self.cycles_enabled = 0
+        self.rpdos_ahead = 0
         self.master.start(time.monotonic())
 
     # -- the master under test ----------------------------------------------------------
     def cycle(self) -> None:
         now = time.monotonic()
         try:
-            for leg in LEGS:
-                self.master.command(leg, self.velocity, now)
             result = self.master.cycle(now)
+            # As in the driver: the commands come between two ticks and are written ahead
+            # (early_rpdo); the next tick judges them again.
+            later = time.monotonic()
+            for leg in LEGS:
+                self.master.command(leg, self.velocity, later)
+            self.rpdos_ahead += self.master.write_commands(later)
         except Exception:  # noqa: B902 - every exception is a finding
             self.exceptions.append(traceback.format_exc(limit=4))
             return
@@ -239,6 +244,7 @@ def run(cases: int, seed: int) -> dict:
     return {'cases': cases, 'exceptions': len(fuzzer.exceptions),
             'out_of_range': len(fuzzer.out_of_range), 'kinds': dict(fuzzer.counts),
             'enables': fuzzer.enables, 'cycles_enabled': fuzzer.cycles_enabled,
+            'rpdos_ahead': fuzzer.master.rpdos_ahead,
             'extended_frames': fuzzer.link.stats.extended_frames,
             'remote_frames': fuzzer.link.stats.remote_frames,
             'error_frames': fuzzer.link.stats.error_frames,
@@ -257,7 +263,8 @@ def main(argv=None) -> int:
     print(f'CAN fuzz: {result["cases"]} cases in {time.monotonic() - start:.1f} s, '
           f'exceptions {result["exceptions"]}, out of range {result["out_of_range"]}; '
           f'kinds {result["kinds"]}; enabled again {result["enables"]} times, '
-          f'{result["cycles_enabled"]} cycles enabled; dropped: extended '
+          f'{result["cycles_enabled"]} cycles enabled, {result["rpdos_ahead"]} RPDOs written '
+          f'ahead; dropped: extended '
           f'{result["extended_frames"]}, RTR {result["remote_frames"]}, error frames '
           f'{result["error_frames"]}')
     for text in result['first_exceptions'] + result['first_out_of_range']:

@@ -19,3 +19,5 @@ def test_malformed_frames_never_raise_nor_publish_out_of_range(no_leaked_buses):
     assert result['extended_frames'] > 50 and result['remote_frames'] > 50
     assert result['error_frames'] > 50
     assert result['enables'] > 30 and result['cycles_enabled'] > 200, result
+    # The RPDOs written ahead between the ticks went through the same cases.
+    assert result['rpdos_ahead'] > 200, result
