@@ -104,12 +104,14 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     """
     Return the figures of one run from the driver's and the emulators' records.
 
-    A publish belongs to tick n, the last tick (the driver's n-th cycle, 0-based) started
+    A publish belongs to tick n, the last tick (the driver's n-th cycle, 0-based) ended
     before it: the sense phase after tick n (``LegCanMaster.sense``) publishes the answers to
-    the SYNC of tick n. In time means every published value is a frame sent after tick n
-    started (a value of the SYNC before, published again at the sense deadline, is not; until
-    2026-12-15 the analysis still accepted it, from the layout before the sense phase) and the
-    commands computed from it go out in the RPDOs of tick n + 1. A published value is
+    the SYNC of tick n, from the executor after that tick, or from tick n + 1's own callback
+    before its cycle when the executor came late. In time means every published value is a
+    frame sent after tick n started (a value of the SYNC before, published again at the
+    sense deadline, is not; until 2026-12-15 the analysis still accepted it, from the layout
+    before the sense phase) and the commands computed from it are in before tick n + 1
+    writes its RPDOs. A published value is
     traced back to its frame by value (0.01 N; the sensors' noise makes them distinct) among
     the frames sent before the publish; the RPDO that carries a command is the leg's first
     one sent after the command reached the driver's intake (python-can's stamp: the send on
@@ -131,6 +133,10 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
                              f'cycle timer, /legs/force or the command topics change? see '
                              f'wire_probe.DriverRecorder)')
     ticks = [t[0] for t in driver['ticks']]
+    # A tick's callback first runs the last SYNC's sense phase when the executor came late
+    # (both due), then its cycle: a publish or a command inside tick k's callback is the
+    # SYNC of tick k - 1's, and such a command goes out in tick k's RPDOs.
+    tick_ends = [t[1] for t in driver['ticks']]
     # Per leg: frames (t, value) and RPDOs (t, cw, target), each in time order.
     frames = {leg: [] for leg in range(1, 7)}
     rpdos = {leg: [] for leg in range(1, 7)}
@@ -151,7 +157,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     force_time: Dict[int, float] = {}
     sample: Dict[Tuple[int, int], float] = {}
     for stamp, t, efforts in driver['forces']:
-        n = bisect.bisect_right(ticks, t) - 1
+        n = bisect.bisect_right(tick_ends, t) - 1
         if n < 1:
             continue
         pub_tick[stamp] = n
@@ -167,7 +173,8 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
                     sample[(n, leg)] = frame_t[leg][i]
                     break
                 i -= 1
-    # Commands in force at each tick: the latest received before the tick started.
+    # Commands in force at each tick: the latest received before the tick wrote its RPDOs
+    # (before it ended: only an overdue sense phase runs in a tick before its cycle).
     per_leg: Dict[int, List[Tuple[float, int, float]]] = {leg: [] for leg in range(1, 7)}
     for leg, stamp, velocity, t in driver['commands']:
         per_leg[leg].append((t, stamp, velocity))
@@ -175,7 +182,7 @@ def analyse(driver: Dict[str, list], buses: List[Dict[str, list]], legs_of: List
     in_force: Dict[Tuple[int, int], Tuple[int, float, float]] = {}
     for n, start in enumerate(ticks):
         for leg in range(1, 7):
-            i = bisect.bisect_left(cmd_times[leg], start) - 1
+            i = bisect.bisect_left(cmd_times[leg], tick_ends[n]) - 1
             if i >= 0:
                 t, stamp, velocity = per_leg[leg][i]
                 in_force[(n, leg)] = (pub_tick.get(stamp, -1), velocity, t)

@@ -30,7 +30,7 @@ AHEAD_AFTER_S = 0.00015     # command in the intake -> its RPDO written ahead, a
 
 
 def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
-             publish_after_s=FRAME_AFTER_S + PUBLISH_AFTER_S, ahead=False):
+             publish_after_s=FRAME_AFTER_S + PUBLISH_AFTER_S, ahead=False, overdue=None):
     """
     Return (driver, bus) records of a run in which every step is on time except as asked.
 
@@ -42,6 +42,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
         frames of this tick's SYNC)
     :param ahead: the driver writes each command's RPDO as soon as it is in (``early_rpdo``)
         and the tick does not write it again (its decision is the same)
+    :param overdue: tick n whose sense phase the executor ran late: tick n + 1 runs it first,
+        inside its callback, and the commands come back before its cycle writes the RPDOs
     """
     ticks = [(1.0 + n * PERIOD_S, 1.0 + n * PERIOD_S + 0.0004) for n in range(CYCLES)]
     frames, rpdos, syncs, forces, commands = [], [], [], [], []
@@ -62,6 +64,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
     for n in range(1, CYCLES):
         start = ticks[n][0]
         t_pub = start + publish_after_s
+        if overdue == n:
+            t_pub = ticks[n + 1][0] + 0.00002
         # What the driver publishes: the newest frame sent before it took them.
         taken = t_pub
         efforts = []
@@ -72,7 +76,7 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
         stamp = 10_000_000_000 + n
         forces.append((stamp, t_pub, tuple(efforts)))
         for leg in LEGS:
-            t_cmd = t_pub + COMMAND_AFTER_S
+            t_cmd = t_pub + (COMMAND_AFTER_S if overdue != n else 0.00003)
             if late_command == (n, leg):
                 t_cmd = start + PERIOD_S + 0.0008
             commands.append((leg, stamp, velocity(n, leg), t_cmd))
@@ -88,8 +92,8 @@ def schedule(late_frame=None, late_command=None, wrong_rpdo=None,
     for k in range(2, CYCLES):
         start = ticks[k][0]
         for leg in LEGS:
-            latest = max((c for c in commands if c[0] == leg and c[3] < start),
-                         key=lambda c: c[3])
+            latest = max((c for c in commands if c[0] == leg
+                          and c[3] < start + RPDO_AFTER_S), key=lambda c: c[3])
             target = int(round(latest[2] * 1e6))
             if wrong_rpdo == (k, leg):
                 target += 50
@@ -125,6 +129,16 @@ def test_perfect_schedule_is_all_same_cycle_with_the_implied_latency():
     assert r['ahead_share'] == 0.0
     assert r['value_checked'] > 900 and r['value_mismatch'] == 0
     assert r['syncs_lost'] == 0
+
+
+def test_a_sense_phase_run_late_by_the_next_tick_still_makes_its_cycle():
+    r = analyse(*schedule(overdue=100))
+    # Sample 100 published inside tick 101's callback, its commands in before that tick's
+    # RPDOs: the cycle of SYNC 100 is in time (before 2026-12-24 the analysis gave the
+    # publish to tick 101, an input miss, and the commands to tick 102, a late one).
+    assert r['same_cycle'] == 1.0
+    assert (r['input_late'], r['late'], r['reused'], r['lost']) == (0, 0, 0, 0)
+    assert r['value_mismatch'] == 0
 
 
 def test_an_rpdo_written_ahead_carries_its_command_from_its_own_send():

@@ -76,3 +76,51 @@ def test_force_published_answers_the_sync_just_sent(
         emu.stop()
         mbus.shutdown()
         ebus.shutdown()
+
+
+def test_a_sense_phase_the_next_tick_overtook_runs_first_in_that_tick(
+        ros_context, no_leaked_buses):  # noqa: F811 - fixture
+    # A late executor runs the tick before the last SYNC's sense phase when both are due.
+    # Here neither the reader's wake-up nor the deadline timer ever runs the phase, so the
+    # tick always comes first: it must still publish every SYNC's sample, before its cycle.
+    channel = unique_channel()
+    ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+    mbus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
+    emu = LegCanEmulator(ebus)
+    emu.force_source = lambda leg, _t: BASE_N + float(emu.sync_count % 1000)
+    emu.start()
+    node = LegCanDriverNode(mbus, context=ros_context, parameter_overrides=[
+        Parameter('force_timeout_s', value=0.4)])
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor = make_executor('auto', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    values = []
+    probe.create_subscription(JointState, contract.LEGS_FORCE.name,
+                              lambda msg: values.append(parse_leg_forces(msg)[0]),
+                              qos_for(contract.LEGS_FORCE))
+    try:
+        assert wait_for(executor, lambda: node.managed_state is ManagedState.ACTIVE, 10.0)
+        node.master.on_sensed = None
+        node._sense_late.cancel()
+        node._sense_late.reset = lambda: None
+        start = dict(node.stats)
+        assert wait_for(executor, lambda: len(values) >= 200, 20.0), f'{len(values)} forces'
+        phases = node.stats['sense_phases'] - start['sense_phases']
+        overdue = node.stats['sense_overdue'] - start['sense_overdue']
+        assert overdue >= 200 and phases - overdue <= 2, node.stats
+        cycles = node.stats['cycles'] - start['cycles']
+        assert phases >= cycles - 2, node.stats
+        # Every SYNC's own sample, once: consecutive SYNC counts, not the same one again.
+        counts = [round(v - BASE_N) for v in values[20:] if v == v]
+        steps = [(b - a) % 1000 for a, b in zip(counts, counts[1:])]
+        assert steps.count(1) >= 0.9 * len(steps), steps[-40:]
+        diag = {kv.key: kv.value for kv in node.diagnostics()[0].values}
+        assert int(diag['sense_overdue']) == node.stats['sense_overdue']
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
+        emu.stop()
+        mbus.shutdown()
+        ebus.shutdown()

@@ -205,10 +205,11 @@ class LegCanDriverNode(DeviceDriverNode):
         self.supervisor = LegSafetySupervisor()
         self.sensors = ForceSensorBank(str(v['dbc_file']) or default_dbc_path())
         self.tare = ForceTare()
-        # sense_phases: SYNCs whose answers were published; fewer than cycles when the
-        # executor ran the next tick before a SYNC's sense phase (that SYNC then publishes
-        # nothing; the tick still judges its frames).
-        self.stats: Dict[str, float] = dict(cycles=0, sense_phases=0, overruns=0,
+        # sense_phases: SYNCs whose answers were published; sense_overdue: of those, the
+        # ones the next tick ran itself (the executor was late: the tick came before the
+        # phase), before its own cycle, so their commands still go out in that cycle.
+        self.stats: Dict[str, float] = dict(cycles=0, sense_phases=0, sense_overdue=0,
+                                            overruns=0,
                                             cycle_time_max_s=0.0,
                                             cycle_time_sum_s=0.0, bad_commands=0,
                                             ignored_commands=0)
@@ -450,7 +451,17 @@ class LegCanDriverNode(DeviceDriverNode):
         master = self.master
         if master is None:          # the timer runs from configure to cleanup only
             return
-        result = master.cycle(start)
+        # A late executor can run this tick before the last SYNC's sense phase (both due):
+        # run it first, so that its sample is published and the commands computed from it
+        # (in bringup's process, inside the publish) still go out in this cycle's RPDOs.
+        now = start
+        if self._sense():
+            self.stats['sense_overdue'] += 1
+            now = time.monotonic()  # the cycle judges what it has at the time it runs
+        master = self.master
+        if master is None:          # a linked callback of that phase released the node
+            return
+        result = master.cycle(now)
         self._sense_late.reset()
         self.last_result = result
         if self._managed is ManagedState.ACTIVE:
@@ -471,14 +482,15 @@ class LegCanDriverNode(DeviceDriverNode):
         if executor is not None:
             executor.create_task(self._sense)
 
-    def _sense(self) -> None:
+    def _sense(self) -> bool:
+        """Run the last SYNC's sense phase if it is still due; return True if it ran."""
         master = self.master
         if master is None:          # released or destroyed: a task queued before is moot
-            return
+            return False
         self._sense_late.cancel()
         sensed = master.sense(time.monotonic())
         if sensed is None:          # this SYNC's phase already ran
-            return
+            return False
         self.stats['sense_phases'] += 1
         # The offsets apply to what is published only: the stop rules judged the raw value.
         self.tare.feed(sensed.forces_n, self.supervisor.enabled)
@@ -491,6 +503,7 @@ class LegCanDriverNode(DeviceDriverNode):
                 self._sensing = False
             if self.master is not None:      # a linked callback may have released it
                 self.master.write_commands(time.monotonic())
+        return True
 
     def _overall(self, decision) -> Tuple[Level, str]:
         """Return the overall (level, message) in this lifecycle state."""
@@ -528,6 +541,7 @@ class LegCanDriverNode(DeviceDriverNode):
             'leg_can_driver', level, message,
             {'lifecycle': self._managed.value, 'configure_error': self._configure_error,
              'cycles': s['cycles'], 'sense_phases': s['sense_phases'],
+             'sense_overdue': s['sense_overdue'],
              'rpdos_ahead': self.master.rpdos_ahead if self.master else 0,
              'rpdos_ahead_replaced': self.master.rpdos_ahead_replaced if self.master else 0,
              'overruns': s['overruns'],
