@@ -33,6 +33,7 @@ bus is a :class:`wire_probe.RecordingBus`. From the records:
 """
 import argparse
 import bisect
+import gc
 import json
 import math
 import os
@@ -465,6 +466,12 @@ class Emulators:
     def __init__(self, case: Case, opts, tmp: str) -> None:
         """Start the emulators of ``case`` (one bus at 250 Hz, two at 500 Hz)."""
         stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
+        # No garbage collection in this process while the devices run: with the records of
+        # an earlier case in memory, a full collection held every emulator thread for 40 to
+        # 100 ms every 10 s (both buses' frames stopped, the driver ticked on), the sensors
+        # fell silent and the staleness rule stopped the legs. Hardware does not pause.
+        gc.collect()
+        gc.disable()
         # The devices answer a SYNC in hardware time on the robot; here they are threads of
         # this process. --device-priority gives them SCHED_FIFO (threads inherit the policy
         # of the thread that starts them), so a starved emulator does not count as a late
@@ -521,6 +528,7 @@ class Emulators:
             emu.stop()
         for pty in self.ptys:
             pty.shutdown()
+        gc.enable()
 
 
 def run_nodes(case: Case, opts, domain: int, tmp: str) -> dict:
