@@ -7,6 +7,8 @@ that publishes from its tick carries the previous SYNC's frames (the answers the
 before sending its own SYNC); the sense phase publishes the answers to the SYNC just sent,
 woken by the CAN reader thread, on both executors the nodes use.
 """
+import contextlib
+
 import can
 import pytest
 import rclpy
@@ -28,9 +30,9 @@ pytestmark = pytest.mark.ros
 BASE_N = 100.0
 
 
-@pytest.mark.parametrize('executor_kind', ['auto', 'single'])
-def test_force_published_answers_the_sync_just_sent(
-        executor_kind, ros_context, no_leaked_buses):  # noqa: F811 - fixture
+@contextlib.contextmanager
+def driver_and_probe(ros_context, executor_kind):
+    """Yield (node, probe, executor): the driver against sensors that count the SYNCs."""
     channel = unique_channel()
     ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
     mbus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
@@ -44,18 +46,32 @@ def test_force_published_answers_the_sync_just_sent(
     executor = make_executor(executor_kind, context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)
-    lag = []
-
-    def on_force(msg):
-        # The same executor runs the driver: no tick (no SYNC) between publish and here,
-        # unless this callback waited a whole period.
-        forces = parse_leg_forces(msg)
-        if all(f == f for f in forces) and node.master is not None:
-            lag.append((node.master.cycles - round(forces[0] - BASE_N)) % 1000)
-
-    probe.create_subscription(JointState, contract.LEGS_FORCE.name, on_force,
-                              qos_for(contract.LEGS_FORCE))
     try:
+        yield node, probe, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        probe.destroy_node()
+        emu.stop()
+        mbus.shutdown()
+        ebus.shutdown()
+
+
+@pytest.mark.parametrize('executor_kind', ['auto', 'single'])
+def test_force_published_answers_the_sync_just_sent(
+        executor_kind, ros_context, no_leaked_buses):  # noqa: F811 - fixture
+    with driver_and_probe(ros_context, executor_kind) as (node, probe, executor):
+        lag = []
+
+        def on_force(msg):
+            # The same executor runs the driver: no tick (no SYNC) between publish and
+            # here, unless this callback waited a whole period.
+            forces = parse_leg_forces(msg)
+            if all(f == f for f in forces) and node.master is not None:
+                lag.append((node.master.cycles - round(forces[0] - BASE_N)) % 1000)
+
+        probe.create_subscription(JointState, contract.LEGS_FORCE.name, on_force,
+                                  qos_for(contract.LEGS_FORCE))
         assert wait_for(executor, lambda: node.managed_state is ManagedState.ACTIVE, 10.0)
         assert wait_for(executor, lambda: len(lag) >= 300, 20.0), f'{len(lag)} forces'
         samples = [d for d in lag[50:] if d in (0, 1)]
@@ -69,13 +85,6 @@ def test_force_published_answers_the_sync_just_sent(
         assert len(lag) <= stats['sense_phases'] <= stats['cycles'], stats
         values = {kv.key: kv.value for kv in node.diagnostics()[0].values}
         assert int(values['sense_phases']) == stats['sense_phases']
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
-        emu.stop()
-        mbus.shutdown()
-        ebus.shutdown()
 
 
 def test_a_sense_phase_the_next_tick_overtook_runs_first_in_that_tick(
@@ -83,23 +92,11 @@ def test_a_sense_phase_the_next_tick_overtook_runs_first_in_that_tick(
     # A late executor runs the tick before the last SYNC's sense phase when both are due.
     # Here neither the reader's wake-up nor the deadline timer ever runs the phase, so the
     # tick always comes first: it must still publish every SYNC's sample, before its cycle.
-    channel = unique_channel()
-    ebus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
-    mbus = can.Bus(interface='virtual', channel=channel, receive_own_messages=False)
-    emu = LegCanEmulator(ebus)
-    emu.force_source = lambda leg, _t: BASE_N + float(emu.sync_count % 1000)
-    emu.start()
-    node = LegCanDriverNode(mbus, context=ros_context, parameter_overrides=[
-        Parameter('force_timeout_s', value=0.4)])
-    probe = rclpy.create_node('probe', context=ros_context)
-    executor = make_executor('auto', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    values = []
-    probe.create_subscription(JointState, contract.LEGS_FORCE.name,
-                              lambda msg: values.append(parse_leg_forces(msg)[0]),
-                              qos_for(contract.LEGS_FORCE))
-    try:
+    with driver_and_probe(ros_context, 'auto') as (node, probe, executor):
+        values = []
+        probe.create_subscription(JointState, contract.LEGS_FORCE.name,
+                                  lambda msg: values.append(parse_leg_forces(msg)[0]),
+                                  qos_for(contract.LEGS_FORCE))
         assert wait_for(executor, lambda: node.managed_state is ManagedState.ACTIVE, 10.0)
         node.master.on_sensed = None
         node._sense_late.cancel()
@@ -117,10 +114,3 @@ def test_a_sense_phase_the_next_tick_overtook_runs_first_in_that_tick(
         assert steps.count(1) >= 0.9 * len(steps), steps[-40:]
         diag = {kv.key: kv.value for kv in node.diagnostics()[0].values}
         assert int(diag['sense_overdue']) == node.stats['sense_overdue']
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
-        emu.stop()
-        mbus.shutdown()
-        ebus.shutdown()
