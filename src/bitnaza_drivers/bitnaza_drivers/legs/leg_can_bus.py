@@ -676,6 +676,11 @@ class LegCanMaster:
             tuple(d.torque_raw * cfg.rated_torque_nm / 1000.0 for d in self.drives.values()),
             decision, tuple(targets), events)
 
+    @property
+    def sense_due(self) -> bool:
+        """Return True while the last SYNC's sense phase has not run yet."""
+        return self._sense_due
+
     def sense(self, now_s: float) -> Optional[SenseResult]:
         """
         Run the sense phase of the last SYNC: take the frames, feed sensors and supervisor.

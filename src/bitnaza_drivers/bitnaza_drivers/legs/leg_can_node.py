@@ -455,7 +455,7 @@ class LegCanDriverNode(DeviceDriverNode):
         # run it first, so that its sample is published and the commands computed from it
         # (in bringup's process, inside the publish) still go out in this cycle's RPDOs.
         now = start
-        if self._sense():
+        if master.sense_due and self._sense():
             self.stats['sense_overdue'] += 1
             now = time.monotonic()  # the cycle judges what it has at the time it runs
         master = self.master
