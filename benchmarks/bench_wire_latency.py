@@ -466,12 +466,6 @@ class Emulators:
     def __init__(self, case: Case, opts, tmp: str) -> None:
         """Start the emulators of ``case`` (one bus at 250 Hz, two at 500 Hz)."""
         stiffness = 36000.0          # config/funnel_controller.yaml plant.stiffness [N/m]
-        # No garbage collection in this process while the devices run: with the records of
-        # an earlier case in memory, a full collection held every emulator thread for 40 to
-        # 100 ms every 10 s (both buses' frames stopped, the driver ticked on), the sensors
-        # fell silent and the staleness rule stopped the legs. Hardware does not pause.
-        gc.collect()
-        gc.disable()
         # The devices answer a SYNC in hardware time on the robot; here they are threads of
         # this process. --device-priority gives them SCHED_FIFO (threads inherit the policy
         # of the thread that starts them), so a starved emulator does not count as a late
@@ -485,6 +479,13 @@ class Emulators:
         finally:
             if restore is not None:
                 os.sched_setscheduler(0, restore[0], restore[1])
+        # No garbage collection in this process while the devices run (until stop): with
+        # the records of an earlier case in memory, a full collection held every emulator
+        # thread for 40 to 100 ms every 10 s (both buses' frames stopped, the driver ticked
+        # on), the sensors fell silent and the staleness rule stopped the legs. Hardware
+        # does not pause. Disabled only once they started: a failed start leaves it on.
+        gc.collect()
+        gc.disable()
 
     def _start(self, case: Case, opts, tmp: str, stiffness: float) -> None:
         from bitnaza_drivers.mock.can_emulator import LegCanEmulator
