@@ -10,6 +10,7 @@ CORE_MODULES = [
     'bitnaza_msgs_py/bitnaza_msgs_py/robot.py',
     'bitnaza_msgs_py/bitnaza_msgs_py/geometry.py',
     'bitnaza_msgs_py/bitnaza_msgs_py/config.py',
+    'bitnaza_msgs_py/bitnaza_msgs_py/joint_state_cdr.py',
     'bitnaza_posture/bitnaza_posture/funnel.py',
     'bitnaza_posture/bitnaza_posture/planner.py',
     'bitnaza_posture/bitnaza_posture/impedance.py',
