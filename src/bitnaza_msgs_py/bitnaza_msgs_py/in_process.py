@@ -35,6 +35,9 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy
 from rclpy.subscription import Subscription
+from sensor_msgs.msg import JointState
+
+from bitnaza_msgs_py.joint_state_cdr import CdrError, JointSample, JointStateCallback
 
 
 class LinkedPublisher(Publisher):
@@ -46,6 +49,10 @@ class LinkedPublisher(Publisher):
     dropped by DDS anyway, and the write costs 5 to 25 us of the loop's thread per message.
     A publisher whose durability keeps messages for late joiners (transient local) always
     writes. ``dds_skipped`` counts the messages not written.
+
+    A :class:`~bitnaza_msgs_py.joint_state_cdr.JointSample` (the loop's JointState topics)
+    goes to DDS in its wire form, encoded here without a message object, and to the
+    in-process callbacks as it is.
     """
 
     def __init__(self, *args, **kwargs) -> None:
@@ -68,7 +75,7 @@ class LinkedPublisher(Publisher):
     def publish(self, msg) -> None:
         """Publish ``msg`` over DDS (if read there), then hand it to every in-process one."""
         if self._keeps_for_late_joiners or self.get_subscription_count():
-            super().publish(msg)
+            super().publish(msg.to_cdr() if isinstance(msg, JointSample) else msg)
         else:
             self.dds_skipped += 1
         for deliver in self._local:
@@ -78,6 +85,22 @@ class LinkedPublisher(Publisher):
 def create_linked_publisher(node: Node, msg_type, topic: str, qos) -> LinkedPublisher:
     """Create a :class:`LinkedPublisher` on ``node`` (arguments as ``create_publisher``)."""
     return node.create_publisher(msg_type, topic, qos, publisher_class=LinkedPublisher)
+
+
+def create_joint_state_subscription(node: Node, topic: str,
+                                    callback: Callable[[object], None], qos,
+                                    on_error: Callable[[CdrError], None]) -> Subscription:
+    """
+    Subscribe to a JointState topic in its wire form (``raw=True``), decoded here.
+
+    ``callback`` receives a :class:`~bitnaza_msgs_py.joint_state_cdr.JointSample` decoded
+    from DDS, or the message or sample a linked publisher of the process hands over
+    (:func:`link_in_process` links such a subscription); bytes that are not a JointState go
+    to ``on_error`` and never raise into the executor. Half of what a message costs the
+    receiving process is rclpy building the message object (docs/latency.md).
+    """
+    return node.create_subscription(JointState, topic, JointStateCallback(callback, on_error),
+                                    qos, raw=True)
 
 
 @dataclass
@@ -108,7 +131,8 @@ def link_in_process(nodes: Sequence[Node], topics: Iterable[str]) -> InProcessLi
     (a subscription is destroyed here). A topic is linked when the nodes publish it, every
     one of their publishers of it is a :class:`LinkedPublisher`, at least one of the nodes
     subscribes to it and every such subscription takes a plain message (not raw bytes, not
-    with message info; Fast DDS already refuses two types on one topic in one process);
+    with message info; Fast DDS already refuses two types on one topic in one process) or
+    is one of :func:`create_joint_state_subscription`, which take either;
     otherwise it stays on DDS and the reason is reported. The order of ``nodes`` (then of
     each node's subscriptions) is the delivery order.
 
@@ -128,8 +152,7 @@ def link_in_process(nodes: Sequence[Node], topics: Iterable[str]) -> InProcessLi
             links.kept[topic] = f'published without an in-process link by {", ".join(plain)}'
         elif not subscriptions:
             links.kept[topic] = 'no subscriber in this process'
-        elif any(sub.raw or sub._callback_type is not Subscription.CallbackType.MessageOnly
-                 for _, sub in subscriptions):
+        elif any(not _takes_objects(sub) for _, sub in subscriptions):
             # rclpy keeps the callback's kind private; a raw or message-info callback
             # expects what only DDS gives it.
             links.kept[topic] = 'a subscriber takes raw bytes or message info'
@@ -141,6 +164,13 @@ def link_in_process(nodes: Sequence[Node], topics: Iterable[str]) -> InProcessLi
             node.destroy_subscription(sub)
         links.linked[topic] = [_name(node) for node, _ in subscriptions]
     return links
+
+
+def _takes_objects(sub: Subscription) -> bool:
+    """Return whether a subscription's callback takes a message object (not raw, no info)."""
+    if sub._callback_type is not Subscription.CallbackType.MessageOnly:
+        return False
+    return not sub.raw or isinstance(sub.callback, JointStateCallback)
 
 
 def _name(node: Node) -> str:

@@ -18,6 +18,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.geometry import quaternion_to_rpy, rpy_to_quaternion
+from bitnaza_msgs_py.joint_state_cdr import JointSample, SampleTime
 
 
 class ContractError(ValueError):
@@ -41,7 +42,18 @@ def seconds_from_time(stamp: Time) -> float:
 
 
 def _stamp(stamp) -> Time:
-    return stamp if isinstance(stamp, Time) else time_from_seconds(float(stamp))
+    if isinstance(stamp, Time):
+        return stamp
+    if isinstance(stamp, SampleTime):       # the stamp of a decoded sample
+        return Time(sec=stamp.sec, nanosec=stamp.nanosec)
+    return time_from_seconds(float(stamp))
+
+
+def _sample_stamp(stamp):
+    """Return a stamp a JointSample holds: a Time or SampleTime as it is, else from seconds."""
+    if isinstance(stamp, (Time, SampleTime)):
+        return stamp
+    return time_from_seconds(float(stamp))
 
 
 # ---------------------------------------------------------------------------------------
@@ -70,6 +82,32 @@ def build_leg_joint_state(stamp, names: Sequence[str] = contract.LEG_NAMES,
             raise ContractError(f'{field} has {len(values)} values for {len(msg.name)} names')
         setattr(msg, field, values)
     return msg
+
+
+def build_leg_sample(stamp, names: Sequence[str] = contract.LEG_NAMES,
+                     position: Optional[Sequence[float]] = None,
+                     velocity: Optional[Sequence[float]] = None,
+                     effort: Optional[Sequence[float]] = None) -> JointSample:
+    """
+    Build a :class:`JointSample` over legs: :func:`build_leg_joint_state` without a message.
+
+    A :class:`~bitnaza_msgs_py.in_process.LinkedPublisher` writes it to DDS in its wire form
+    and hands it as it is to the process's own subscribers (the force loop's hot path).
+
+    :param stamp: sample time, a Time, a SampleTime or seconds
+    :raises ContractError: on a length mismatch
+    """
+    names = tuple(names)
+    fields = []
+    for field, values in (('position', position), ('velocity', velocity), ('effort', effort)):
+        if values is None:
+            fields.append(())
+            continue
+        values = tuple(float(v) for v in values)
+        if len(values) != len(names):
+            raise ContractError(f'{field} has {len(values)} values for {len(names)} names')
+        fields.append(values)
+    return JointSample(_sample_stamp(stamp), names, *fields)
 
 
 def joint_values(msg: JointState, field: str,
@@ -102,6 +140,13 @@ def build_leg_forces(stamp, forces_n: Sequence[float]) -> JointState:
     return build_leg_joint_state(stamp, effort=forces_n)
 
 
+def leg_forces_sample(stamp, forces_n: Sequence[float]) -> JointSample:
+    """Return :func:`build_leg_forces` as a :class:`JointSample`."""
+    if len(forces_n) != contract.LEG_COUNT:
+        raise ContractError(f'need {contract.LEG_COUNT} forces, got {len(forces_n)}')
+    return build_leg_sample(stamp, effort=forces_n)
+
+
 def parse_leg_forces(msg: JointState) -> Tuple[float, ...]:
     """Return the six leg forces [N] (NaN = invalid sensor) of /legs/force or force_desired."""
     return joint_values(msg, 'effort')
@@ -113,6 +158,14 @@ def build_cylinder_state(stamp, extension_m: Sequence[float],
     """Build /legs/cylinder_state: rod extension [m] and velocity [m/s] of the six legs."""
     return build_leg_joint_state(stamp, position=extension_m, velocity=velocity_m_per_s,
                                  effort=torque_nm)
+
+
+def cylinder_state_sample(stamp, extension_m: Sequence[float],
+                          velocity_m_per_s: Sequence[float],
+                          torque_nm: Optional[Sequence[float]] = None) -> JointSample:
+    """Return :func:`build_cylinder_state` as a :class:`JointSample`."""
+    return build_leg_sample(stamp, position=extension_m, velocity=velocity_m_per_s,
+                            effort=torque_nm)
 
 
 def build_foot_trajectory(stamp, extension_m: Sequence[float],
@@ -132,6 +185,21 @@ def build_cylinder_command(stamp, leg: int, velocity_m_per_s: float) -> JointSta
         raise ContractError(f'non-finite velocity command {velocity_m_per_s!r}')
     return build_leg_joint_state(stamp, names=[contract.leg_name(leg)],
                                  velocity=[velocity_m_per_s])
+
+
+def cylinder_command_sample(stamp, leg: int, velocity_m_per_s: float) -> JointSample:
+    """
+    Return :func:`build_cylinder_command` as a :class:`JointSample` (velocity a list).
+
+    A controller keeps one and changes its stamp and ``velocity[0]`` before each publish.
+
+    :raises ContractError: for a non-finite velocity
+    """
+    velocity_m_per_s = float(velocity_m_per_s)
+    if not math.isfinite(velocity_m_per_s):
+        raise ContractError(f'non-finite velocity command {velocity_m_per_s!r}')
+    return JointSample(_sample_stamp(stamp), (contract.leg_name(leg),),
+                       velocity=[velocity_m_per_s])
 
 
 def parse_cylinder_command(msg: JointState, leg: int) -> float:

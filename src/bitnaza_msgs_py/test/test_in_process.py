@@ -132,3 +132,49 @@ def test_dds_gets_the_topic_once_a_reader_matches_and_no_write_before(ros_contex
         executor.shutdown()
     finally:
         _destroy(source, outside)
+
+
+def test_joint_states_in_their_wire_form_are_linked_and_reach_dds_as_messages(ros_context):
+    from sensor_msgs.msg import JointState
+
+    from bitnaza_msgs_py.in_process import create_joint_state_subscription
+    from bitnaza_msgs_py.joint_state_cdr import JointSample
+    from bitnaza_msgs_py.messages import leg_forces_sample, parse_leg_forces
+    source, sink, outside = _nodes(ros_context, 'source', 'sink', 'outside')
+    try:
+        pub = create_linked_publisher(source, JointState, '/legs/force', QOS)
+        local, errors = [], []
+        create_joint_state_subscription(sink, '/legs/force', local.append, QOS, errors.append)
+        # In its wire form (raw) but linked: the link hands the sample over as it is.
+        links = link_in_process([source, sink], ['/legs/force'])
+        assert links.linked == {'/legs/force': ['/sink']}, links.summary()
+        sample = leg_forces_sample(2.5, [701.0, 702.0, 703.0, 704.0, 705.0, 706.0])
+        pub.publish(sample)
+        assert local == [sample] and local[0] is sample
+        # Another process gets a JointState over DDS: the sample went out in its wire form.
+        remote = []
+        sub = outside.create_subscription(JointState, '/legs/force', remote.append, QOS)
+        raw_remote = []
+        raw_sub = create_joint_state_subscription(outside, '/legs/force', raw_remote.append,
+                                                  QOS, errors.append)
+        executor = make_executor('single', context=ros_context)
+        for node in (source, sink, outside):
+            executor.add_node(node)
+        assert wait_for_matched(executor, [pub, sub, raw_sub])
+        pub.publish(sample)
+        assert wait_for(executor, lambda: remote and raw_remote, 5.0)
+        assert isinstance(remote[0], JointState)
+        assert parse_leg_forces(remote[0]) == (701.0, 702.0, 703.0, 704.0, 705.0, 706.0)
+        assert remote[0].header.stamp.sec == 2 and remote[0].header.stamp.nanosec == 5 * 10 ** 8
+        assert isinstance(raw_remote[0], JointSample)
+        assert parse_leg_forces(raw_remote[0]) == parse_leg_forces(remote[0])
+        # Bytes that are not a JointState reach the error handler, not the callback.
+        garbage = outside.create_publisher(JointState, '/legs/force', QOS)
+        assert wait_for_matched(executor, [garbage])
+        garbage.publish(b'\x00\x01\x00\x00\xff\xff')
+        assert wait_for(executor, lambda: errors, 5.0)
+        assert 'too short' in str(errors[0]) and len(raw_remote) == 1
+        assert len(local) == 2                    # the linked one heard only the source
+        executor.shutdown()
+    finally:
+        _destroy(source, sink, outside)
