@@ -717,7 +717,8 @@ def main(argv=None) -> int:
                         help="the emulators' threads' SCHED_FIFO priority (0: normal)")
     parser.add_argument('--early-rpdo', default='', choices=['', 'on', 'off'],
                         help="the driver's early_rpdo (default: its own, on)")
-    parser.add_argument('--profile', default='', help='cProfile every process into this dir')
+    parser.add_argument('--profile', default='',
+                        help='cProfile every process (CPU time) into this dir')
     parser.add_argument('--domain', type=int, default=int(os.environ.get(
         'BENCH_WIRE_DOMAIN_ID', '55')))
     parser.add_argument('--cut-lines', dest='whole_lines', action='store_false',

@@ -13,7 +13,8 @@ Nothing here changes what a node does; every hook only appends a tuple to a list
   in, for the node named ``leg_can_driver`` only: the cycle timer's callback (start and end
   of every tick), the ``/legs/force`` publisher (stamp, values, time of every publish) and the
   six ``/leg_<i>/cylinder_command`` subscriptions (stamp, velocity, time of every command,
-  taken as the callback starts, before the intake parses it). The executor runs one callback
+  taken as the callback starts, after the 5 us that decode the wire form and before the
+  intake parses it). The executor runs one callback
   at a time, so the command in force at a tick is the latest one recorded before its start.
 
 As a launcher (``python benchmarks/wire_probe.py [options] MODULE:FUNC [args ...]``) it
@@ -108,6 +109,8 @@ class DriverRecorder:
         """Patch Node.__init__, create_timer, create_publisher and create_subscription."""
         from rclpy.node import Node
         from rclpy.parameter import Parameter
+
+        from bitnaza_msgs_py.joint_state_cdr import JointStateCallback
         recorder = self
         original_init = Node.__init__
         original_timer = Node.create_timer
@@ -161,14 +164,21 @@ class DriverRecorder:
             if node.get_name() == DRIVER_NODE and match:
                 leg = int(match.group(1))
                 commands = recorder.commands
-                inner = callback
+                # A subscription in the wire form (JointStateCallback) decodes first: record
+                # in the callback it hands the sample to.
+                outer = callback if isinstance(callback, JointStateCallback) else None
+                inner = outer.callback if outer is not None else callback
 
-                def callback(msg):
+                def recorded(msg):
                     stamp = msg.header.stamp
                     velocity = msg.velocity[0] if len(msg.velocity) else float('nan')
                     commands.append((leg, stamp.sec * 1_000_000_000 + stamp.nanosec,
                                      float(velocity), time.monotonic()))
                     return inner(msg)
+                if outer is not None:
+                    outer.callback = recorded
+                else:
+                    callback = recorded
             return original_subscription(node, msg_type, topic, callback, *args, **kwargs)
 
         Node.__init__ = init
@@ -207,7 +217,8 @@ def main(argv=None) -> int:
     """Install the hooks, run the entry point, write the records."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--record', default='', help='write the records here (JSON)')
-    parser.add_argument('--profile', default='', help='cProfile the entry point into here')
+    parser.add_argument('--profile', default='',
+                        help='cProfile the entry point (CPU time) into here')
     parser.add_argument('--wrap-emulator', action='store_true')
     parser.add_argument('--executor', default='', choices=['', 'events', 'single'])
     parser.add_argument('--driver-rate', type=float, default=0.0)
@@ -233,7 +244,7 @@ def main(argv=None) -> int:
     code = 0
     try:
         if opts.profile:
-            profiler = cProfile.Profile()
+            profiler = cProfile.Profile(time.process_time)
             try:
                 code = profiler.runcall(entry, args=args)
             finally:

@@ -13,6 +13,7 @@ from can_fixtures import no_leaked_buses, unique_channel  # noqa: F401 - fixture
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.srv import DescribeParameters
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
@@ -67,6 +68,7 @@ class Harness:
         self.velocity = 0.0
         self.stamp_offset_s = 0.0
         self.commanding = True
+        self.raw_command = None          # bytes to publish instead of the commands
         self.probe.create_subscription(JointState, contract.LEGS_FORCE.name,
                                        lambda m: setattr(self, 'forces', m),
                                        qos_for(contract.LEGS_FORCE))
@@ -94,7 +96,8 @@ class Harness:
                 stamp = (self.probe.get_clock().now()
                          + rclpy.duration.Duration(seconds=self.stamp_offset_s)).to_msg()
             for leg, pub in self.pubs.items():
-                pub.publish(build_cylinder_command(stamp, leg, self.velocity))
+                pub.publish(self.raw_command if self.raw_command is not None
+                            else build_cylinder_command(stamp, leg, self.velocity))
 
     def call(self, client, request):
         assert client.wait_for_service(timeout_sec=10.0)
@@ -308,6 +311,29 @@ def test_commands_with_implausible_stamps_are_rejected_and_counted(harness, offs
         wait_for(h.executor, h.targets_zero, 1.0)
     # Fresh stamps drive the legs again once enabled.
     h.stamp_offset_s = 0.0
+    h.enable()
+    assert wait_for(h.executor, lambda: all(
+        h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+
+
+def test_command_bytes_that_are_no_joint_state_stop_the_legs_and_are_counted(harness):
+    # The commands are taken in their wire form and decoded by the driver: bytes that do
+    # not decode are refused like a command that breaks the contract, never raised, and
+    # without fresh commands the stale-command rule stops the legs.
+    h = harness
+    h.enable()
+    h.velocity = 0.02
+    assert wait_for(h.executor, lambda: all(
+        h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)
+    valid = serialize_message(build_cylinder_command(h.probe.get_clock().now().to_msg(), 1,
+                                                     0.02))
+    h.raw_command = valid[:len(valid) // 2]
+    assert wait_for(h.executor, h.targets_zero, 3.0)
+    assert any('command stale' in r for r in h.node.last_result.decision.reasons)
+    counts = h.node.intake.rejected
+    assert all(counts[leg].get('contract', 0) > 3 for leg in LEGS), counts
+    assert h.node.stats['bad_commands'] >= 6 * 3
+    h.raw_command = None
     h.enable()
     assert wait_for(h.executor, lambda: all(
         h.emu.last_rpdo(leg)[1] == 20000 for leg in LEGS), 5.0)

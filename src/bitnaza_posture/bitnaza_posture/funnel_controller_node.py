@@ -30,8 +30,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from bitnaza_msgs_py import contract
-from bitnaza_msgs_py.in_process import create_linked_publisher
-from bitnaza_msgs_py.messages import (build_cylinder_command, build_diagnostic_status,
+from bitnaza_msgs_py.in_process import create_joint_state_subscription, create_linked_publisher
+from bitnaza_msgs_py.messages import (build_diagnostic_status, cylinder_command_sample,
                                       build_funnel_state, ContractError, diagnostic_level,
                                       parse_leg_forces, seconds_from_time)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
@@ -157,17 +157,20 @@ class FunnelControllerNode(Node):
         self._diagnostics = DiagnosticsPublisher(self)
         self._clock = self.get_clock()
         # Latency: the messages are built once by the contract helpers and then only their
-        # stamp and values change (rclpy serialises on publish, so reuse is safe).
-        self._command_msg = build_cylinder_command(0.0, self.leg, 0.0)
+        # stamp and values change (serialised on publish, so reuse is safe). The command is
+        # a JointSample: written to DDS in its wire form, no message object (in_process).
+        self._command_msg = cylinder_command_sample(0.0, self.leg, 0.0)
         self._state_msg = build_funnel_state({n: 0.0 for n in contract.FUNNEL_STATE_NAMES})
         self._known_names: Optional[Tuple[str, ...]] = None
         self._known_index = 0
         self.params.finish()      # applies the parameters once: the controller and the timer
         self._running = True
-        self.create_subscription(JointState, contract.LEGS_FORCE.name, self._on_force,
-                                 qos_for(contract.LEGS_FORCE))
-        self.create_subscription(JointState, contract.LEGS_FORCE_DESIRED.name,
-                                 self._on_desired, qos_for(contract.LEGS_FORCE_DESIRED))
+        # The loop's topics in their wire form: no message object per sample (in_process).
+        for topic, callback in ((contract.LEGS_FORCE, self._on_force),
+                                (contract.LEGS_FORCE_DESIRED, self._on_desired)):
+            create_joint_state_subscription(
+                self, topic.name, callback, qos_for(topic),
+                lambda exc, name=topic.name: self._ignore(name, exc))
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.get_logger().info(f'{self._leg_name}: {self._report.summary()}')
 
@@ -274,6 +277,12 @@ class FunnelControllerNode(Node):
         self._command_pub.publish(msg)
         self.commands_published += 1
 
+    def _ignore(self, topic: str, exc: Exception) -> None:
+        """Count and log a message that breaks the contract (or is not a JointState)."""
+        self.bad_messages += 1
+        self.get_logger().warning(f'ignoring {topic}: {exc}',
+                                  throttle_duration_sec=LOG_THROTTLE_S)
+
     def _reject_desired(self, rule: str, text: str) -> None:
         self.rejected[rule] += 1
         self.get_logger().warning(f'{self._leg_name}: desired force rejected ({rule}): {text}',
@@ -283,9 +292,7 @@ class FunnelControllerNode(Node):
         try:
             forces = parse_leg_forces(msg)
         except ContractError as exc:
-            self.bad_messages += 1
-            self.get_logger().warning(f'ignoring {contract.LEGS_FORCE_DESIRED.name}: {exc}',
-                                      throttle_duration_sec=LOG_THROTTLE_S)
+            self._ignore(contract.LEGS_FORCE_DESIRED.name, exc)
             return
         value = forces[self._index]
         if not math.isfinite(value):
@@ -316,9 +323,7 @@ class FunnelControllerNode(Node):
         try:
             force_n = self._own_force(msg)
         except ContractError as exc:
-            self.bad_messages += 1
-            self.get_logger().warning(f'ignoring {contract.LEGS_FORCE.name}: {exc}',
-                                      throttle_duration_sec=LOG_THROTTLE_S)
+            self._ignore(contract.LEGS_FORCE.name, exc)
             return
         stamp = msg.header.stamp
         self._last_force_rx_s = now_s

@@ -25,7 +25,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
 from bitnaza_msgs_py import contract, messages, robot
-from bitnaza_msgs_py.in_process import create_linked_publisher
+from bitnaza_msgs_py.in_process import create_joint_state_subscription, create_linked_publisher
 from bitnaza_msgs_py.messages import diagnostic_level, Level
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.parameter_table import Param, ParameterTable
@@ -163,14 +163,16 @@ class PosturePlannerNode(Node):
         self.params = ParameterSet(self, on_change=self._apply)
         self.params.declare_table(TABLE)
         self.params.add_check(self._cross_check)
-        self._rod_sub = self.create_subscription(JointState, contract.LEGS_CYLINDER_STATE.name,
-                                                 self._on_cylinder_state,
-                                                 qos_for(contract.LEGS_CYLINDER_STATE))
+        # The loop's topics in their wire form: no message object per sample (in_process).
+        self._rod_sub = create_joint_state_subscription(
+            self, contract.LEGS_CYLINDER_STATE.name, self._on_cylinder_state,
+            qos_for(contract.LEGS_CYLINDER_STATE),
+            lambda exc: self._ignore('cylinder state', exc, 5.0))
         self._imu_sub = self.create_subscription(Imu, contract.IMU_DATA.name, self._on_imu,
                                                  qos_for(contract.IMU_DATA))
-        self._force_sub = self.create_subscription(JointState, contract.LEGS_FORCE.name,
-                                                   self._on_force,
-                                                   qos_for(contract.LEGS_FORCE))
+        self._force_sub = create_joint_state_subscription(
+            self, contract.LEGS_FORCE.name, self._on_force, qos_for(contract.LEGS_FORCE),
+            lambda exc: self._ignore('/legs/force sample', exc, 1.0))
         self._ref_sub = self.create_subscription(Vector3Stamped,
                                                  contract.POSTURE_REFERENCE.name,
                                                  self._on_reference,
@@ -230,14 +232,16 @@ class PosturePlannerNode(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
+    def _ignore(self, what: str, exc: Exception, throttle_s: float) -> None:
+        self.get_logger().warning(f'ignoring {what}: {exc}', throttle_duration_sec=throttle_s)
+
     def _on_cylinder_state(self, msg: JointState) -> None:
         try:
             extension = messages.joint_values(msg, 'position')
             velocity = messages.joint_values(msg, 'velocity')
             self._planner.update_rods(self._now_s(), extension, velocity)
         except ValueError as exc:     # ContractError is a ValueError
-            self.get_logger().warning(f'cylinder state ignored: {exc}',
-                                      throttle_duration_sec=5.0)
+            self._ignore('cylinder state', exc, 5.0)
 
     def _on_imu(self, msg: Imu) -> None:
         try:
@@ -280,8 +284,7 @@ class PosturePlannerNode(Node):
         try:
             messages.parse_leg_forces(msg)    # names and lengths; NaN efforts are allowed
         except messages.ContractError as exc:
-            self.get_logger().warning(f'ignoring /legs/force sample: {exc}',
-                                      throttle_duration_sec=1.0)
+            self._ignore('/legs/force sample', exc, 1.0)
             return
         self._last_force_t = self._now_s()
         self._publish(msg.header.stamp)
@@ -319,7 +322,7 @@ class PosturePlannerNode(Node):
         if not all(math.isfinite(f) and low <= f <= high for f in forces):
             self.withheld_count += 1        # the core guarantees this; never publish it
             return
-        self._pub.publish(messages.build_leg_forces(stamp, forces))
+        self._pub.publish(messages.leg_forces_sample(stamp, forces))
         self.published_count += 1
         self._update_level()
 

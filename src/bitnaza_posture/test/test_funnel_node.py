@@ -9,6 +9,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -279,6 +280,28 @@ def test_bad_messages_are_ignored_without_nan(harness):
     assert all(math.isfinite(v) for c in h.commands for v in c.velocity)
     for msg in h.states:
         assert all(math.isfinite(v) for v in msg.data)
+
+
+def test_bytes_that_are_no_joint_state_are_counted_and_answered_by_nothing(harness):
+    # The loop's inputs are taken in their wire form (raw) and decoded by the node: what
+    # does not decode is counted like a message that breaks the contract, never raised.
+    h = harness
+    h.send_desired(900.0)
+    assert _velocity(h.send_force(800.0)) > 0.0
+    valid = serialize_message(build_leg_forces(h.now().to_msg(), [700.0] * 6))
+    garbage = [valid[:len(valid) // 2], b'\x00\x07' + valid[2:],
+               b'\x00\x01\x00\x00' + b'\xff' * 40]
+    before, count = h.node.bad_messages, len(h.commands)
+    for data in garbage:
+        h.force_pub.publish(data)
+        h.desired_pub.publish(data)
+    assert wait_for(h.executor, lambda: h.node.bad_messages >= before + 6, 5.0), \
+        h.node.bad_messages - before
+    h.spin_for(0.2)
+    assert h.node.bad_messages == before + 6
+    assert len(h.commands) == count                # nothing answered them
+    assert h.node.desired_force_n == 900.0         # the last valid desired force is kept
+    assert _velocity(h.send_force(800.0)) > 0.0    # and the loop goes on
 
 
 def test_events_executor_runs_the_loop(ros_context):

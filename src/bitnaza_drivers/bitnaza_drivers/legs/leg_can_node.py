@@ -57,8 +57,9 @@ from bitnaza_drivers.legs.slcan_bus import diagnostic_counts, SlcanBus
 from bitnaza_msgs_py import contract
 from bitnaza_msgs_py.in_process import create_linked_publisher
 from bitnaza_msgs_py.lifecycle_tools import DeviceDriverNode, ManagedState, transition_result
-from bitnaza_msgs_py.messages import (build_cylinder_state, build_diagnostic_status,
-                                      build_leg_forces, diagnostic_level, Level)
+from bitnaza_msgs_py.joint_state_cdr import SampleTime
+from bitnaza_msgs_py.messages import (build_diagnostic_status, cylinder_state_sample,
+                                      diagnostic_level, leg_forces_sample, Level)
 from bitnaza_msgs_py.node_tools import DiagnosticsPublisher, ParameterSet, run_node
 from bitnaza_msgs_py.parameter_table import Param, ParameterTable
 from bitnaza_msgs_py.qos import qos_for
@@ -465,16 +466,19 @@ class LegCanDriverNode(DeviceDriverNode):
         self._sense_late.reset()
         self.last_result = result
         if self._managed is ManagedState.ACTIVE:
-            stamp = self.get_clock().now().to_msg()
-            self._state_pub.publish(build_cylinder_state(stamp, result.extension_m,
-                                                         result.velocity_m_per_s,
-                                                         result.torque_nm))
+            self._state_pub.publish(cylinder_state_sample(self._stamp(), result.extension_m,
+                                                          result.velocity_m_per_s,
+                                                          result.torque_nm))
         for event in result.events:
             self.get_logger().warning(event, throttle_duration_sec=1.0)
         elapsed = time.monotonic() - start
         self.stats['cycles'] += 1
         self.stats['cycle_time_sum_s'] += elapsed
         self.stats['cycle_time_max_s'] = max(self.stats['cycle_time_max_s'], elapsed)
+
+    def _stamp(self) -> SampleTime:
+        """Return the node clock's time as a stamp (no message object: in_process)."""
+        return SampleTime.from_nanoseconds(self.get_clock().now().nanoseconds)
 
     def _wake_sense(self) -> None:
         # CAN reader thread: create_task is thread-safe and wakes the executor.
@@ -497,8 +501,8 @@ class LegCanDriverNode(DeviceDriverNode):
         if self._managed is ManagedState.ACTIVE:
             self._sensing = True
             try:
-                self._force_pub.publish(build_leg_forces(self.get_clock().now().to_msg(),
-                                                         self.tare.corrected(sensed.forces_n)))
+                self._force_pub.publish(leg_forces_sample(self._stamp(),
+                                                          self.tare.corrected(sensed.forces_n)))
             finally:
                 self._sensing = False
             if self.master is not None:      # a linked callback may have released it

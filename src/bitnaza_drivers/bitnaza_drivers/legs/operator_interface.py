@@ -29,6 +29,7 @@ from bitnaza_drivers.legs.force_tare import (default_output_path, ForceTare, OFF
                                              TareConfig, write_offsets)
 from bitnaza_drivers.legs.leg_safety import SafetyConfig, SafetyInputError
 from bitnaza_msgs_py import contract
+from bitnaza_msgs_py.in_process import create_joint_state_subscription
 from bitnaza_msgs_py.messages import ContractError, parse_cylinder_command
 from bitnaza_msgs_py.parameter_table import Param
 from bitnaza_msgs_py.qos import qos_for
@@ -289,8 +290,14 @@ def create_command_subscriptions(node: Node, command: Callable[[int, float, floa
             on_rejected()
             intake.reject(leg, 'input', str(exc), now_s)
 
+    def on_undecodable(leg: int, exc: Exception) -> None:
+        on_rejected()
+        intake.reject(leg, 'contract', str(exc), time.monotonic())
+
+    # In their wire form: no message object per command (bitnaza_msgs_py.in_process).
     for leg in contract.LEG_NUMBERS:
-        node.create_subscription(JointState, contract.cylinder_command_topic(leg),
-                                 lambda msg, leg=leg: on_command(leg, msg),
-                                 qos_for(contract.CYLINDER_COMMAND))
+        create_joint_state_subscription(node, contract.cylinder_command_topic(leg),
+                                        lambda msg, leg=leg: on_command(leg, msg),
+                                        qos_for(contract.CYLINDER_COMMAND),
+                                        lambda exc, leg=leg: on_undecodable(leg, exc))
     return intake
