@@ -8,7 +8,7 @@ command topic through them.
 import enum
 import math
 from dataclasses import dataclass
-from typing import Dict, Iterable, Mapping, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -71,16 +71,11 @@ def build_leg_joint_state(stamp, names: Sequence[str] = contract.LEG_NAMES,
     :returns: the message (each given field has one value per name)
     :raises ContractError: on a length mismatch
     """
+    sample = build_leg_sample(0.0, names, position, velocity, effort)   # the checks
     msg = JointState()
     msg.header.stamp = _stamp(stamp)
-    msg.name = list(names)
-    for field, values in (('position', position), ('velocity', velocity), ('effort', effort)):
-        if values is None:
-            continue
-        values = [float(v) for v in values]
-        if len(values) != len(msg.name):
-            raise ContractError(f'{field} has {len(values)} values for {len(msg.name)} names')
-        setattr(msg, field, values)
+    msg.name = list(sample.name)
+    msg.position, msg.velocity, msg.effort = sample.position, sample.velocity, sample.effort
     return msg
 
 
@@ -98,12 +93,12 @@ def build_leg_sample(stamp, names: Sequence[str] = contract.LEG_NAMES,
     :raises ContractError: on a length mismatch
     """
     names = tuple(names)
-    fields = []
+    fields: List[Sequence[float]] = []
     for field, values in (('position', position), ('velocity', velocity), ('effort', effort)):
         if values is None:
             fields.append(())
             continue
-        values = tuple(float(v) for v in values)
+        values = [float(v) for v in values]
         if len(values) != len(names):
             raise ContractError(f'{field} has {len(values)} values for {len(names)} names')
         fields.append(values)
@@ -180,11 +175,8 @@ def build_cylinder_command(stamp, leg: int, velocity_m_per_s: float) -> JointSta
 
     :raises ContractError: for a non-finite velocity (never publish NaN on a command topic)
     """
-    velocity_m_per_s = float(velocity_m_per_s)
-    if not math.isfinite(velocity_m_per_s):
-        raise ContractError(f'non-finite velocity command {velocity_m_per_s!r}')
     return build_leg_joint_state(stamp, names=[contract.leg_name(leg)],
-                                 velocity=[velocity_m_per_s])
+                                 velocity=[_finite_command(velocity_m_per_s)])
 
 
 def cylinder_command_sample(stamp, leg: int, velocity_m_per_s: float) -> JointSample:
@@ -195,11 +187,15 @@ def cylinder_command_sample(stamp, leg: int, velocity_m_per_s: float) -> JointSa
 
     :raises ContractError: for a non-finite velocity
     """
+    return JointSample(_sample_stamp(stamp), (contract.leg_name(leg),),
+                       velocity=[_finite_command(velocity_m_per_s)])
+
+
+def _finite_command(velocity_m_per_s: float) -> float:
     velocity_m_per_s = float(velocity_m_per_s)
     if not math.isfinite(velocity_m_per_s):
         raise ContractError(f'non-finite velocity command {velocity_m_per_s!r}')
-    return JointSample(_sample_stamp(stamp), (contract.leg_name(leg),),
-                       velocity=[velocity_m_per_s])
+    return velocity_m_per_s
 
 
 def parse_cylinder_command(msg: JointState, leg: int) -> float:
