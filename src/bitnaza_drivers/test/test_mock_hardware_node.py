@@ -5,6 +5,7 @@ The harness runs the mock on its simulated clock (``sim_time``) unless a test as
 time: its ``spin(duration)`` lasts ``duration`` of the mock's clock, so the stop rules'
 windows are exact however loaded the machine is. The wall-time tests say so.
 """
+import gc
 import math
 import os
 import time
@@ -465,8 +466,13 @@ def test_nothing_grows_per_tick(ros_context):
         tracemalloc.start()
         try:
             run(3000)
+            # A full collection empties CPython's free lists (tuples, floats, ...): a free list
+            # that filled between the snapshots read as growth (up to 2000 six-tuples,
+            # 172 kB) without any object kept.
+            gc.collect()
             first = tracemalloc.take_snapshot()
             run(8000)               # 32 s of simulated time
+            gc.collect()
             second = tracemalloc.take_snapshot()
         finally:
             tracemalloc.stop()
